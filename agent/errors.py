@@ -1,0 +1,35 @@
+"""Errors raised by flowswarm; each subclasses the builtin it refines."""
+
+from __future__ import annotations
+
+
+class ConfigError(ValueError):
+    """A run file, preset or command-line value is invalid."""
+
+
+class ShapeError(ValueError):
+    """An array does not have the shape the run expects.
+
+    The message names the expected and the actual shape.
+    """
+
+    def __init__(self, what: str, expected: tuple | str, actual: tuple) -> None:
+        super().__init__(f"{what}: expected shape {expected}, got {tuple(actual)}")
+        self.expected = expected
+        self.actual = tuple(actual)
+
+
+class TopologyError(ValueError):
+    """A communication graph is malformed, unbalanced or not strongly connected."""
+
+
+class UnstableConsensusError(ValueError):
+    """Consensus gains, graph and sub-step give a diverging iteration."""
+
+
+class FlowTooStrongError(ValueError):
+    """A flowfield reaches ``|f| >= 1`` somewhere in the domain."""
+
+
+class EstimateError(ArithmeticError):
+    """An information matrix lost positive definiteness or a value is non-finite."""

@@ -1,0 +1,141 @@
+"""Information filter for the flow coefficients (SPEC section 6).
+
+The coefficients ``a`` are constant, so prediction is the identity and the
+filter in information form only accumulates (Peterson and Paley, eqs. 6-8)::
+
+    C_k = psi_k psi_k^T / R_k            (l x l, real, symmetric)
+    y_k = psi_k ftilde_k / R_k           (l, complex)
+    I  <- I + sum_k C_k,   i <- i + sum_k y_k,   ahat = I^{-1} i.
+
+The real and imaginary parts of ``a`` are two real estimates that share the
+information matrix ``I``. The centralized filter is this with the true sums; an
+agent of the decentralized filter replaces them by ``N Cbar_k`` and
+``N ybar_k``, its consensus estimates of the averages.
+
+Every function here accepts any number of leading axes (one per agent, or
+none), so the in-process engine and one agent process run the same code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from agent.errors import EstimateError, ShapeError
+
+
+@dataclass(frozen=True)
+class ChannelLayout:
+    """How ``C`` and ``y`` are laid out in one consensus vector ``tau``.
+
+    ``tau = [upper triangle of C (row-major), Re y, Im y]``, of length
+    ``d = l (l + 1) / 2 + 2 l`` (SPEC section 7).
+    """
+
+    size: int
+
+    @property
+    def packed(self) -> int:
+        return self.size * (self.size + 1) // 2
+
+    @property
+    def channels(self) -> int:
+        return self.packed + 2 * self.size
+
+
+@lru_cache(maxsize=16)
+def _upper_indices(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rows, cols = np.triu_indices(size)
+    # position of every (a, b) of the full matrix in the packed upper triangle
+    position = np.empty((size, size), dtype=np.intp)
+    position[rows, cols] = np.arange(rows.size)
+    position[cols, rows] = np.arange(rows.size)
+    return rows, cols, position.reshape(-1)
+
+
+def pack_upper(matrix: np.ndarray) -> np.ndarray:
+    """Upper triangle (row-major) of symmetric matrices ``(..., l, l) -> (..., l(l+1)/2)``."""
+    size = matrix.shape[-1]
+    if matrix.shape[-2] != size:
+        raise ShapeError("symmetric matrix", "(..., l, l)", matrix.shape)
+    rows, cols, _ = _upper_indices(size)
+    return matrix[..., rows, cols]
+
+
+def unpack_upper(packed: np.ndarray, size: int) -> np.ndarray:
+    """Symmetric matrices from their packed upper triangle ``(..., l(l+1)/2) -> (..., l, l)``."""
+    expected = size * (size + 1) // 2
+    if packed.shape[-1] != expected:
+        raise ShapeError("packed upper triangle", f"(..., {expected})", packed.shape)
+    _, _, position = _upper_indices(size)
+    return packed[..., position].reshape(*packed.shape[:-1], size, size)
+
+
+def measurement_channels(psi: np.ndarray, ftilde: np.ndarray, variance: float) -> np.ndarray:
+    """Consensus input ``tau0 = [triu(C), Re y, Im y]`` of one measurement per agent.
+
+    ``C = psi psi^T / R`` and ``y = psi ftilde / R`` (SPEC sections 6 and 7),
+    formed without building the full ``l x l`` matrix.
+
+    Parameters
+    ----------
+    psi : float array (..., l)
+        Basis at the measurement point.
+    ftilde : complex array (...)
+        Measured flow.
+    variance : float
+        Per-axis measurement variance ``R``.
+    """
+    size = psi.shape[-1]
+    rows, cols, _ = _upper_indices(size)
+    weight = 1.0 / variance
+    upper = psi[..., rows] * psi[..., cols] * weight
+    y = psi * (np.asarray(ftilde)[..., None] * weight)
+    return np.concatenate([upper, y.real, y.imag], axis=-1)
+
+
+def split_channels(tau: np.ndarray, layout: ChannelLayout) -> tuple[np.ndarray, np.ndarray]:
+    """``(C, y)`` from a consensus vector: symmetric ``(..., l, l)`` and complex ``(..., l)``."""
+    if tau.shape[-1] != layout.channels:
+        raise ShapeError("consensus vector", f"(..., {layout.channels})", tau.shape)
+    packed, size = layout.packed, layout.size
+    matrix = unpack_upper(tau[..., :packed], size)
+    y = tau[..., packed : packed + size] + 1j * tau[..., packed + size :]
+    return matrix, y
+
+
+def prior(size: int, eps: float, leading: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """Prior information ``I_0 = eps Id``, ``i_0 = 0`` (keeps ``I`` invertible from step one)."""
+    information = np.broadcast_to(eps * np.eye(size), (*leading, size, size)).copy()
+    vector = np.zeros((*leading, size), dtype=complex)
+    return information, vector
+
+
+def accumulate(
+    information: np.ndarray,
+    vector: np.ndarray,
+    matrix_increment: np.ndarray,
+    vector_increment: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``I <- I + C``, ``i <- i + y`` (a pure function: new arrays out)."""
+    return information + matrix_increment, vector + vector_increment
+
+
+def solve(information: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """``ahat = I^{-1} i`` by Cholesky, ``I = G G^T``: ``G z = i``, ``G^T ahat = z``.
+
+    Raises
+    ------
+    EstimateError
+        When ``I`` is not positive definite (a corrupted accumulation).
+    """
+    try:
+        factor = np.linalg.cholesky(information)
+    except np.linalg.LinAlgError as error:
+        raise EstimateError(f"information matrix is not positive definite: {error}") from None
+    rhs = np.stack([vector.real, vector.imag], axis=-1)
+    intermediate = np.linalg.solve(factor, rhs)
+    solution = np.linalg.solve(np.swapaxes(factor, -1, -2), intermediate)
+    return solution[..., 0] + 1j * solution[..., 1]

@@ -1,0 +1,162 @@
+"""The ``flowswarm`` command.
+
+Subcommands:
+
+- ``flowswarm sim``   run the whole swarm in this process and write the run directory
+- ``flowswarm bench`` print speed and memory figures (``bench engine``)
+
+Invalid input of any kind exits with status 2 and a one-line reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from agent import __version__
+
+
+def _add_run_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--scenario",
+        default="fig2",
+        help="preset (fig2, fig3) or a TOML run file (default: fig2)",
+    )
+    parser.add_argument("--agents", type=int, help="number of agents N")
+    parser.add_argument("--duration", type=float, help="simulated seconds")
+    parser.add_argument("--seed", type=int, help="run seed (all randomness derives from it)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a run-file value, e.g. --set consensus.rounds=20 (repeatable)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="flowswarm",
+        description="Distributed flowfield estimation and circular-formation control "
+        "(Peterson & Paley) for a swarm of vehicles.",
+    )
+    parser.add_argument("--version", action="version", version=f"flowswarm {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sim = commands.add_parser("sim", help="run the whole swarm in this process")
+    _add_run_options(sim)
+    sim.add_argument("--out", type=Path, required=True, help="run directory to write")
+    sim.add_argument("--quiet", action="store_true", help="no progress display")
+    sim.set_defaults(handler=_cmd_sim)
+
+    bench = commands.add_parser("bench", help="print speed and memory figures")
+    bench.add_argument("target", choices=["engine"], help="what to measure")
+    bench.add_argument(
+        "--repeat", type=int, default=3, help="timed runs per case; the best is shown"
+    )
+    bench.add_argument(
+        "--quick", action="store_true", help="short runs (a smoke test of the benchmark)"
+    )
+    bench.set_defaults(handler=_cmd_bench)
+    return parser
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from agent.runconfig import dump, load
+    from simworld.engine import run
+    from simworld.outputs import write_summary, write_timeseries
+    from simworld.progress import ProgressLine
+    from simworld.scenario import build_scenario
+
+    config = load(
+        args.scenario, args.overrides, agents=args.agents, duration=args.duration, seed=args.seed
+    )
+    scenario = build_scenario(config)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "run.toml").write_text(dump(config))
+    progress = None
+    if not args.quiet:
+        line = ProgressLine(f"sim {config['run']['scenario']}")
+
+        def progress(step: int, steps: int, latest: dict) -> None:
+            line(
+                step,
+                steps,
+                {
+                    "spread": latest["center_spread"],
+                    "coef_rmse": _worst(latest["coef_rmse"]),
+                    "central": latest["coef_rmse_centralized"],
+                    "flow_rmse": _worst(latest["flow_rmse"]),
+                },
+            )
+
+    result = run(scenario, progress=progress)
+    write_summary(out, result.summary)
+    write_timeseries(out, result.series)
+    _print_final(result.summary, out)
+    return 0
+
+
+def _worst(values) -> float | None:
+    return None if values is None else float(np.max(values))
+
+
+def _print_final(summary: dict, out: Path) -> None:
+    final, ratios = summary["final"], summary["ratios"]
+
+    def fmt(value) -> str:
+        return "n/a" if value is None else f"{value:.4g}"
+
+    coef = final["coef_rmse"]
+    print(
+        f"{summary['scenario']}: N={summary['agents']} T={summary['duration']:g}s "
+        f"seed={summary['seed']} wall={summary['wall_time_s']:.2f}s\n"
+        f"  coef RMSE worst agent {fmt(None if coef is None else max(coef))}, centralized "
+        f"{fmt(final['coef_rmse_centralized'])}, ratio {fmt(ratios['coef_rmse_worst'])}\n"
+        f"  flow RMSE worst agent {fmt(max(final['flow_rmse']))}, centralized "
+        f"{fmt(final['flow_rmse_centralized'])}, ratio {fmt(ratios['flow_rmse_worst'])}\n"
+        f"  centre spread {fmt(final['center_spread'])}, radius error "
+        f"{fmt(final['radius_error'])}, consensus disagreement "
+        f"{fmt(final['consensus_disagreement'])}, estimate gap {fmt(final['estimate_gap'])}\n"
+        f"  wrote {out / 'summary.json'} and {out / 'timeseries.npz'}"
+    )
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from simworld.bench import bench_engine
+
+    if args.repeat < 1:
+        raise _UsageError("--repeat must be >= 1")
+    print(json.dumps(bench_engine(repeat=args.repeat, quick=args.quick), indent=2))
+    return 0
+
+
+class _UsageError(ValueError):
+    pass
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``flowswarm`` console command."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.handler(args)
+    except KeyboardInterrupt:
+        print("flowswarm: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, ArithmeticError, OSError) as error:
+        # every refusal of bad input is a ValueError subclass with its reason
+        message = str(error).replace("\n", " ")
+        print(f"flowswarm {args.command}: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,158 @@
+"""Vehicle dynamics, GPS and initial conditions of the simulated world (SPEC section 2).
+
+Each vehicle obeys (Peterson and Paley, eq. 1)
+
+    dr/dt = e^{i theta} + f(r),        dtheta/dt = u,
+
+with the turn-rate command ``u`` held constant over a step (zero-order hold).
+
+Integration scheme (derived here; SPEC section 2 asks for "RK4 or better").
+Under the hold the heading is exact, ``theta(s) = theta0 + u s``, and so is its
+contribution to the position,
+
+    E(s) = int_0^s e^{i theta(sigma)} d sigma = e^{i theta0} (e^{i u s} - 1) / (i u)
+         = s e^{i (theta0 + u s / 2)} sinc(u s / 2),                      (sinc x = sin x / x)
+
+(``E(s) = s e^{i theta0}`` when ``u = 0``). Writing ``r(s) = E(s) + w(s)`` leaves
+``dw/ds = f(E(s) + w)``, ``w(0) = r0``, which is integrated by classical RK4
+with stages at ``s = 0, dt/2, dt/2, dt``:
+
+    k1 = f(r0 + E(0)),               k2 = f(r0 + E(dt/2) + dt/2 k1),
+    k3 = f(r0 + E(dt/2) + dt/2 k2),   k4 = f(r0 + E(dt) + dt k3),
+    r1 = r0 + E(dt) + dt/6 (k1 + 2 k2 + 2 k3 + k4).
+
+This is fourth-order RK4 using the exact ``theta(s)`` at the stage times, and
+it is exact in zero flow (a circle of radius ``1/|u|``) and in a uniform flow.
+Plain RK4 on ``dr/dt`` would instead integrate ``e^{i theta(s)}`` by Simpson's
+rule, whose relative chord error ``(u dt)^4 / 2880`` (3.5e-8 at ``u dt = 0.1``)
+would bias the formation radius.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.errors import ConfigError
+from simworld.flowfields import Flowfield
+
+__all__ = [
+    "heading_displacement",
+    "inertial_velocity",
+    "initial_conditions",
+    "measure_positions",
+    "step_vehicles",
+]
+
+
+def inertial_velocity(
+    r: np.ndarray | complex, theta: np.ndarray | float, flow: Flowfield
+) -> np.ndarray:
+    """Inertial velocity ``rdot = s e^{i gamma} = e^{i theta} + f(r)`` (SPEC section 2)."""
+    return np.exp(1j * np.asarray(theta, dtype=float)) + flow.velocity(r)
+
+
+def heading_displacement(theta0: np.ndarray | float, u: np.ndarray | float, s: float) -> np.ndarray:
+    """``E(s) = int_0^s e^{i (theta0 + u sigma)} d sigma``, exact and stable at ``u = 0``.
+
+    ``E(s) = s e^{i (theta0 + u s / 2)} sin(u s / 2) / (u s / 2)``; numpy's
+    ``sinc(x) = sin(pi x) / (pi x)`` is evaluated at ``u s / (2 pi)``.
+    """
+    theta0 = np.asarray(theta0, dtype=float)
+    u = np.asarray(u, dtype=float)
+    return s * np.exp(1j * (theta0 + 0.5 * u * s)) * np.sinc(u * s / (2 * np.pi))
+
+
+def step_vehicles(
+    r: np.ndarray | complex,
+    theta: np.ndarray | float,
+    u: np.ndarray | float,
+    dt: float,
+    flow: Flowfield,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Advance all vehicles by ``dt`` with the commands ``u`` held (see the module docstring).
+
+    Parameters
+    ----------
+    r : complex array (N,)
+        Positions at the start of the step.
+    theta : float array (N,)
+        Headings relative to the flow. They are not wrapped, so ``theta`` stays
+        a continuous function of time.
+    u : float array (N,) or float
+        Turn-rate commands, held constant over the step.
+    dt : float
+        Step length, ``> 0``.
+    flow : Flowfield
+        The true flow.
+
+    Returns
+    -------
+    r_next : complex array (N,)
+    theta_next : float array (N,)
+        ``theta + u dt``, exact under the hold.
+    """
+    if not (isinstance(dt, int | float | np.integer | np.floating) and np.isfinite(dt) and dt > 0):
+        raise ConfigError(f"dt must be a positive finite number, got {dt!r}")
+    r, theta, u = np.broadcast_arrays(
+        np.asarray(r, dtype=complex), np.asarray(theta, dtype=float), np.asarray(u, dtype=float)
+    )
+    half = 0.5 * dt
+    e_half = heading_displacement(theta, u, half)
+    e_full = heading_displacement(theta, u, dt)
+    k1 = flow.velocity(r)
+    k2 = flow.velocity(r + e_half + half * k1)
+    k3 = flow.velocity(r + e_half + half * k2)
+    k4 = flow.velocity(r + e_full + dt * k3)
+    r_next = r + e_full + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return r_next, theta + u * dt
+
+
+def measure_positions(
+    r: np.ndarray | complex, sigma: float, rng: np.random.Generator
+) -> np.ndarray:
+    """GPS fix ``r + g`` with ``g ~ CN(0, 2 sigma^2)`` (SPEC section 2).
+
+    That is independent ``N(0, sigma^2)`` noise on ``x`` and on ``y``. Draw
+    order (fixed): one ``rng.standard_normal((2,) + r.shape)`` call, row 0 for
+    ``x`` and row 1 for ``y``. The draw happens even when ``sigma = 0`` so the
+    generator's stream does not depend on ``sigma``.
+    """
+    if not (
+        isinstance(sigma, int | float | np.integer | np.floating)
+        and np.isfinite(sigma)
+        and sigma >= 0
+    ):
+        raise ConfigError(f"GPS sigma must be a non-negative finite number, got {sigma!r}")
+    r = np.asarray(r, dtype=complex)
+    z = rng.standard_normal((2, *r.shape))
+    return r + sigma * (z[0] + 1j * z[1])
+
+
+def initial_conditions(
+    n: int,
+    rng: np.random.Generator,
+    center: complex,
+    spread: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Random start: positions uniform in a disc, headings uniform (SPEC section 9).
+
+    Draw order (fixed): one ``w = rng.random((3, n))`` call;
+    ``r = center + spread sqrt(w_0) e^{2 pi i w_1}`` (the square root makes the
+    density uniform over the disc's area) and ``theta = 2 pi w_2`` in ``[0, 2 pi)``.
+
+    Returns
+    -------
+    r : complex array (n,)
+    theta : float array (n,)
+    """
+    if not isinstance(n, int | np.integer) or isinstance(n, bool) or n < 1:
+        raise ConfigError(f"number of agents must be a positive integer, got {n!r}")
+    if not (
+        isinstance(spread, int | float | np.integer | np.floating)
+        and np.isfinite(spread)
+        and spread >= 0
+    ):
+        raise ConfigError(f"spread must be a non-negative finite number, got {spread!r}")
+    w = rng.random((3, n))
+    r = complex(center) + spread * np.sqrt(w[0]) * np.exp(2j * np.pi * w[1])
+    return r, 2 * np.pi * w[2]

@@ -1,0 +1,99 @@
+"""A run description turned into checked objects: the parameters every agent
+knows, the communication graph, the true flow, and the run's random streams.
+
+Everything that can be refused is refused here, before a run starts: bad
+graphs, unstable consensus gains and sub-steps, flows with ``|f| >= 1``, a
+formation law that the graph cannot support.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.errors import ConfigError
+from agent.runconfig import RunConfig, agent_params
+from agent.step import AgentParams
+from simworld.flowfields import Flowfield, build_flow
+from topologies.graph import Digraph
+from topologies.graph import build as build_graph
+from topologies.stability import check_stability
+
+#: The run seed is split into independent streams, in this order.
+STREAMS = ("flow", "initial", "noise")
+
+
+def stream_rng(seed: int, stream: str) -> np.random.Generator:
+    """A fresh generator for one of :data:`STREAMS` of a run seed, the same on every process."""
+    children = np.random.SeedSequence(seed).spawn(len(STREAMS))
+    return np.random.default_rng(children[STREAMS.index(stream)])
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated run: config, agent parameters, graph, truth and seeds."""
+
+    config: RunConfig
+    params: AgentParams
+    graph: Digraph
+    flow: Flowfield
+    spectral_radius: float
+
+    @property
+    def seed(self) -> int:
+        return self.config["run"]["seed"]
+
+    def rng(self, stream: str) -> np.random.Generator:
+        """A fresh generator for one of :data:`STREAMS` of this run."""
+        return stream_rng(self.seed, stream)
+
+    @property
+    def domain_centre(self) -> complex:
+        domain = self.config["domain"]
+        return complex(domain["width"] / 2.0, domain["height"] / 2.0)
+
+
+def build_scenario(config: RunConfig) -> Scenario:
+    """Check a run description and build its parts.
+
+    Raises
+    ------
+    ConfigError, TopologyError, UnstableConsensusError, FlowTooStrongError
+        All subclasses of ``ValueError``, each with a message that says what to change.
+    """
+    params = agent_params(config)
+    graph = build_graph(config["topology"], config.agents)
+    graph.validate()
+    law = params.law
+    if law == "all_to_all" and any(len(nbrs) != graph.n - 1 for nbrs in graph.in_neighbours):
+        raise ConfigError(
+            "formation.law = all_to_all needs every centre at every agent: use "
+            "topology.kind = complete, or law = laplacian / consensus"
+        )
+    if law == "laplacian" and not graph.is_symmetric():
+        raise ConfigError(
+            f"formation.law = laplacian needs a symmetric graph (its Lyapunov argument does), "
+            f"and {graph.name} is directed: use law = consensus, or a symmetric topology "
+            "such as ring offsets [-2, -1, 1, 2]"
+        )
+    consensus = config["consensus"]
+    radius = check_stability(
+        graph,
+        float(consensus["k_p"]),
+        float(consensus["k_i"]),
+        float(consensus["xi"]),
+        config.substep,
+        dt=config.dt,
+    )
+    domain = config["domain"]
+    flow = build_flow(
+        dict(config["flow"]),
+        params.basis,
+        float(domain["width"]),
+        float(domain["height"]),
+        stream_rng(config["run"]["seed"], "flow"),
+    )
+    return Scenario(
+        config=config, params=params, graph=graph, flow=flow, spectral_radius=radius
+    )
