@@ -14,6 +14,9 @@ of the scenario it starts from)::
     [world]      sigma, start_spread
     [output]     metrics_every, grid
     [engine]     kernel ("messages" or "operator"; in-process runs only)
+    [runtime]    run_id, clock ("lockstep" | "realtime"), rate (Hz of sim time), speed,
+                 join_timeout, step_timeout, round_timeout (s), truth_every (steps)
+    [zenoh]      listen, connect (lists of Zenoh endpoints)
 
 A run file may name a preset with ``run.scenario = "fig2"``; its own values
 then override the preset's. Unknown sections and keys are refused, with the
@@ -48,6 +51,17 @@ _BASE: dict[str, dict[str, Any]] = {
     "world": {"sigma": 0.01, "start_spread": 1.0},
     "output": {"metrics_every": 1, "grid": 21},
     "engine": {"kernel": "messages"},
+    "runtime": {
+        "run_id": "run",
+        "clock": "lockstep",
+        "rate": 10.0,
+        "speed": 1.0,
+        "join_timeout": 60.0,
+        "step_timeout": 10.0,
+        "round_timeout": 5.0,
+        "truth_every": 5,
+    },
+    "zenoh": {"listen": [], "connect": []},
 }
 
 #: The note's two experiments (SPEC section 9).
@@ -79,6 +93,10 @@ _TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
     "world": {"sigma": (int, float), "start_spread": (int, float)},
     "output": {"metrics_every": int, "grid": int},
     "engine": {"kernel": str},
+    "runtime": {"run_id": str, "clock": str, "rate": (int, float), "speed": (int, float),
+                "join_timeout": (int, float), "step_timeout": (int, float),
+                "round_timeout": (int, float), "truth_every": int},
+    "zenoh": {"listen": list, "connect": list},
 }
 
 
@@ -158,6 +176,19 @@ def _check_types(config: dict, where: str) -> None:
             f"{where}: engine.kernel must be 'messages' or 'operator', "
             f"got {config['engine']['kernel']!r}"
         )
+    runtime = config["runtime"]
+    if runtime["clock"] not in ("lockstep", "realtime"):
+        raise ConfigError(
+            f"{where}: runtime.clock must be 'lockstep' or 'realtime', got {runtime['clock']!r}"
+        )
+    for key in ("rate", "speed", "join_timeout", "step_timeout", "round_timeout"):
+        if not 0 < runtime[key] < 1e6:
+            raise ConfigError(f"{where}: runtime.{key} must be > 0, got {runtime[key]!r}")
+    if runtime["truth_every"] < 1:
+        raise ConfigError(f"{where}: runtime.truth_every must be >= 1")
+    for key in ("listen", "connect"):
+        if not all(isinstance(e, str) for e in config["zenoh"][key]):
+            raise ConfigError(f"{where}: zenoh.{key} must be a list of endpoint strings")
     for section in _FREE_SECTIONS:
         if not isinstance(config[section].get("kind"), str):
             raise ConfigError(f"{where}: [{section}] needs a string 'kind'")

@@ -2,8 +2,11 @@
 
 Subcommands:
 
-- ``flowswarm sim``   run the whole swarm in this process and write the run directory
-- ``flowswarm bench`` print speed and memory figures (``bench engine``)
+- ``flowswarm sim``    run the whole swarm in this process and write the run directory
+- ``flowswarm world``  the world peer (truth, GPS, outputs) of a distributed run
+- ``flowswarm agent``  one agent peer (also ``python -m agent``)
+- ``flowswarm demo``   world + N agents as separate processes on this machine
+- ``flowswarm bench``  print speed and memory figures (``bench engine``, ``bench runtime``)
 
 Invalid input of any kind exits with status 2 and a one-line reason.
 """
@@ -55,8 +58,41 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--quiet", action="store_true", help="no progress display")
     sim.set_defaults(handler=_cmd_sim)
 
+    from agent.transport import add_endpoint_options
+
+    world = commands.add_parser("world", help="the world peer of a distributed run")
+    _add_run_options(world)
+    world.add_argument("--out", type=Path, required=True, help="run directory to write")
+    world.add_argument("--clock", choices=["lockstep", "realtime"], help="runtime.clock")
+    world.add_argument("--speed", type=float, help="runtime.speed (realtime)")
+    world.add_argument("--rate", type=float, help="runtime.rate, steps per second at speed 1")
+    world.add_argument("--run-id", help="runtime.run_id (the key prefix is flowswarm/<run-id>)")
+    world.add_argument("--quiet", action="store_true", help="no progress display")
+    add_endpoint_options(world)
+    world.set_defaults(handler=_cmd_world)
+
+    agent = commands.add_parser("agent", help="one agent peer (same as python -m agent)")
+    agent.add_argument("rest", nargs=argparse.REMAINDER, help="see flowswarm agent --help")
+    agent.set_defaults(handler=_cmd_agent)
+
+    demo = commands.add_parser(
+        "demo", help="world + N agents as separate processes on this machine"
+    )
+    _add_run_options(demo)
+    demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="run directory")
+    demo.add_argument("--clock", choices=["lockstep", "realtime"], help="runtime.clock")
+    demo.add_argument("--speed", type=float, help="runtime.speed (realtime)")
+    demo.add_argument(
+        "--listen", metavar="ENDPOINT",
+        help="endpoint the world listens on, for outside peers (default: a free port on "
+        "127.0.0.1); the agents listen on the same host",
+    )
+    demo.add_argument("--rerun", choices=["off"], default="off", help="viewer (off)")
+    demo.add_argument("--quiet", action="store_true", help="no progress display")
+    demo.set_defaults(handler=_cmd_demo)
+
     bench = commands.add_parser("bench", help="print speed and memory figures")
-    bench.add_argument("target", choices=["engine"], help="what to measure")
+    bench.add_argument("target", choices=["engine", "runtime"], help="what to measure")
     bench.add_argument(
         "--repeat", type=int, default=3, help="timed runs per case; the best is shown"
     )
@@ -130,12 +166,63 @@ def _print_final(summary: dict, out: Path) -> None:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from simworld.bench import bench_engine
-
     if args.repeat < 1:
         raise _UsageError("--repeat must be >= 1")
-    print(json.dumps(bench_engine(repeat=args.repeat, quick=args.quick), indent=2))
+    if args.target == "engine":
+        from simworld.bench import bench_engine
+
+        report = bench_engine(repeat=args.repeat, quick=args.quick)
+    else:
+        from simworld.bench_runtime import bench_runtime
+
+        report = bench_runtime(quick=args.quick)
+    print(json.dumps(report, indent=2))
     return 0
+
+
+def _runtime_config(args: argparse.Namespace):
+    from agent.runconfig import load
+
+    overrides = list(args.overrides)
+    for option, key in (("clock", "clock"), ("speed", "speed"), ("rate", "rate"),
+                        ("run_id", "run_id")):
+        value = getattr(args, option, None)
+        if value is not None:
+            overrides.append(f"runtime.{key}={json.dumps(value)}")
+    return load(
+        args.scenario, overrides, agents=args.agents, duration=args.duration, seed=args.seed
+    )
+
+
+def _cmd_world(args: argparse.Namespace) -> int:
+    import logging
+
+    from agent.node import setup_logging
+    from agent.transport import Endpoints, endpoints_from_args
+    from simworld.world import check_out_dir, run_world
+
+    setup_logging(None)
+    logging.getLogger("flowswarm").info("world starting")
+    config = _runtime_config(args)
+    endpoints = endpoints_from_args(args)
+    if not endpoints.listen and not endpoints.connect:
+        endpoints = Endpoints(
+            listen=tuple(config["zenoh"]["listen"]), connect=tuple(config["zenoh"]["connect"])
+        )
+    return run_world(config, endpoints, check_out_dir(args.out), progress=not args.quiet)
+
+
+def _cmd_agent(args: argparse.Namespace) -> int:
+    from agent.node import main as agent_main
+
+    return agent_main(args.rest)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from simworld.demo import check_listen, run_demo
+
+    config = _runtime_config(args)
+    return run_demo(config, args.out, listen=check_listen(args.listen), progress=not args.quiet)
 
 
 class _UsageError(ValueError):

@@ -12,13 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.errors import ConfigError
-from agent.runconfig import RunConfig, agent_params
+from agent.plan import plan_swarm
+from agent.runconfig import RunConfig
 from agent.step import AgentParams
 from simworld.flowfields import Flowfield, build_flow
 from topologies.graph import Digraph
-from topologies.graph import build as build_graph
-from topologies.stability import check_stability
 
 #: The run seed is split into independent streams, in this order.
 STREAMS = ("flow", "initial", "noise")
@@ -62,30 +60,8 @@ def build_scenario(config: RunConfig) -> Scenario:
     ConfigError, TopologyError, UnstableConsensusError, FlowTooStrongError
         All subclasses of ``ValueError``, each with a message that says what to change.
     """
-    params = agent_params(config)
-    graph = build_graph(config["topology"], config.agents)
-    graph.validate()
-    law = params.law
-    if law == "all_to_all" and any(len(nbrs) != graph.n - 1 for nbrs in graph.in_neighbours):
-        raise ConfigError(
-            "formation.law = all_to_all needs every centre at every agent: use "
-            "topology.kind = complete, or law = laplacian / consensus"
-        )
-    if law == "laplacian" and not graph.is_symmetric():
-        raise ConfigError(
-            f"formation.law = laplacian needs a symmetric graph (its Lyapunov argument does), "
-            f"and {graph.name} is directed: use law = consensus, or a symmetric topology "
-            "such as ring offsets [-2, -1, 1, 2]"
-        )
-    consensus = config["consensus"]
-    radius = check_stability(
-        graph,
-        float(consensus["k_p"]),
-        float(consensus["k_i"]),
-        float(consensus["xi"]),
-        config.substep,
-        dt=config.dt,
-    )
+    plan = plan_swarm(config)
+    params, graph = plan.params, plan.graph
     domain = config["domain"]
     flow = build_flow(
         dict(config["flow"]),
@@ -95,5 +71,5 @@ def build_scenario(config: RunConfig) -> Scenario:
         stream_rng(config["run"]["seed"], "flow"),
     )
     return Scenario(
-        config=config, params=params, graph=graph, flow=flow, spectral_radius=radius
+        config=config, params=params, graph=graph, flow=flow, spectral_radius=plan.spectral_radius
     )

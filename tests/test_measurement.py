@@ -124,13 +124,9 @@ def test_heading_integral_factor_across_switch() -> None:
     assert abs(below - above) < 3e-14
 
 
-@pytest.mark.xfail(
-    reason="docstring of heading_integral_factor claims the series 1 + ix/2 - x^2/6 - ix^3/24 "
-    "is accurate to 1e-16 for |x| < 1e-3, but its truncation error x^4/120 reaches 8.3e-15 "
-    "at the switch (the x^4/120 term is missing)",
-    strict=True,
-)
-def test_heading_integral_factor_series_accuracy_as_documented() -> None:
+def test_heading_integral_factor_series_accuracy_below_switch() -> None:
+    # the series must carry enough terms: 1 + ix/2 - x^2/6 - ix^3/24 alone is off by
+    # x^4/120 = 8.3e-15 at the switch
     x = np.array([9.99e-4, -9.99e-4, 8e-4])
     reference = np.exp(0.5j * x) * np.sinc(x / (2 * np.pi))
     error = np.abs(heading_integral_factor(x) - reference)

@@ -1,0 +1,7 @@
+"""``python -m agent --id K ...``: the same as ``flowswarm agent``."""
+
+import sys
+
+from agent.node import main
+
+sys.exit(main())

@@ -1,0 +1,134 @@
+"""Every Zenoh key expression of flowswarm (DESIGN.md, Keys — an interface).
+
+``<prefix>`` defaults to ``flowswarm/<run-id>``.
+
+=============================  =====================  ====================================
+key                            from -> to             payload (:mod:`agent.codec` kind)
+=============================  =====================  ====================================
+``<prefix>/world/fix/<k>``     world -> agent k       ``fix``: step, t, position, heading
+``<prefix>/agent/<k>/cmd``     agent k -> world       ``cmd``: step, turn rate
+``<prefix>/edge/<src>/<dst>``  agent src -> dst       ``edge``: step, round, tau, eta, centre
+``<prefix>/agent/<k>/state``   agent k -> anyone      ``state``: estimate, centre, counters
+``<prefix>/world/truth``       world -> anyone        ``truth``: positions, headings, centres
+``<prefix>/world/control``     world -> everyone      ``control``: stop
+``<prefix>/alive/<role>/<k>``  liveliness tokens      --
+=============================  =====================  ====================================
+
+No other module builds or parses key strings.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from agent.errors import ConfigError
+
+_RUN_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_PREFIX = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
+
+
+def default_prefix(run_id: str) -> str:
+    """``flowswarm/<run-id>``; the run id is letters, digits, ``_ . -``."""
+    if not _RUN_ID.match(run_id):
+        raise ConfigError(
+            f"run id {run_id!r} must be 1-64 letters, digits, '_', '.' or '-' "
+            "(it becomes part of every Zenoh key)"
+        )
+    return f"flowswarm/{run_id}"
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions of one run under ``prefix``."""
+
+    prefix: str
+
+    def __post_init__(self) -> None:
+        if not _PREFIX.match(self.prefix):
+            raise ConfigError(
+                f"key prefix {self.prefix!r} must be '/'-separated chunks of letters, digits, "
+                "'_', '.' or '-' (no wildcards, no empty chunks)"
+            )
+
+    def fix(self, agent: int) -> str:
+        return f"{self.prefix}/world/fix/{agent}"
+
+    def command(self, agent: int) -> str:
+        return f"{self.prefix}/agent/{agent}/cmd"
+
+    def edge(self, source: int, destination: int) -> str:
+        return f"{self.prefix}/edge/{source}/{destination}"
+
+    def state(self, agent: int) -> str:
+        return f"{self.prefix}/agent/{agent}/state"
+
+    @property
+    def truth(self) -> str:
+        return f"{self.prefix}/world/truth"
+
+    @property
+    def control(self) -> str:
+        return f"{self.prefix}/world/control"
+
+    def alive(self, role: str, index: int | str) -> str:
+        return f"{self.prefix}/alive/{role}/{index}"
+
+    # -- patterns for subscribers -------------------------------------------------
+    @property
+    def all(self) -> str:
+        return f"{self.prefix}/**"
+
+    @property
+    def all_commands(self) -> str:
+        return f"{self.prefix}/agent/*/cmd"
+
+    @property
+    def all_states(self) -> str:
+        return f"{self.prefix}/agent/*/state"
+
+    @property
+    def all_edges(self) -> str:
+        return f"{self.prefix}/edge/*/*"
+
+    def alive_role(self, role: str) -> str:
+        return f"{self.prefix}/alive/{role}/*"
+
+    # -- parsing ------------------------------------------------------------------
+    def _tail(self, key: str) -> list[str] | None:
+        head = self.prefix + "/"
+        if not key.startswith(head):
+            return None
+        return key[len(head) :].split("/")
+
+    def parse(self, key: str) -> tuple[str, tuple[int, ...]] | None:
+        """``("edge", (src, dst))``, ``("cmd", (k,))``, ``("state", (k,))``, ``("fix", (k,))``,
+        ``("truth", ())``, ``("control", ())``, ``("alive", (k,))``; ``None`` for anything else."""
+        parts = self._tail(key)
+        if parts is None:
+            return None
+        try:
+            match parts:
+                case ["edge", src, dst]:
+                    return "edge", (_index(src), _index(dst))
+                case ["agent", k, "cmd"]:
+                    return "cmd", (_index(k),)
+                case ["agent", k, "state"]:
+                    return "state", (_index(k),)
+                case ["world", "fix", k]:
+                    return "fix", (_index(k),)
+                case ["world", "truth"]:
+                    return "truth", ()
+                case ["world", "control"]:
+                    return "control", ()
+                case ["alive", _role, k]:
+                    return "alive", (_index(k),)
+        except ValueError:
+            return None
+        return None
+
+
+def _index(text: str) -> int:
+    if not text.isdigit() or len(text) > 6:
+        raise ValueError(text)
+    return int(text)

@@ -1,0 +1,337 @@
+"""The agent process: one vehicle as a Zenoh peer (``flowswarm agent --id K``).
+
+Each step (SPEC section 8, the note's Table 1):
+
+1. take the newest fix from ``world/fix/K``;
+2. :func:`agent.step.begin_step`;
+3. ``p`` rounds: publish ``(step, round, tau, eta, centre)`` on
+   ``edge/K/<dst>`` for every out-neighbour, collect the same round from every
+   in-neighbour (bounded wait; a missing value is replaced by the last one
+   known and counted), add them in slot order, :func:`agent.step.consensus_round`;
+4. :func:`agent.step.finish_step` and publish the command on ``agent/K/cmd``.
+
+Zenoh callbacks only append raw samples to an :class:`agent.transport.Inbox`;
+everything else — decoding, validation, counting — runs on this loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from agent import codec
+from agent.errors import ConfigError
+from agent.keys import Keys, default_prefix
+from agent.plan import SwarmPlan, plan_swarm
+from agent.runconfig import RunConfig, load
+from agent.step import AgentState, begin_step, consensus_round, finish_step, initial_state
+from agent.transport import (
+    Endpoints,
+    Inbox,
+    add_endpoint_options,
+    endpoints_from_args,
+    open_session,
+)
+
+log = logging.getLogger("flowswarm.agent")
+
+
+@dataclass
+class NeighbourValue:
+    step: int
+    round: int
+    tau: np.ndarray
+    eta: np.ndarray
+    centre: complex
+
+
+@dataclass
+class AgentNode:
+    """The agent's loop state around the pure step functions."""
+
+    config: RunConfig
+    plan: SwarmPlan
+    agent_id: int
+    keys: Keys
+    inbox: Inbox = field(default_factory=Inbox)
+    counters: Counter = field(default_factory=Counter)
+    stop_reason: str | None = None
+    latest_fix: dict | None = None
+    rounds: dict = field(default_factory=dict)
+    last_known: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        params = self.plan.params
+        self.in_neighbours = self.plan.graph.in_neighbours[self.agent_id]
+        self.out_neighbours = self.plan.graph.out_neighbours[self.agent_id]
+        self.allowed = frozenset(self.in_neighbours)
+        self.shapes = codec.Shapes(
+            channels=params.channels,
+            basis=params.basis.size,
+            agents=params.agents,
+            filter_channels=params.layout.channels,
+        )
+        self.in_degree = np.array([float(len(self.in_neighbours))])
+        self._reported: dict[str, float] = {}
+
+    # -- receiving ------------------------------------------------------------------
+    def handle(self, key: str, payload: bytes, current_step: int) -> None:
+        parsed = self.keys.parse(key)
+        if parsed is None:
+            self._reject("key", f"unexpected key {key}")
+            return
+        kind, ids = parsed
+        sender: int | str = "world" if kind in ("fix", "control") else ids[0]
+        try:
+            message = codec.decode(
+                payload, kind, sender, self.shapes,
+                allowed_senders=self.allowed if kind == "edge" else None,
+            )
+        except codec.WireError as error:
+            self._reject(error.reason, str(error))
+            return
+        self.counters["received"] += 1
+        if kind == "fix":
+            if ids[0] != self.agent_id:
+                self._reject("not_for_me", f"fix for agent {ids[0]}")
+            elif message["step"] <= current_step:
+                self._reject("stale", f"fix for step {message['step']} at step {current_step}")
+            elif self.latest_fix is None or message["step"] > self.latest_fix["step"]:
+                self.latest_fix = message
+        elif kind == "edge":
+            if ids[1] != self.agent_id:
+                self._reject("not_for_me", f"edge to {ids[1]}")
+                return
+            self._store_edge(message, current_step)
+        elif kind == "control" and message["command"] == "stop":
+            self.stop_reason = message["reason"] or "stop"
+
+    def _store_edge(self, message: dict, current_step: int) -> None:
+        src, step, rnd = message["from"], message["step"], message["round"]
+        value = NeighbourValue(step, rnd, message["tau"], message["eta"], message["centre"])
+        known = self.last_known.get(src)
+        if known is None or (step, rnd) > (known.step, known.round):
+            self.last_known[src] = value
+        if step < current_step:
+            self.counters["late"] += 1
+            return
+        slot = self.rounds.setdefault((step, rnd), {})
+        if src in slot:
+            self.counters["duplicate"] += 1
+        slot[src] = value
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.counters["rejected"] += 1
+        self.counters[f"rejected_{reason}"] += 1
+        now = time.monotonic()
+        if now - self._reported.get(reason, -1e9) > 10.0:
+            self._reported[reason] = now
+            log.warning("agent %d rejected a message (%s); counted, logged at most every 10 s",
+                        self.agent_id, detail)
+
+    def pump(self, until: float, done, current_step: int) -> bool:
+        """Handle incoming samples until ``done()`` or the monotonic deadline ``until``."""
+        while not done():
+            if self.stop_reason is not None:
+                return False
+            remaining = until - time.monotonic()
+            if remaining <= 0:
+                return False
+            item = self.inbox.get(min(remaining, 0.5))
+            if item is not None:
+                self.handle(item[0], item[1], current_step)
+        return True
+
+    # -- one round ------------------------------------------------------------------
+    def neighbour_values(self, step: int, rnd: int, state: AgentState) -> list[NeighbourValue]:
+        """In-neighbour values of this round, in slot order; stand-ins where missing."""
+        slot = self.rounds.get((step, rnd), {})
+        values = []
+        for src in self.in_neighbours:
+            value = slot.get(src)
+            if value is None:
+                self.counters["missing"] += 1
+                value = self.last_known.get(src)
+                if value is None:
+                    # never heard: our own value contributes no disagreement
+                    value = NeighbourValue(step, rnd, state.tau[0], state.eta[0], state.centre[0])
+            values.append(value)
+        return values
+
+
+def _sum(arrays: list[np.ndarray]) -> np.ndarray:
+    """Add in slot order, as :func:`agent.consensus.sum_in_slot_order` does."""
+    total = arrays[0].copy()
+    for value in arrays[1:]:
+        total += value
+    return total
+
+
+def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
+    """Run agent ``agent_id`` until the world says stop; returns an exit status."""
+    plan = plan_swarm(config)
+    if not 0 <= agent_id < config.agents:
+        raise ConfigError(f"--id must be in [0, {config.agents - 1}], got {agent_id}")
+    runtime = config["runtime"]
+    keys = Keys(default_prefix(runtime["run_id"]))
+    node = AgentNode(config, plan, agent_id, keys)
+    params = plan.params
+    realtime = runtime["clock"] == "realtime"
+    step_budget = config.dt / float(runtime["speed"])
+    round_wait = float(runtime["round_timeout"])
+    if realtime:
+        round_wait = min(round_wait, 0.8 * step_budget / params.rounds)
+    every = config["output"]["metrics_every"]
+    steps = config.steps
+
+    interrupted = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: interrupted.set())
+
+    with open_session(endpoints) as session:
+        subscribers = [session.declare_subscriber(keys.fix(agent_id), node.inbox.callback),
+                       session.declare_subscriber(keys.control, node.inbox.callback)]
+        subscribers += [
+            session.declare_subscriber(keys.edge(src, agent_id), node.inbox.callback)
+            for src in node.in_neighbours
+        ]
+        edge_publishers = {
+            dst: session.declare_publisher(keys.edge(agent_id, dst), express=True)
+            for dst in node.out_neighbours
+        }
+        command_publisher = session.declare_publisher(keys.command(agent_id), express=True)
+        state_publisher = session.declare_publisher(keys.state(agent_id))
+        # do not announce ourselves before every route exists, or the first
+        # messages of a lockstep run would be lost
+        deadline = time.monotonic() + float(runtime["join_timeout"])
+        for publisher in (*edge_publishers.values(), command_publisher):
+            while not publisher.matching_status.matching:
+                if time.monotonic() > deadline or interrupted.is_set():
+                    log.error("agent %d: no subscriber for %s after %.0f s", agent_id,
+                              publisher.key_expr, runtime["join_timeout"])
+                    return 3
+                time.sleep(0.01)
+        token = session.liveliness().declare_token(keys.alive("agent", agent_id))
+        log.info("agent %d ready: in %s, out %s", agent_id, node.in_neighbours,
+                 node.out_neighbours)
+
+        state = initial_state(params, 1)
+        current_step = -1
+        while node.stop_reason is None and not interrupted.is_set():
+            if not node.pump(time.monotonic() + 0.5, lambda: node.latest_fix is not None,
+                             current_step):
+                continue
+            fix = node.latest_fix
+            node.latest_fix = None
+            step = fix["step"]
+            if current_step >= 0 and step > current_step + 1:
+                node.counters["skipped_steps"] += step - current_step - 1
+            current_step = step
+            node.rounds = {k: v for k, v in node.rounds.items() if k[0] >= step}
+            state = begin_step(
+                params, state, step, np.array([fix["position"]]), np.array([fix["heading"]])
+            )
+            centres = None
+            for rnd in range(params.rounds):
+                payload = codec.encode(
+                    "edge", agent_id, step, round=rnd, tau=state.tau[0], eta=state.eta[0],
+                    centre=complex(state.centre[0]),
+                )
+                for publisher in edge_publishers.values():
+                    publisher.put(payload)
+                node.counters["sent"] += len(edge_publishers)
+                needed = set(node.in_neighbours)
+                node.pump(
+                    time.monotonic() + round_wait,
+                    lambda s=step, r=rnd: needed <= node.rounds.get((s, r), {}).keys(),
+                    current_step,
+                )
+                values = node.neighbour_values(step, rnd, state)
+                if rnd == 0:
+                    centres = [v.centre for v in values]
+                state = consensus_round(
+                    params, state,
+                    _sum([v.tau for v in values])[None], _sum([v.eta for v in values])[None],
+                    node.in_degree,
+                )
+            centre_sum = np.array([_sum([np.array(c) for c in centres])])
+            state, command = finish_step(params, state, centre_sum, node.in_degree)
+            command_publisher.put(codec.encode("cmd", agent_id, step, u=float(command[0])))
+            node.counters["sent"] += 1
+            if step % every == 0 or step >= steps:
+                _publish_state(state_publisher, node, state, step, final=False)
+        if node.stop_reason is not None:
+            log.info("agent %d stopping: %s", agent_id, node.stop_reason)
+        node.counters["dropped"] += node.inbox.overflow
+        _publish_state(state_publisher, node, state, max(current_step, 0), final=True)
+        time.sleep(0.2)  # let the final state leave before the session closes
+        token.undeclare()
+        for subscriber in subscribers:
+            subscriber.undeclare()
+    return 0 if node.stop_reason is not None else 130
+
+
+def _publish_state(publisher, node: AgentNode, state: AgentState, step: int, final: bool) -> None:
+    layout = node.plan.params.layout
+    publisher.put(
+        codec.encode(
+            "state", node.agent_id, step, estimate=state.estimate[0],
+            centre=complex(state.centre[0]), tau=state.tau[0, : layout.channels],
+            counters=dict(node.counters), final=final,
+        )
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="flowswarm agent", description="one vehicle of the swarm, as a Zenoh peer"
+    )
+    parser.add_argument("--id", type=int, required=True, dest="agent_id", help="agent index K")
+    add_run_arguments(parser)
+    add_endpoint_options(parser)
+    return parser
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="fig2", help="preset or TOML run file")
+    parser.add_argument("--agents", type=int)
+    parser.add_argument("--duration", type=float)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="SECTION.KEY=VALUE")
+    parser.add_argument("--log", type=Path, help="log file (default: standard error)")
+
+
+def setup_logging(path: Path | None) -> None:
+    handler = logging.FileHandler(path) if path else logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    root = logging.getLogger("flowswarm")
+    root.handlers[:] = [handler]
+    root.setLevel(logging.INFO)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log)
+    try:
+        config = load(args.scenario, args.overrides, agents=args.agents,
+                      duration=args.duration, seed=args.seed)
+        endpoints = endpoints_from_args(args)
+        if not endpoints.listen and not endpoints.connect:
+            endpoints = Endpoints(
+                listen=tuple(config["zenoh"]["listen"]), connect=tuple(config["zenoh"]["connect"])
+            )
+        return run_agent(config, args.agent_id, endpoints)
+    except (ValueError, ArithmeticError, OSError) as error:
+        log.error("%s", error)
+        print(f"flowswarm agent: error: {error}", file=sys.stderr)
+        return 2

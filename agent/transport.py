@@ -1,0 +1,177 @@
+"""Zenoh sessions and inboxes: the one place that configures Zenoh.
+
+Every flowswarm process is a Zenoh *peer*. Discovery is by explicit
+endpoints; multicast scouting is off unless asked for. Gossip scouting is on,
+so peers that each listen on some endpoint and connect to one common
+endpoint learn each other's locators and form a full mesh (in peer mode a
+peer does not forward for others: every pair must be connected).
+
+Zenoh callbacks run on Zenoh's own threads and must never block: they only
+append raw samples to an :class:`Inbox`, a bounded ring that the process's
+own loop drains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agent.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Endpoints:
+    """Where a process listens and whom it connects to.
+
+    Parameters
+    ----------
+    listen, connect : tuple of str
+        Zenoh endpoints such as ``tcp/127.0.0.1:7447``.
+    config_file : Path, optional
+        A Zenoh JSON5 config file; ``listen``/``connect`` are applied on top.
+    multicast : bool
+        Enable multicast scouting (off by default: it sends traffic to the LAN).
+    """
+
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: Path | None = None
+    multicast: bool = False
+
+    def __post_init__(self) -> None:
+        for endpoint in (*self.listen, *self.connect):
+            check_endpoint(endpoint)
+
+
+def check_endpoint(endpoint: str) -> str:
+    """Refuse what is obviously not a Zenoh endpoint (``proto/address``)."""
+    proto, sep, address = endpoint.partition("/")
+    known = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+    if not sep or proto not in known or not address:
+        raise ConfigError(
+            f"endpoint {endpoint!r} is not a Zenoh endpoint like tcp/127.0.0.1:7447"
+        )
+    return endpoint
+
+
+def add_endpoint_options(parser: argparse.ArgumentParser) -> None:
+    """The endpoint options every flowswarm process takes."""
+    parser.add_argument(
+        "--listen", action="append", default=[], metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    parser.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT",
+        help="Zenoh endpoint of another peer to connect to (repeatable)",
+    )
+    parser.add_argument(
+        "--zenoh-config", type=Path, metavar="FILE", help="a Zenoh JSON5 configuration file"
+    )
+    parser.add_argument(
+        "--multicast-scouting", action="store_true",
+        help="also discover peers by UDP multicast (off by default)",
+    )
+
+
+def endpoints_from_args(args: argparse.Namespace) -> Endpoints:
+    return Endpoints(
+        listen=tuple(args.listen),
+        connect=tuple(args.connect),
+        config_file=args.zenoh_config,
+        multicast=args.multicast_scouting,
+    )
+
+
+def zenoh_config(endpoints: Endpoints):
+    """A ``zenoh.Config`` for a peer with these endpoints."""
+    import zenoh
+
+    if endpoints.config_file is not None:
+        if not endpoints.config_file.exists():
+            raise ConfigError(f"Zenoh config file {endpoints.config_file} does not exist")
+        try:
+            config = zenoh.Config.from_file(str(endpoints.config_file))
+        except Exception as error:  # zenoh raises its own ZError
+            raise ConfigError(f"Zenoh config file {endpoints.config_file}: {error}") from None
+    else:
+        config = zenoh.Config()
+    try:
+        config.insert_json5("mode", json.dumps("peer"))
+        if endpoints.listen or endpoints.config_file is None:
+            # without a listener nobody can reach us; port 0 picks a free one
+            config.insert_json5(
+                "listen/endpoints", json.dumps(list(endpoints.listen) or ["tcp/127.0.0.1:0"])
+            )
+        if endpoints.connect:
+            config.insert_json5("connect/endpoints", json.dumps(list(endpoints.connect)))
+        config.insert_json5(
+            "scouting/multicast/enabled", json.dumps(bool(endpoints.multicast))
+        )
+        config.insert_json5("scouting/gossip/enabled", "true")
+    except Exception as error:
+        raise ConfigError(f"invalid Zenoh endpoint configuration: {error}") from None
+    return config
+
+
+def open_session(endpoints: Endpoints):
+    """``zenoh.open`` with a clear error when an endpoint cannot be used."""
+    import zenoh
+
+    zenoh.init_log_from_env_or("error")
+    try:
+        return zenoh.open(zenoh_config(endpoints))
+    except ConfigError:
+        raise
+    except Exception as error:
+        raise ConfigError(
+            f"cannot open a Zenoh session (listen {list(endpoints.listen)}, connect "
+            f"{list(endpoints.connect)}): {error}"
+        ) from None
+
+
+@dataclass
+class Inbox:
+    """A bounded ring of ``(key, payload)`` pairs filled by Zenoh callbacks.
+
+    ``put`` never blocks (it takes an uncontended lock for a few
+    microseconds); when the ring is full the oldest item is dropped and
+    counted in ``overflow``.
+    """
+
+    capacity: int = 65536
+    overflow: int = 0
+    _items: deque = field(init=False)
+    _ready: threading.Condition = field(init=False)
+
+    def __post_init__(self) -> None:
+        self._items = deque(maxlen=self.capacity)
+        self._ready = threading.Condition(threading.Lock())
+
+    def callback(self, sample) -> None:
+        """A Zenoh subscriber callback: copy the key and bytes, wake the loop."""
+        try:
+            item = (str(sample.key_expr), sample.payload.to_bytes())
+        except Exception:  # never let anything escape into Zenoh's thread
+            return
+        with self._ready:
+            if len(self._items) == self.capacity:
+                self.overflow += 1
+            self._items.append(item)
+            self._ready.notify()
+
+    def get(self, timeout: float) -> tuple[str, bytes] | None:
+        """The oldest item, waiting up to ``timeout`` seconds; ``None`` if none came."""
+        with self._ready:
+            if not self._items:
+                self._ready.wait(timeout)
+            return self._items.popleft() if self._items else None
+
+    def drain(self) -> list[tuple[str, bytes]]:
+        with self._ready:
+            items = list(self._items)
+            self._items.clear()
+            return items

@@ -1,0 +1,212 @@
+"""``flowswarm demo``: the world and N agents as separate OS processes on this machine.
+
+Every process is a Zenoh peer on 127.0.0.1 (no router, multicast scouting
+off): the world listens on ``--listen`` (a free port by default), every agent
+listens on a free port of the same host and connects to the world; gossip
+scouting completes the mesh. The launcher itself is one more peer: it
+connects to the world's endpoint and follows the run on ``world/truth`` for
+its progress display, as any outside viewer would.
+
+Ctrl-C, or any child's death, stops every process and says why. Children get
+``PR_SET_PDEATHSIG`` so that even a killed launcher leaves no orphans.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent import codec
+from agent.errors import ConfigError
+from agent.keys import Keys, default_prefix
+from agent.runconfig import RunConfig, dump
+from agent.transport import Endpoints, Inbox, check_endpoint, open_session
+from simworld.progress import ProgressLine
+from simworld.scenario import build_scenario
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as probe:
+        probe.bind((host, 0))
+        return probe.getsockname()[1]
+
+
+def endpoint_host(endpoint: str) -> str:
+    """``tcp/127.0.0.1:7447`` -> ``127.0.0.1``."""
+    address = check_endpoint(endpoint).partition("/")[2]
+    return address.rsplit(":", 1)[0].strip("[]")
+
+
+@dataclass
+class Child:
+    name: str
+    process: subprocess.Popen
+    log: Path
+
+    def tail(self, lines: int = 3) -> str:
+        try:
+            text = self.log.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return " | ".join(text[-lines:])
+
+
+def _spawn(name: str, argv: list[str], log: Path) -> Child:
+    handle = open(log, "ab")  # noqa: SIM115 - the child owns it until it exits
+    process = subprocess.Popen(
+        argv, stdin=subprocess.DEVNULL, stdout=handle, stderr=subprocess.STDOUT,
+        preexec_fn=_die_with_parent, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    handle.close()
+    return Child(name, process, log)
+
+
+def stop_all(children: list[Child], grace: float = 5.0) -> None:
+    """SIGTERM every live child, then SIGKILL what is left after ``grace`` seconds."""
+    for child in children:
+        if child.process.poll() is None:
+            child.process.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace
+    for child in children:
+        remaining = max(0.0, deadline - time.monotonic())
+        try:
+            child.process.wait(remaining)
+        except subprocess.TimeoutExpired:
+            child.process.kill()
+            child.process.wait()
+
+
+def run_demo(
+    config: RunConfig,
+    out: Path,
+    listen: str | None = None,
+    progress: bool = True,
+) -> int:
+    """Launch world + agents, follow the run, and return an exit status."""
+    build_scenario(config)  # refuse a bad run before anything starts
+    out.mkdir(parents=True, exist_ok=True)
+    if listen is None:
+        listen = f"tcp/127.0.0.1:{free_port()}"
+    host = endpoint_host(listen)
+    if config["runtime"]["run_id"] == "run":
+        config["runtime"]["run_id"] = f"demo-{os.getpid()}-{int(time.time())}"
+    run_file = out / "run.toml"
+    run_file.write_text(dump(config))
+    python = sys.executable
+    children: list[Child] = []
+    interrupted = False
+
+    def on_signal(signum, _frame) -> None:
+        nonlocal interrupted
+        interrupted = True
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        children.append(_spawn("world", [
+            python, "-m", "simworld.cli", "world", "--scenario", str(run_file), "--out", str(out),
+            "--listen", listen,
+        ], out / "world.log"))
+        for k in range(config.agents):
+            children.append(_spawn(f"agent {k}", [
+                python, "-m", "agent", "--id", str(k), "--scenario", str(run_file),
+                "--listen", f"tcp/{host}:0", "--connect", listen,
+            ], out / f"agent-{k}.log"))
+        status, reason = _follow(config, children, listen, progress, lambda: interrupted)
+    finally:
+        stop_all(children)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    if status != 0:
+        print(f"flowswarm demo: {reason}", file=sys.stderr)
+        return status
+    summary_path = out / "summary.json"
+    if summary_path.exists():
+        _print_summary(json.loads(summary_path.read_text()), out)
+    return 0
+
+
+def _follow(config, children, listen, progress, interrupted) -> tuple[int, str]:
+    """Watch the run until the world exits; (status, reason)."""
+    world, agents = children[0], children[1:]
+    keys = Keys(default_prefix(config["runtime"]["run_id"]))
+    inbox = Inbox(capacity=64)
+    steps = config.steps
+    line = ProgressLine(f"demo {config['run']['scenario']}") if progress else None
+    shapes = codec.Shapes(1, 1, config.agents, 1)
+    omega0 = float(config["formation"]["omega0"])
+    with open_session(Endpoints(connect=(listen,))) as session:
+        subscriber = session.declare_subscriber(keys.truth, inbox.callback)
+        while True:
+            if interrupted():
+                return 130, "interrupted; stopped every process"
+            code = world.process.poll()
+            if code is not None:
+                if code == 0:
+                    deadline = time.monotonic() + 15.0
+                    for child in agents:
+                        try:
+                            child.process.wait(max(0.0, deadline - time.monotonic()))
+                        except subprocess.TimeoutExpired:
+                            pass
+                    return 0, "done"
+                return code, f"the world exited with status {code}: {world.tail()}"
+            for child in agents:
+                code = child.process.poll()
+                if code is not None:
+                    return 1, (
+                        f"{child.name} exited with status {code} before the run ended; "
+                        f"stopped every process. Its log ({child.log}): {child.tail()}"
+                    )
+            item = inbox.get(0.1)
+            if item is not None and line is not None:
+                try:
+                    message = codec.decode(item[1], "truth", "world", shapes)
+                except codec.WireError:
+                    continue
+                centres = message["centres"]
+                spread = float(np.max(np.abs(centres - centres.mean())))
+                line(message["step"], steps, {"t": message["t"], "spread": spread,
+                                              "radius": 1.0 / abs(omega0)})
+        subscriber.undeclare()
+
+
+def _print_summary(summary: dict, out: Path) -> None:
+    final, network = summary["final"], summary.get("network", {})
+    coef = final["coef_rmse"]
+    ratio = summary["ratios"]["coef_rmse_worst"]
+    print(
+        f"{summary['scenario']} ({summary['mode']}, {summary.get('clock')}): "
+        f"N={summary['agents']} T={summary['duration']:g}s\n"
+        f"  centre spread {final['center_spread']:.4g}, radius error {final['radius_error']:.4g}\n"
+        f"  coef RMSE worst agent {max(coef) if coef else float('nan'):.4g}, ratio to "
+        f"centralized {ratio if ratio is not None else float('nan'):.4g}\n"
+        f"  network: sent {network.get('sent')}, received {network.get('received')}, "
+        f"late {network.get('late')}, missing {network.get('missing')}, "
+        f"rejected {network.get('rejected')}, dropped {network.get('dropped')}\n"
+        f"  run directory {out} (summary.json, timeseries.npz, one log per process)"
+    )
+
+
+def check_listen(listen: str | None) -> str | None:
+    if listen is not None and not listen.startswith("tcp/"):
+        raise ConfigError(f"--listen for the demo must be a tcp endpoint, got {listen!r}")
+    return listen

@@ -1,0 +1,342 @@
+"""The world process (``flowswarm world``): truth, GPS and the run's outputs.
+
+- waits until every agent has announced itself (liveliness), naming the
+  missing ones when the join timeout passes;
+- each step publishes agent ``k``'s noisy fix on ``world/fix/<k>`` and
+  integrates the truth with each agent's newest command held constant (the
+  last one kept when none came);
+- ``lockstep``: step ``t + 1`` starts when every agent's command for step
+  ``t`` has arrived (or ``runtime.step_timeout`` passed: counted, logged);
+  ``realtime``: steps tick at ``runtime.rate * runtime.speed`` per second of
+  wall time and whatever is late is late;
+- runs the centralized filter on the very fixes it sent, gathers the agents'
+  states, and writes ``summary.json`` and ``timeseries.npz`` exactly as the
+  in-process engine does (same :class:`simworld.engine.Recorder`).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from agent import codec
+from agent.errors import ConfigError
+from agent.keys import Keys, default_prefix
+from agent.runconfig import RunConfig, dump
+from agent.step import begin_step, initial_state
+from agent.transport import Endpoints, Inbox, open_session
+from simworld.engine import CentralizedFilter, Recorder, _summary, focus_agent
+from simworld.outputs import write_summary, write_timeseries
+from simworld.progress import ProgressLine
+from simworld.scenario import Scenario, build_scenario
+from simworld.truth import Truth
+
+log = logging.getLogger("flowswarm.world")
+
+
+class RunAborted(RuntimeError):
+    """The run could not go on (agents missing, interrupted)."""
+
+
+@dataclass
+class Snapshot:
+    """What the world knows of one recorded step."""
+
+    t: float
+    positions: np.ndarray
+    headings: np.ndarray
+    tau0: np.ndarray
+    centralized: np.ndarray
+    commands: np.ndarray
+    states: dict = field(default_factory=dict)
+
+
+class WorldNode:
+    def __init__(self, scenario: Scenario, keys: Keys) -> None:
+        self.scenario = scenario
+        self.keys = keys
+        self.inbox = Inbox()
+        self.counters: Counter = Counter()
+        self.agent_counters: dict[int, dict] = {}
+        self.final_states: set[int] = set()
+        params = scenario.params
+        self.shapes = codec.Shapes(
+            channels=params.channels, basis=params.basis.size, agents=params.agents,
+            filter_channels=params.layout.channels,
+        )
+        self.commands = np.zeros(params.agents)
+        self.command_step = np.full(params.agents, -1)
+        self.snapshots: dict[int, Snapshot] = {}
+        self.latest_states: dict[int, dict] = {}
+        self._reported: dict[str, float] = {}
+
+    def handle(self, key: str, payload: bytes) -> None:
+        parsed = self.keys.parse(key)
+        if parsed is None or parsed[0] not in ("cmd", "state"):
+            self._reject("key", f"unexpected key {key}")
+            return
+        kind, (agent,) = parsed
+        if not 0 <= agent < self.scenario.params.agents:
+            self._reject("sender", f"no agent {agent}")
+            return
+        try:
+            message = codec.decode(payload, kind, agent, self.shapes)
+        except codec.WireError as error:
+            self._reject(error.reason, str(error))
+            return
+        self.counters["received"] += 1
+        step = message["step"]
+        if kind == "cmd":
+            if step <= self.command_step[agent]:
+                self._reject("stale", f"command of agent {agent} for old step {step}")
+                return
+            self.commands[agent] = message["u"]
+            self.command_step[agent] = step
+        else:
+            self.agent_counters[agent] = message["counters"]
+            self.latest_states[agent] = message
+            if message["final"]:
+                self.final_states.add(agent)
+            elif step in self.snapshots:
+                self.snapshots[step].states[agent] = message
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.counters["rejected"] += 1
+        self.counters[f"rejected_{reason}"] += 1
+        now = time.monotonic()
+        if now - self._reported.get(reason, -1e9) > 10.0:
+            self._reported[reason] = now
+            log.warning("world rejected a message (%s); counted, logged at most every 10 s",
+                        detail)
+
+    def pump(self, until: float, done) -> bool:
+        while not done():
+            remaining = until - time.monotonic()
+            if remaining <= 0:
+                return False
+            item = self.inbox.get(min(remaining, 0.5))
+            if item is not None:
+                self.handle(*item)
+        return True
+
+
+def _alive_agents(session, keys: Keys) -> set[int]:
+    alive = set()
+    for reply in session.liveliness().get(keys.alive_role("agent"), timeout=2.0):
+        try:
+            parsed = keys.parse(str(reply.ok.key_expr))
+        except Exception:
+            continue
+        if parsed is not None and parsed[0] == "alive":
+            alive.add(parsed[1][0])
+    return alive
+
+
+def run_world(
+    config: RunConfig,
+    endpoints: Endpoints,
+    out: Path,
+    progress: bool = True,
+) -> int:
+    """Run the world until the last step, then write the outputs; returns an exit status."""
+    scenario = build_scenario(config)
+    runtime = config["runtime"]
+    keys = Keys(default_prefix(runtime["run_id"]))
+    params = scenario.params
+    n = params.agents
+    steps = config.steps
+    every = config["output"]["metrics_every"]
+    truth_every = runtime["truth_every"]
+    lockstep = runtime["clock"] == "lockstep"
+    # realtime: rate steps per second of wall time at speed 1
+    tick = 1.0 / (float(runtime["speed"]) * float(runtime["rate"]))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "run.toml").write_text(dump(config))
+
+    interrupted = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: interrupted.set())
+
+    node = WorldNode(scenario, keys)
+    truth = Truth(scenario)
+    observer = initial_state(params, n)  # forms tau0 from the fixes, as the agents do
+    centralized = CentralizedFilter(params.layout, params.eps)
+    line = ProgressLine(f"world {config['run']['scenario']}") if progress else None
+    with open_session(endpoints) as session:
+        subscribers = [
+            session.declare_subscriber(keys.all_commands, node.inbox.callback),
+            session.declare_subscriber(keys.all_states, node.inbox.callback),
+        ]
+        fix_publishers = [
+            session.declare_publisher(keys.fix(k), express=True) for k in range(n)
+        ]
+        truth_publisher = session.declare_publisher(keys.truth)
+        control_publisher = session.declare_publisher(keys.control)
+        token = session.liveliness().declare_token(keys.alive("world", 0))
+        try:
+            _wait_for_agents(session, keys, n, float(runtime["join_timeout"]), interrupted)
+            log.info("all %d agents are up; running %d steps (%s)", n, steps, runtime["clock"])
+            started = time.perf_counter()
+            next_tick = time.monotonic()
+            for step in range(steps + 1):
+                if interrupted.is_set():
+                    raise RunAborted("interrupted")
+                position, heading = truth.fixes()
+                for k in range(n):
+                    fix_publishers[k].put(codec.encode(
+                        "fix", "world", step, t=truth.time, position=complex(position[k]),
+                        heading=float(heading[k]),
+                    ))
+                node.counters["sent"] += n
+                observer = begin_step(params, observer, step, position, heading)
+                centralized.update(observer.tau0)
+                snapshot = None
+                if step % every == 0 or step == steps:
+                    # made before waiting, so that states arriving meanwhile find it
+                    snapshot = node.snapshots[step] = Snapshot(
+                        truth.time, truth.position.copy(), truth.heading.copy(),
+                        observer.tau0.copy(), centralized.estimate.copy(), node.commands,
+                    )
+                if lockstep:
+                    if not node.pump(time.monotonic() + float(runtime["step_timeout"]),
+                                     lambda s=step: bool(np.all(node.command_step >= s))):
+                        missing = np.flatnonzero(node.command_step < step).tolist()
+                        node.counters["late"] += len(missing)
+                        log.warning("step %d: no command from agents %s within %.1f s; "
+                                    "holding their last", step, missing, runtime["step_timeout"])
+                else:
+                    next_tick += tick
+                    node.pump(next_tick, lambda: False)
+                    late = int(np.sum(node.command_step < step))
+                    node.counters["late"] += late
+                if snapshot is not None:
+                    snapshot.commands = node.commands.copy()
+                if step % truth_every == 0 or step == steps:
+                    _publish_truth(truth_publisher, truth, scenario, step)
+                    if line is not None:
+                        line(step, steps, _live_figures(truth, scenario))
+                if step < steps:
+                    truth.advance(node.commands.copy())
+            elapsed = time.perf_counter() - started
+            control_publisher.put(codec.encode("control", "world", steps, command="stop",
+                                               reason="run complete"))
+            node.pump(time.monotonic() + 10.0, lambda: len(node.final_states) == n)
+            missing_final = sorted(set(range(n)) - node.final_states)
+            if missing_final:
+                log.warning("no final state from agents %s", missing_final)
+        except RunAborted as error:
+            control_publisher.put(codec.encode("control", "world", 0, command="stop",
+                                               reason=str(error)))
+            log.error("run aborted: %s", error)
+            return 130 if str(error) == "interrupted" else 3
+        finally:
+            token.undeclare()
+            for subscriber in subscribers:
+                subscriber.undeclare()
+    result = _outputs(scenario, node, elapsed, steps)
+    write_summary(out, result[0])
+    write_timeseries(out, result[1])
+    log.info("wrote %s", out)
+    return 0
+
+
+def _wait_for_agents(session, keys: Keys, n: int, timeout: float, interrupted) -> None:
+    deadline = time.monotonic() + timeout
+    alive: set[int] = set()
+    while time.monotonic() < deadline:
+        if interrupted.is_set():
+            raise RunAborted("interrupted")
+        alive = _alive_agents(session, keys)
+        if alive >= set(range(n)):
+            return
+        time.sleep(0.1)
+    missing = sorted(set(range(n)) - alive)
+    raise RunAborted(f"agents {missing} did not announce themselves within {timeout:.0f} s")
+
+
+def _publish_truth(publisher, truth: Truth, scenario: Scenario, step: int) -> None:
+    from agent.steering import circle_centre, course
+
+    _, course_unit = course(truth.heading, scenario.flow.velocity(truth.position))
+    centres = circle_centre(truth.position, course_unit, scenario.params.omega0)
+    publisher.put(codec.encode(
+        "truth", "world", step, t=truth.time, positions=truth.position,
+        headings=truth.heading, centres=centres,
+    ))
+
+
+def _live_figures(truth: Truth, scenario: Scenario) -> dict[str, float]:
+    from simworld.metrics import formation_metrics
+
+    spread, radius = formation_metrics(
+        truth.position, truth.heading, scenario.flow, scenario.params.omega0
+    )
+    return {"spread": spread, "radius_err": radius}
+
+
+def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int):
+    """Metrics and series from the recorded snapshots, with the engine's recorder."""
+    params = scenario.params
+    recorder = Recorder(scenario)
+    map_steps = {min(steps, int(round(10.0 / params.dt))), steps}
+    last = SimpleNamespace(estimate=np.zeros((params.agents, params.basis.size), complex),
+                           tau=np.zeros((params.agents, params.layout.channels)))
+    incomplete = 0
+    for step in sorted(node.snapshots):
+        snap = node.snapshots[step]
+        estimate, tau = last.estimate.copy(), last.tau.copy()
+        for k in range(params.agents):
+            message = snap.states.get(k)
+            if message is None:
+                incomplete += 1
+                continue
+            estimate[k] = message["estimate"]
+            if message["tau"] is not None:
+                tau[k] = message["tau"]
+        last = SimpleNamespace(estimate=estimate, tau=tau)
+        agents = SimpleNamespace(estimate=estimate, tau=tau, tau0=snap.tau0)
+        centralized = SimpleNamespace(estimate=snap.centralized)
+        world = SimpleNamespace(position=snap.positions, heading=snap.headings)
+        recorder.record(snap.t, world, agents, centralized, snap.commands)
+        if step in map_steps:
+            recorder.record_map(snap.t, agents, centralized)
+    failures = SimpleNamespace(solve_failures=np.zeros(1, np.int64))
+    summary = _summary(scenario, recorder, failures, elapsed)
+    summary["mode"] = "distributed"
+    summary["clock"] = scenario.config["runtime"]["clock"]
+    totals: Counter = Counter()
+    for counters in node.agent_counters.values():
+        totals.update(counters)
+    world = node.counters
+    summary["network"] = {
+        "sent": int(totals["sent"] + world["sent"]),
+        "received": int(totals["received"] + world["received"]),
+        "dropped": int(totals["dropped"]),
+        "late": int(totals["late"] + world["late"]),
+        "missing": int(totals["missing"]),
+        "rejected": int(totals["rejected"] + world["rejected"]),
+        "rejected_by_reason": {
+            name.removeprefix("rejected_"): int(count)
+            for name, count in (totals + world).items()
+            if name.startswith("rejected_")
+        },
+        "agent_states_missing": incomplete,
+        "agents_reporting": len(node.agent_counters),
+    }
+    summary["solve_failures"] = None
+    summary["focus_agent"] = focus_agent(params.agents)
+    return summary, recorder.series()
+
+
+def check_out_dir(out: Path) -> Path:
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a directory")
+    return out
