@@ -252,7 +252,7 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
                 needed = set(node.in_neighbours)
                 node.pump(
                     time.monotonic() + round_wait,
-                    lambda s=step, r=rnd: needed <= node.rounds.get((s, r), {}).keys(),
+                    lambda s=step, r=rnd, n=needed: n <= node.rounds.get((s, r), {}).keys(),
                     current_step,
                 )
                 values = node.neighbour_values(step, rnd, state)

@@ -26,6 +26,9 @@ from topologies.stability import round_matrix
 
 #: ``progress(step, steps, latest)`` is called after every recorded step.
 Progress = Callable[[int, int, dict], None]
+#: ``observer(step, t, truth, agents, centralized_estimate, latest)`` is called after every
+#: recorded step with the live objects (read them, do not keep or change them).
+Observer = Callable[[int, float, Truth, AgentState, np.ndarray, dict], None]
 
 
 class NeighbourSums:
@@ -211,7 +214,9 @@ class Recorder:
         }
 
 
-def run(scenario: Scenario, progress: Progress | None = None) -> RunResult:
+def run(
+    scenario: Scenario, progress: Progress | None = None, observer: Observer | None = None
+) -> RunResult:
     """Run the whole swarm in this process.
 
     Step ``s`` (time ``s dt``, ``s = 0 .. steps``): every agent takes its fix,
@@ -250,6 +255,8 @@ def run(scenario: Scenario, progress: Progress | None = None) -> RunResult:
             latest = recorder.record(truth.time, truth, agents, centralized, commands)
             if progress is not None:
                 progress(step, steps, latest)
+            if observer is not None:
+                observer(step, truth.time, truth, agents, centralized.estimate, latest)
         if step in map_steps:
             recorder.record_map(truth.time, agents, centralized)
         if step < steps:

@@ -42,7 +42,7 @@ from simworld.truth import Truth
 log = logging.getLogger("flowswarm.world")
 
 
-class RunAborted(RuntimeError):
+class RunAbortedError(RuntimeError):
     """The run could not go on (agents missing, interrupted)."""
 
 
@@ -188,7 +188,7 @@ def run_world(
             next_tick = time.monotonic()
             for step in range(steps + 1):
                 if interrupted.is_set():
-                    raise RunAborted("interrupted")
+                    raise RunAbortedError("interrupted")
                 position, heading = truth.fixes()
                 for k in range(n):
                     fix_publishers[k].put(codec.encode(
@@ -232,7 +232,7 @@ def run_world(
             missing_final = sorted(set(range(n)) - node.final_states)
             if missing_final:
                 log.warning("no final state from agents %s", missing_final)
-        except RunAborted as error:
+        except RunAbortedError as error:
             control_publisher.put(codec.encode("control", "world", 0, command="stop",
                                                reason=str(error)))
             log.error("run aborted: %s", error)
@@ -253,13 +253,13 @@ def _wait_for_agents(session, keys: Keys, n: int, timeout: float, interrupted) -
     alive: set[int] = set()
     while time.monotonic() < deadline:
         if interrupted.is_set():
-            raise RunAborted("interrupted")
+            raise RunAbortedError("interrupted")
         alive = _alive_agents(session, keys)
         if alive >= set(range(n)):
             return
         time.sleep(0.1)
     missing = sorted(set(range(n)) - alive)
-    raise RunAborted(f"agents {missing} did not announce themselves within {timeout:.0f} s")
+    raise RunAbortedError(f"agents {missing} did not announce themselves within {timeout:.0f} s")
 
 
 def _publish_truth(publisher, truth: Truth, scenario: Scenario, step: int) -> None:
