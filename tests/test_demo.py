@@ -1,0 +1,85 @@
+"""The launcher stops everything cleanly: on a child's death, on Ctrl-C, on bad input."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+
+import pytest
+
+from tests.helpers import children_of, environment, flowswarm, kill_tree, wait_gone
+
+
+def _start_demo(tmp_path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        flowswarm("demo", "--agents", "4", "--duration", "600", "--quiet", "--set",
+                  "topology.offsets=[-1, 1]", "--out", str(tmp_path / "run"), *extra),
+        env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+
+def _wait_running(process: subprocess.Popen, tmp_path, agents: int = 4) -> list[int]:
+    """Wait until the world is stepping; return the launcher's children."""
+    deadline = time.monotonic() + 60
+    log = tmp_path / "run" / "world.log"
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            pytest.fail(f"demo ended early: {process.stderr.read()[-2000:]}")
+        if log.exists() and "running" in log.read_text(errors="replace"):
+            children = children_of(process.pid)
+            assert len(children) == agents + 1
+            return children
+        time.sleep(0.1)
+    kill_tree(process)
+    pytest.fail("the swarm never started")
+
+
+def test_a_dying_agent_stops_every_process_and_says_why(tmp_path):
+    process = _start_demo(tmp_path)
+    try:
+        children = _wait_running(process, tmp_path)
+        victim = children[2]  # world is first, then agents 0, 1, ...
+        subprocess.run(["kill", "-9", str(victim)], check=True)
+        _, stderr = process.communicate(timeout=60)
+    except BaseException:
+        kill_tree(process)
+        raise
+    assert process.returncode != 0
+    assert "agent 1 exited" in stderr
+    assert wait_gone(children, 10) == []
+
+
+def test_ctrl_c_stops_every_process(tmp_path):
+    process = _start_demo(tmp_path)
+    try:
+        children = _wait_running(process, tmp_path)
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=60)
+    except BaseException:
+        kill_tree(process)
+        raise
+    assert process.returncode == 130
+    assert "interrupted" in stderr
+    assert wait_gone(children, 10) == []
+
+
+@pytest.mark.parametrize(
+    "args, reason",
+    [
+        (["--set", "consensus.kp=1"], "unknown key consensus.kp"),
+        (["--set", "topology.kind=directed_ring", "--set", "formation.law=consensus"],
+         "does not converge"),
+        (["--scenario", "nope"], "unknown scenario"),
+        (["--listen", "udp/127.0.0.1:1"], "tcp endpoint"),
+    ],
+)
+def test_bad_input_is_refused_before_anything_starts(tmp_path, args, reason):
+    result = subprocess.run(
+        flowswarm("demo", "--quiet", "--out", str(tmp_path / "run"), *args),
+        env=environment(), capture_output=True, text=True, timeout=60,
+    )
+    assert result.returncode == 2
+    assert reason in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "run" / "world.log").exists()

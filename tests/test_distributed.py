@@ -1,0 +1,135 @@
+"""The swarm over Zenoh: real processes, real sessions on 127.0.0.1.
+
+- a lockstep run of the world and 6 agent processes reproduces ``flowswarm sim``
+  on the same run file and seed;
+- an outside peer that connects to the world's endpoint hears consensus traffic
+  only on ``edge/<src>/<dst>`` keys that are edges of the topology, each payload
+  decodable by the documented codec.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from agent import codec
+from agent.keys import Keys
+from agent.plan import plan_swarm
+from agent.runconfig import load
+from agent.transport import Endpoints, Inbox, open_session
+from tests.helpers import environment, flowswarm, free_port, kill_tree
+
+AGENTS = 6
+DURATION = 4.0
+
+
+@pytest.fixture(scope="module")
+def distributed_run(tmp_path_factory):
+    """One lockstep demo run, with an outside peer listening to every key."""
+    out = tmp_path_factory.mktemp("distributed")
+    port = free_port()
+    run_id = f"test-{port}"
+    listen = f"tcp/127.0.0.1:{port}"
+    args = flowswarm(
+        "demo", "--scenario", "fig2", "--agents", str(AGENTS), "--duration", str(DURATION),
+        "--seed", "3", "--out", str(out / "dist"), "--listen", listen, "--quiet",
+        "--set", f"runtime.run_id={run_id}",
+    )
+    inbox = Inbox(capacity=1_000_000)
+    keys = Keys(f"flowswarm/{run_id}")
+    stop = threading.Event()
+    ready = threading.Event()
+
+    def listener() -> None:
+        # start after the world listens; retry until it does
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not stop.is_set():
+            try:
+                with open_session(Endpoints(connect=(listen,))) as session:
+                    subscriber = session.declare_subscriber(keys.all, inbox.callback)
+                    ready.set()
+                    stop.wait(120)
+                    subscriber.undeclare()
+                return
+            except Exception:
+                time.sleep(0.2)
+
+    process = subprocess.Popen(
+        args, env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    thread = threading.Thread(target=listener, daemon=True)
+    thread.start()
+    try:
+        stdout, stderr = process.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        kill_tree(process)
+        pytest.fail("the distributed run did not finish within 240 s")
+    finally:
+        stop.set()
+        thread.join(15)
+    assert process.returncode == 0, f"demo failed: {stderr[-2000:]}"
+    sim = subprocess.run(
+        flowswarm("sim", "--scenario", str(out / "dist" / "run.toml"), "--out",
+                  str(out / "sim"), "--quiet"),
+        env=environment(), capture_output=True, text=True, timeout=120,
+    )
+    assert sim.returncode == 0, sim.stderr
+    return {"out": out, "inbox": inbox, "keys": keys, "ready": ready.is_set(), "stdout": stdout}
+
+
+def test_distributed_lockstep_equals_in_process_engine(distributed_run):
+    out = distributed_run["out"]
+    dist = np.load(out / "dist" / "timeseries.npz")
+    sim = np.load(out / "sim" / "timeseries.npz")
+    steps = int(round(DURATION / 0.1)) + 1
+    for name in ("estimates", "positions", "headings", "commands", "estimate_centralized"):
+        a, b = dist[name], sim[name]
+        assert a.shape == b.shape, name
+        assert a.shape[0] == steps, name
+        scale = np.max(np.abs(b))
+        assert np.max(np.abs(a - b)) <= 1e-9 * scale, f"{name} differs"
+    summary = json.loads((out / "dist" / "summary.json").read_text())
+    assert summary["mode"] == "distributed"
+    assert summary["agents"] == AGENTS
+    network = summary["network"]
+    assert network["sent"] > 0 and network["received"] > 0
+    assert network["late"] == 0 and network["missing"] == 0 and network["rejected"] == 0
+    assert network["agents_reporting"] == AGENTS
+    # one log per process
+    logs = sorted(p.name for p in (out / "dist").glob("*.log"))
+    assert logs == sorted(["world.log", *[f"agent-{k}.log" for k in range(AGENTS)]])
+
+
+def test_outside_peer_sees_consensus_only_on_topology_edges(distributed_run):
+    assert distributed_run["ready"], "the outside peer never connected"
+    keys: Keys = distributed_run["keys"]
+    config = load(str(distributed_run["out"] / "dist" / "run.toml"))
+    plan = plan_swarm(config)
+    params = plan.params
+    shapes = codec.Shapes(params.channels, params.basis.size, params.agents,
+                          params.layout.channels)
+    edges = set(plan.graph.edges)
+    seen_edges: set[tuple[int, int]] = set()
+    kinds: set[str] = set()
+    for key, payload in distributed_run["inbox"].drain():
+        parsed = keys.parse(key)
+        assert parsed is not None, f"unexpected key {key}"
+        kind, ids = parsed
+        kinds.add(kind)
+        if kind == "edge":
+            assert ids in edges, f"consensus traffic on {key}, not an edge of the topology"
+            message = codec.decode(payload, "edge", ids[0], shapes,
+                                   allowed_senders=frozenset({ids[0]}))
+            assert 0 <= message["round"] < params.rounds
+            seen_edges.add(ids)
+        elif kind in ("cmd", "state"):
+            codec.decode(payload, kind, ids[0], shapes)
+        elif kind in ("fix", "truth", "control"):
+            codec.decode(payload, kind, "world", shapes)
+    assert seen_edges == edges, f"edges never heard: {sorted(edges - seen_edges)}"
+    assert {"edge", "cmd", "fix", "truth"} <= kinds
