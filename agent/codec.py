@@ -8,7 +8,9 @@ with numpy arrays as ``{"dtype": "<f8" | "<c16", "shape": [...], "data": bytes}`
 (little-endian raw bytes). Kinds and their fields:
 
 ==========  ==================================================================
-``fix``     ``t`` float, ``position`` [x, y], ``heading`` float
+``fix``     ``t`` float, ``position`` [x, y], ``heading`` float, and the fix of the
+            step before, ``previous_position`` [x, y] and ``previous_heading``
+            float (nil at step 0), so a measurement never spans a skipped step
 ``cmd``     ``u`` float (turn rate to hold over the next step)
 ``edge``    ``round`` int, ``tau`` f8 (channels,), ``eta`` f8 (channels,),
             ``centre`` [x, y]
@@ -144,10 +146,9 @@ def _array(
     if not isinstance(data, bytes) or len(data) != expected:
         raise _fail("shape", f"{name} must carry {expected} bytes")
     array = np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape)
-    if not np.all(np.isfinite(array)):
-        raise _fail("nonfinite", f"{name} has non-finite values")
-    if array.size and np.max(np.abs(array)) > bound:
-        raise _fail("nonfinite", f"{name} has values beyond {bound:g}")
+    # one pass: NaN fails every comparison, inf fails the bound
+    if array.size and not np.abs(array).max() <= bound:
+        raise _fail("nonfinite", f"{name} has non-finite values or values beyond {bound:g}")
     return array
 
 
@@ -215,6 +216,11 @@ def decode(
         out["t"] = _float(message, "t")
         out["position"] = _complex(message, "position", bound=1e6)
         out["heading"] = _float(message, "heading", bound=1e9)
+        if message.get("previous_position") is None:
+            out["previous_position"] = out["previous_heading"] = None
+        else:
+            out["previous_position"] = _complex(message, "previous_position", bound=1e6)
+            out["previous_heading"] = _float(message, "previous_heading", bound=1e9)
     elif kind == "cmd":
         out["u"] = _float(message, "u", bound=1e6)
     elif kind == "edge":

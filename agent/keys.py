@@ -91,6 +91,10 @@ class Keys:
     def all_edges(self) -> str:
         return f"{self.prefix}/edge/*/*"
 
+    def edges_to(self, destination: int) -> str:
+        """Every edge key into ``destination`` (senders are checked on receipt)."""
+        return f"{self.prefix}/edge/*/{destination}"
+
     def alive_role(self, role: str) -> str:
         return f"{self.prefix}/alive/{role}/*"
 

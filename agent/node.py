@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -200,10 +200,11 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
     with open_session(endpoints) as session:
         subscribers = [session.declare_subscriber(keys.fix(agent_id), node.inbox.callback),
                        session.declare_subscriber(keys.control, node.inbox.callback)]
-        subscribers += [
-            session.declare_subscriber(keys.edge(src, agent_id), node.inbox.callback)
-            for src in node.in_neighbours
-        ]
+        # one subscriber for all in-edges: one callback thread, not one per neighbour;
+        # a sender that is not an in-neighbour is rejected (and counted) on receipt
+        subscribers.append(
+            session.declare_subscriber(keys.edges_to(agent_id), node.inbox.callback)
+        )
         edge_publishers = {
             dst: session.declare_publisher(keys.edge(agent_id, dst), express=True)
             for dst in node.out_neighbours
@@ -237,6 +238,14 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
                 node.counters["skipped_steps"] += step - current_step - 1
             current_step = step
             node.rounds = {k: v for k, v in node.rounds.items() if k[0] >= step}
+            if fix["previous_position"] is not None and state.step[0] != step - 1:
+                # we missed the fix before this one: measure over [step - 1, step] all the
+                # same, with the world's copy of that fix
+                state = replace(
+                    state, step=np.array([step - 1]),
+                    position=np.array([fix["previous_position"]]),
+                    heading=np.array([fix["previous_heading"]]),
+                )
             state = begin_step(
                 params, state, step, np.array([fix["position"]]), np.array([fix["heading"]])
             )

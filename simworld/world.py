@@ -194,7 +194,10 @@ def run_world(
                     fix_publishers[k].put(codec.encode(
                         "fix", "world", step, t=truth.time, position=complex(position[k]),
                         heading=float(heading[k]),
+                        previous_position=None if step == 0 else complex(previous[0][k]),
+                        previous_heading=None if step == 0 else float(previous[1][k]),
                     ))
+                previous = (position, heading)
                 node.counters["sent"] += n
                 observer = begin_step(params, observer, step, position, heading)
                 centralized.update(observer.tau0)
