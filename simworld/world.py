@@ -186,6 +186,7 @@ def run_world(
             log.info("all %d agents are up; running %d steps (%s)", n, steps, runtime["clock"])
             started = time.perf_counter()
             next_tick = time.monotonic()
+            previous: tuple[np.ndarray, np.ndarray] | None = None
             for step in range(steps + 1):
                 if interrupted.is_set():
                     raise RunAbortedError("interrupted")
@@ -194,8 +195,8 @@ def run_world(
                     fix_publishers[k].put(codec.encode(
                         "fix", "world", step, t=truth.time, position=complex(position[k]),
                         heading=float(heading[k]),
-                        previous_position=None if step == 0 else complex(previous[0][k]),
-                        previous_heading=None if step == 0 else float(previous[1][k]),
+                        previous_position=None if previous is None else complex(previous[0][k]),
+                        previous_heading=None if previous is None else float(previous[1][k]),
                     ))
                 previous = (position, heading)
                 node.counters["sent"] += n
