@@ -341,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
             )
         return run_agent(config, args.agent_id, endpoints)
     except (ValueError, ArithmeticError, OSError) as error:
-        log.error("%s", error)
+        if args.log:
+            log.error("%s", error)
         print(f"flowswarm agent: error: {error}", file=sys.stderr)
         return 2

@@ -71,9 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_endpoint_options(world)
     world.set_defaults(handler=_cmd_world)
 
-    agent = commands.add_parser("agent", help="one agent peer (same as python -m agent)")
-    agent.add_argument("rest", nargs=argparse.REMAINDER, help="see flowswarm agent --help")
-    agent.set_defaults(handler=_cmd_agent)
+    # listed for --help; main() hands `flowswarm agent ...` straight to agent.node.main
+    commands.add_parser("agent", help="one agent peer (same as python -m agent)")
 
     demo = commands.add_parser(
         "demo", help="world + N agents as separate processes on this machine"
@@ -212,12 +211,6 @@ def _cmd_world(args: argparse.Namespace) -> int:
     return run_world(config, endpoints, check_out_dir(args.out), progress=not args.quiet)
 
 
-def _cmd_agent(args: argparse.Namespace) -> int:
-    from agent.node import main as agent_main
-
-    return agent_main(args.rest)
-
-
 def _cmd_demo(args: argparse.Namespace) -> int:
     from simworld.demo import check_listen, run_demo
 
@@ -231,6 +224,11 @@ class _UsageError(ValueError):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``flowswarm`` console command."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["agent"]:
+        from agent.node import main as agent_main
+
+        return agent_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -100,8 +100,12 @@ def run_demo(
     out: Path,
     listen: str | None = None,
     progress: bool = True,
+    report: bool = True,
 ) -> int:
-    """Launch world + agents, follow the run, and return an exit status."""
+    """Launch world + agents, follow the run, and return an exit status.
+
+    ``progress`` shows a live line; ``report`` prints the final summary.
+    """
     build_scenario(config)  # refuse a bad run before anything starts
     out.mkdir(parents=True, exist_ok=True)
     if listen is None:
@@ -139,7 +143,7 @@ def run_demo(
         print(f"flowswarm demo: {reason}", file=sys.stderr)
         return status
     summary_path = out / "summary.json"
-    if summary_path.exists():
+    if report and summary_path.exists():
         _print_summary(json.loads(summary_path.read_text()), out)
     return 0
 

@@ -83,3 +83,23 @@ def test_bad_input_is_refused_before_anything_starts(tmp_path, args, reason):
     assert reason in result.stderr
     assert "Traceback" not in result.stderr
     assert not (tmp_path / "run" / "world.log").exists()
+
+
+def test_world_names_the_agents_that_never_joined(tmp_path):
+    result = subprocess.run(
+        flowswarm("world", "--agents", "3", "--quiet", "--out", str(tmp_path / "w"),
+                  "--set", "runtime.join_timeout=1", "--set", "topology.offsets=[-1, 1]",
+                  "--set", f"runtime.run_id=lonely-{tmp_path.name}"),
+        env=environment(), capture_output=True, text=True, timeout=60,
+    )
+    assert result.returncode == 3
+    assert "agents [0, 1, 2] did not announce themselves" in result.stderr
+
+
+def test_agent_refuses_an_id_outside_the_swarm():
+    result = subprocess.run(
+        flowswarm("agent", "--id", "12", "--scenario", "fig2"),
+        env=environment(), capture_output=True, text=True, timeout=60,
+    )
+    assert result.returncode == 2
+    assert "--id must be in [0, 11], got 12" in result.stderr

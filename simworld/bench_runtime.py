@@ -1,0 +1,137 @@
+"""``flowswarm bench runtime``: the Zenoh runtime on this machine, in lockstep.
+
+For N = 6, 12, 24 agents (fig2, p = 10) it launches the world and the agents as
+separate processes (:func:`simworld.demo.run_demo`) twice, for a short and a
+longer run, and reports from the difference (so start-up is left out):
+
+- world steps per second and consensus rounds per second;
+- CPU seconds per agent-round, over all processes (world included);
+- bytes of one edge message;
+
+and the round-trip time of a bare Zenoh ping-pong between two Python
+processes on 127.0.0.1 — the floor that one consensus round cannot beat.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agent import codec
+from agent.plan import plan_swarm
+from agent.runconfig import load
+from agent.transport import Endpoints, Inbox, open_session
+from simworld.demo import free_port, run_demo
+
+
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _run(agents: int, duration: float, out: Path) -> tuple[float, float, dict]:
+    config = load("fig2", agents=agents, duration=duration)
+    cpu = _children_cpu()
+    status = run_demo(config, out, progress=False, report=False)
+    if status != 0:
+        raise RuntimeError(f"the {agents}-agent run failed with status {status} (see {out})")
+    summary = json.loads((out / "summary.json").read_text())
+    return summary["wall_time_s"], _children_cpu() - cpu, summary
+
+
+def _edge_bytes(agents: int) -> int:
+    params = plan_swarm(load("fig2", agents=agents)).params
+    tau = np.random.default_rng(0).normal(size=params.channels)
+    return len(codec.encode("edge", 0, 1234, round=9, tau=tau, eta=tau, centre=5 + 5j))
+
+
+def ping_pong(rounds: int = 1000, size: int = 600) -> dict:
+    """Median and p90 round trip of ``size``-byte messages between two processes."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    pong = subprocess.Popen(
+        [sys.executable, "-m", "simworld.bench_runtime", "pong", endpoint],
+        stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        assert pong.stdout is not None
+        if pong.stdout.readline().strip() != "ready":
+            raise RuntimeError("the pong process did not start")
+        inbox = Inbox()
+        with open_session(Endpoints(connect=(endpoint,))) as session:
+            subscriber = session.declare_subscriber("flowswarm-bench/pong", inbox.callback)
+            publisher = session.declare_publisher("flowswarm-bench/ping", express=True)
+            deadline = time.monotonic() + 10
+            while not publisher.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.01)
+            payload = bytes(size)
+            times = []
+            for index in range(rounds + 100):
+                started = time.perf_counter()
+                publisher.put(payload)
+                if inbox.get(2.0) is None:
+                    raise RuntimeError("ping-pong lost a message")
+                if index >= 100:  # warm-up
+                    times.append(time.perf_counter() - started)
+            subscriber.undeclare()
+    finally:
+        pong.terminate()
+        pong.wait(10)
+    times_us = sorted(1e6 * t for t in times)
+    return {
+        "bytes": size,
+        "rounds": rounds,
+        "median_us": round(statistics.median(times_us), 1),
+        "p90_us": round(times_us[int(0.9 * len(times_us))], 1),
+    }
+
+
+def _pong(endpoint: str) -> None:
+    inbox = Inbox()
+    with open_session(Endpoints(listen=(endpoint,))) as session:
+        subscriber = session.declare_subscriber("flowswarm-bench/ping", inbox.callback)
+        publisher = session.declare_publisher("flowswarm-bench/pong", express=True)
+        print("ready", flush=True)
+        while True:
+            item = inbox.get(30.0)
+            if item is None:
+                break
+            publisher.put(item[1])
+        subscriber.undeclare()
+
+
+def bench_runtime(quick: bool = False, sizes: tuple[int, ...] = (6, 12, 24)) -> dict:
+    """The figures described in the module docstring, as a dict."""
+    short, long = (1.0, 3.0) if quick else (2.0, 12.0)
+    rounds = load("fig2")["consensus"]["rounds"]
+    report: dict = {"clock": "lockstep", "scenario": "fig2", "rounds_per_step": rounds,
+                    "cases": {}}
+    with tempfile.TemporaryDirectory(prefix="flowswarm-bench-") as scratch:
+        for agents in sizes:
+            wall_a, cpu_a, _ = _run(agents, short, Path(scratch) / f"{agents}-a")
+            wall_b, cpu_b, summary = _run(agents, long, Path(scratch) / f"{agents}-b")
+            steps = round((long - short) / 0.1)
+            wall, cpu = wall_b - wall_a, cpu_b - cpu_a
+            report["cases"][str(agents)] = {
+                "world_steps_per_s": round(steps / wall, 2),
+                "consensus_rounds_per_s": round(steps * rounds / wall, 1),
+                "cpu_ms_per_agent_round": round(1e3 * cpu / (steps * rounds * agents), 3),
+                "cpu_s_per_step_all_processes": round(cpu / steps, 4),
+                "edge_message_bytes": _edge_bytes(agents),
+                "messages_sent_in_long_run": summary["network"]["sent"],
+                "center_spread_at_end": summary["final"]["center_spread"],
+            }
+    report["zenoh_ping_pong"] = ping_pong(rounds=300 if quick else 1000)
+    return report
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "pong":
+        _pong(sys.argv[2])
