@@ -30,6 +30,7 @@ import numpy as np
 
 from agent import codec
 from agent.errors import ConfigError
+from agent.faults import LinkState
 from agent.keys import Keys, default_prefix
 from agent.plan import SwarmPlan, plan_swarm
 from agent.runconfig import RunConfig, load
@@ -37,6 +38,7 @@ from agent.step import AgentState, begin_step, consensus_round, finish_step, ini
 from agent.transport import (
     Endpoints,
     Inbox,
+    Outbox,
     add_endpoint_options,
     endpoints_from_args,
     open_session,
@@ -63,6 +65,7 @@ class AgentNode:
     agent_id: int
     keys: Keys
     inbox: Inbox = field(default_factory=Inbox)
+    outbox: Outbox = field(default_factory=Outbox)
     counters: Counter = field(default_factory=Counter)
     stop_reason: str | None = None
     latest_fix: dict | None = None
@@ -82,6 +85,20 @@ class AgentNode:
         )
         self.in_degree = np.array([float(len(self.in_neighbours))])
         self._reported: dict[str, float] = {}
+        faults = self.plan.faults
+        self.edge_links = {
+            dst: LinkState(faults.edge_faults(self.agent_id, dst), faults.seed,
+                           (0, self.agent_id, dst))
+            for dst in self.out_neighbours
+        }
+        self.command_link = LinkState(faults.commands, faults.seed, (1, self.agent_id))
+
+    def injected(self) -> dict[str, int]:
+        """Faults injected by this agent's sender so far, summed over its links."""
+        total: Counter = Counter()
+        for link in (*self.edge_links.values(), self.command_link):
+            total.update(link.counts)
+        return dict(total)
 
     # -- receiving ------------------------------------------------------------------
     def handle(self, key: str, payload: bytes, current_step: int) -> None:
@@ -140,16 +157,18 @@ class AgentNode:
 
     def pump(self, until: float, done, current_step: int) -> bool:
         """Handle incoming samples until ``done()`` or the monotonic deadline ``until``."""
-        while not done():
+        while True:
+            self.outbox.flush()
+            if done():
+                return True
             if self.stop_reason is not None:
                 return False
             remaining = until - time.monotonic()
             if remaining <= 0:
                 return False
-            item = self.inbox.get(min(remaining, 0.5))
+            item = self.inbox.get(min(self.outbox.wait_bound(until), 0.5))
             if item is not None:
                 self.handle(item[0], item[1], current_step)
-        return True
 
     # -- one round ------------------------------------------------------------------
     def neighbour_values(self, step: int, rnd: int, state: AgentState) -> list[NeighbourValue]:
@@ -255,9 +274,11 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
                     "edge", agent_id, step, round=rnd, tau=state.tau[0], eta=state.eta[0],
                     centre=complex(state.centre[0]),
                 )
-                for publisher in edge_publishers.values():
-                    publisher.put(payload)
-                node.counters["sent"] += len(edge_publishers)
+                sim_time = step * config.dt
+                for dst, publisher in edge_publishers.items():
+                    cut = plan.faults.cut(agent_id, dst, sim_time)
+                    delays = node.edge_links[dst].decide(cut)
+                    node.counters["sent"] += node.outbox.send(publisher, payload, delays)
                 needed = set(node.in_neighbours)
                 node.pump(
                     time.monotonic() + round_wait,
@@ -274,8 +295,10 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
                 )
             centre_sum = np.array([_sum([np.array(c) for c in centres])])
             state, command = finish_step(params, state, centre_sum, node.in_degree)
-            command_publisher.put(codec.encode("cmd", agent_id, step, u=float(command[0])))
-            node.counters["sent"] += 1
+            node.counters["sent"] += node.outbox.send(
+                command_publisher, codec.encode("cmd", agent_id, step, u=float(command[0])),
+                node.command_link.decide(),
+            )
             if step % every == 0 or step >= steps:
                 _publish_state(state_publisher, node, state, step, final=False)
         if node.stop_reason is not None:
@@ -295,7 +318,7 @@ def _publish_state(publisher, node: AgentNode, state: AgentState, step: int, fin
         codec.encode(
             "state", node.agent_id, step, estimate=state.estimate[0],
             centre=complex(state.centre[0]), tau=state.tau[0, : layout.channels],
-            counters=dict(node.counters), final=final,
+            counters={**node.counters, **node.injected()}, final=final,
         )
     )
 

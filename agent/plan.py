@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from agent.errors import ConfigError
+from agent.faults import FaultPlan, plan_from_section
 from agent.runconfig import RunConfig, agent_params
 from agent.step import AgentParams
 from topologies.graph import Digraph
@@ -23,6 +24,7 @@ class SwarmPlan:
     params: AgentParams
     graph: Digraph
     spectral_radius: float
+    faults: FaultPlan
 
 
 def plan_swarm(config: RunConfig) -> SwarmPlan:
@@ -57,4 +59,5 @@ def plan_swarm(config: RunConfig) -> SwarmPlan:
         config.substep,
         dt=config.dt,
     )
-    return SwarmPlan(params=params, graph=graph, spectral_radius=radius)
+    faults = plan_from_section(config["faults"], config.agents, graph.edges)
+    return SwarmPlan(params=params, graph=graph, spectral_radius=radius, faults=faults)

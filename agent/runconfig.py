@@ -17,6 +17,7 @@ of the scenario it starts from)::
     [runtime]    run_id, clock ("lockstep" | "realtime"), rate (Hz of sim time), speed,
                  join_timeout, step_timeout, round_timeout (s), truth_every (steps)
     [zenoh]      listen, connect (lists of Zenoh endpoints)
+    [faults]     injected loss, delay, duplication, partitions, crashes (agent.faults)
 
 A run file may name a preset with ``run.scenario = "fig2"``; its own values
 then override the preset's. Unknown sections and keys are refused, with the
@@ -62,6 +63,7 @@ _BASE: dict[str, dict[str, Any]] = {
         "truth_every": 5,
     },
     "zenoh": {"listen": [], "connect": []},
+    "faults": {},
 }
 
 #: The note's two experiments (SPEC section 9).
@@ -289,6 +291,8 @@ def _toml_value(value: Any) -> str:
         return repr(value)
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
     raise ConfigError(f"cannot write {value!r} to TOML")
 
 

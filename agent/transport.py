@@ -14,8 +14,10 @@ own loop drains.
 from __future__ import annotations
 
 import argparse
+import heapq
 import json
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -175,3 +177,44 @@ class Inbox:
             items = list(self._items)
             self._items.clear()
             return items
+
+
+class Outbox:
+    """Messages held back by injected delay, put when due (see :mod:`agent.faults`).
+
+    The owning loop calls :meth:`flush` whenever it wakes and bounds its waits
+    by :meth:`next_due`, so a delayed message leaves on time without a thread.
+    """
+
+    def __init__(self) -> None:
+        self._heap: list[tuple[float, int, object, bytes]] = []
+        self._sequence = 0
+
+    def send(self, publisher, payload: bytes, delays: list[float]) -> int:
+        """Put now (delay 0) or schedule each copy; returns the number of copies."""
+        now = time.monotonic()
+        for delay in delays:
+            if delay <= 0:
+                publisher.put(payload)
+            else:
+                self._sequence += 1
+                heapq.heappush(self._heap, (now + delay, self._sequence, publisher, payload))
+        return len(delays)
+
+    def flush(self) -> None:
+        now = time.monotonic()
+        while self._heap and self._heap[0][0] <= now:
+            _, _, publisher, payload = heapq.heappop(self._heap)
+            publisher.put(payload)
+
+    def next_due(self) -> float | None:
+        return self._heap[0][0] if self._heap else None
+
+    def wait_bound(self, until: float) -> float:
+        """Seconds to wait at most: up to ``until`` or the next due message."""
+        due = self.next_due()
+        horizon = until if due is None else min(until, due)
+        return max(0.0, horizon - time.monotonic())
+
+    def __len__(self) -> int:
+        return len(self._heap)

@@ -175,7 +175,8 @@ def _follow(config, children, listen, progress, interrupted) -> tuple[int, str]:
                 return code, f"the world exited with status {code}: {world.tail()}"
             for child in agents:
                 code = child.process.poll()
-                if code is not None:
+                # status 0 means the world told it to stop: the world is finishing
+                if code is not None and code != 0:
                     return 1, (
                         f"{child.name} exited with status {code} before the run ended; "
                         f"stopped every process. Its log ({child.log}): {child.tail()}"

@@ -29,10 +29,12 @@ import numpy as np
 
 from agent import codec
 from agent.errors import ConfigError
+from agent.faults import LinkState
 from agent.keys import Keys, default_prefix
+from agent.plan import plan_swarm
 from agent.runconfig import RunConfig, dump
 from agent.step import begin_step, initial_state
-from agent.transport import Endpoints, Inbox, open_session
+from agent.transport import Endpoints, Inbox, Outbox, open_session
 from simworld.engine import CentralizedFilter, Recorder, _summary, focus_agent
 from simworld.outputs import write_summary, write_timeseries
 from simworld.progress import ProgressLine
@@ -64,6 +66,7 @@ class WorldNode:
         self.scenario = scenario
         self.keys = keys
         self.inbox = Inbox()
+        self.outbox = Outbox()
         self.counters: Counter = Counter()
         self.agent_counters: dict[int, dict] = {}
         self.final_states: set[int] = set()
@@ -118,14 +121,15 @@ class WorldNode:
                         detail)
 
     def pump(self, until: float, done) -> bool:
-        while not done():
-            remaining = until - time.monotonic()
-            if remaining <= 0:
+        while True:
+            self.outbox.flush()
+            if done():
+                return True
+            if time.monotonic() >= until:
                 return False
-            item = self.inbox.get(min(remaining, 0.5))
+            item = self.inbox.get(min(self.outbox.wait_bound(until), 0.5))
             if item is not None:
                 self.handle(*item)
-        return True
 
 
 def _alive_agents(session, keys: Keys) -> set[int]:
@@ -166,6 +170,8 @@ def run_world(
         signal.signal(signum, lambda *_: interrupted.set())
 
     node = WorldNode(scenario, keys)
+    faults = plan_swarm(config).faults
+    fix_links = [LinkState(faults.fixes, faults.seed, (2, k)) for k in range(n)]
     truth = Truth(scenario)
     observer = initial_state(params, n)  # forms tau0 from the fixes, as the agents do
     centralized = CentralizedFilter(params.layout, params.eps)
@@ -192,14 +198,13 @@ def run_world(
                     raise RunAbortedError("interrupted")
                 position, heading = truth.fixes()
                 for k in range(n):
-                    fix_publishers[k].put(codec.encode(
+                    node.counters["sent"] += node.outbox.send(fix_publishers[k], codec.encode(
                         "fix", "world", step, t=truth.time, position=complex(position[k]),
                         heading=float(heading[k]),
                         previous_position=None if previous is None else complex(previous[0][k]),
                         previous_heading=None if previous is None else float(previous[1][k]),
-                    ))
+                    ), fix_links[k].decide())
                 previous = (position, heading)
-                node.counters["sent"] += n
                 observer = begin_step(params, observer, step, position, heading)
                 centralized.update(observer.tau0)
                 snapshot = None
@@ -245,7 +250,7 @@ def run_world(
             token.undeclare()
             for subscriber in subscribers:
                 subscriber.undeclare()
-    result = _outputs(scenario, node, elapsed, steps)
+    result = _outputs(scenario, node, elapsed, steps, fix_links)
     write_summary(out, result[0])
     write_timeseries(out, result[1])
     log.info("wrote %s", out)
@@ -286,7 +291,7 @@ def _live_figures(truth: Truth, scenario: Scenario) -> dict[str, float]:
     return {"spread": spread, "radius_err": radius}
 
 
-def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int):
+def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int, fix_links):
     """Metrics and series from the recorded snapshots, with the engine's recorder."""
     params = scenario.params
     recorder = Recorder(scenario)
@@ -320,6 +325,8 @@ def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int):
     for counters in node.agent_counters.values():
         totals.update(counters)
     world = node.counters
+    for link in fix_links:
+        world.update(link.counts)
     summary["network"] = {
         "sent": int(totals["sent"] + world["sent"]),
         "received": int(totals["received"] + world["received"]),
@@ -332,6 +339,12 @@ def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int):
             for name, count in (totals + world).items()
             if name.startswith("rejected_")
         },
+        "injected": {
+            name.removeprefix("injected_"): int(count)
+            for name, count in (totals + world).items()
+            if name.startswith("injected_")
+        },
+        "skipped_steps": int(totals["skipped_steps"]),
         "agent_states_missing": incomplete,
         "agents_reporting": len(node.agent_counters),
     }
