@@ -103,3 +103,49 @@ def pi_round(
     disagreement_eta = degree * eta - neighbour_eta_sum
     rate = gains.xi * (tau0 - tau) - gains.k_p * disagreement_tau + gains.k_i * disagreement_eta
     return tau + gains.h * rate, eta - (gains.h * gains.k_i) * disagreement_tau
+
+
+# -- loss-robust variant: ratio consensus with running sums ----------------------------
+#
+# Hadjicostis, Dominguez-Garcia and Charalambous, "Robust distributed average
+# consensus via exchange of running sums", IEEE Trans. Automatic Control 61(6),
+# 2016. Each agent keeps a value mass y_k and a weight mass z_k and, every round,
+# keeps 1 / (D_k + 1) of both and gives the same share to each of its D_k
+# out-neighbours. What it gives is not sent as such but added to running sums
+# sigma_k, omega_k (the total ever given to each out-neighbour), and those sums are
+# sent. A receiver adds the difference to the last sums it received from that
+# neighbour; a lost message's mass arrives with the next one that gets through, so
+# sum_k y_k (plus what is in flight) is conserved and y_k / z_k tends to the exact
+# average on any strongly connected digraph. A time-varying input enters as its
+# change: y_k += tau0_k(t) - tau0_k(t - dt).
+
+
+def ratio_give(
+    y: np.ndarray, z: np.ndarray, sent: np.ndarray, sent_weight: np.ndarray,
+    out_degree: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """New running sums ``sigma += y / (D + 1)``, ``omega += z / (D + 1)`` (to send)."""
+    share = 1.0 / (np.asarray(out_degree, dtype=float) + 1.0)
+    return sent + share[..., None] * y, sent_weight + share * z
+
+
+def ratio_take(
+    y: np.ndarray, z: np.ndarray, out_degree: np.ndarray,
+    incoming: np.ndarray, incoming_weight: np.ndarray,
+    received: np.ndarray, received_weight: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``y' = y / (D + 1) + sum_j (sigma_j - rho_j)`` (likewise ``z``), in slot order.
+
+    Parameters
+    ----------
+    incoming, incoming_weight : arrays (..., slots, d), (..., slots)
+        The newest running sums known from each in-neighbour slot (the last one
+        received where this round's message was lost).
+    received, received_weight : arrays of the same shapes
+        The sums already accounted for (``rho``); the caller stores ``incoming``
+        as the new ``received``. Padding slots hold equal values (no mass).
+    """
+    share = 1.0 / (np.asarray(out_degree, dtype=float) + 1.0)
+    gained = sum_in_slot_order(incoming - received)
+    gained_weight = sum_in_slot_order((incoming_weight - received_weight)[..., None])[..., 0]
+    return share[..., None] * y + gained, share * z + gained_weight

@@ -34,7 +34,15 @@ from agent.faults import LinkState
 from agent.keys import Keys, default_prefix
 from agent.plan import SwarmPlan, plan_swarm
 from agent.runconfig import RunConfig, load
-from agent.step import AgentState, begin_step, consensus_round, finish_step, initial_state
+from agent.step import (
+    AgentState,
+    begin_step,
+    consensus_round,
+    finish_step,
+    initial_state,
+    ratio_give_round,
+    ratio_take_round,
+)
 from agent.transport import (
     Endpoints,
     Inbox,
@@ -52,8 +60,9 @@ class NeighbourValue:
     step: int
     round: int
     tau: np.ndarray
-    eta: np.ndarray
+    eta: np.ndarray | None
     centre: complex
+    weight: float = 0.0
 
 
 @dataclass
@@ -82,7 +91,9 @@ class AgentNode:
             basis=params.basis.size,
             agents=params.agents,
             filter_channels=params.layout.channels,
+            consensus=params.consensus,
         )
+        self.out_degree = np.array([float(len(self.out_neighbours))])
         self.in_degree = np.array([float(len(self.in_neighbours))])
         self._reported: dict[str, float] = {}
         faults = self.plan.faults
@@ -134,7 +145,8 @@ class AgentNode:
 
     def _store_edge(self, message: dict, current_step: int) -> None:
         src, step, rnd = message["from"], message["step"], message["round"]
-        value = NeighbourValue(step, rnd, message["tau"], message["eta"], message["centre"])
+        value = NeighbourValue(step, rnd, message["tau"], message["eta"], message["centre"],
+                               message.get("weight", 0.0))
         known = self.last_known.get(src)
         if known is None or (step, rnd) > (known.step, known.round):
             self.last_known[src] = value
@@ -171,6 +183,24 @@ class AgentNode:
                 self.handle(item[0], item[1], current_step)
 
     # -- one round ------------------------------------------------------------------
+    def running_sums(
+        self, step: int, rnd: int, state: AgentState
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Ratio consensus: each in-neighbour's running sums of this round, else its newest.
+
+        Running sums only grow, so any newer sum is right too (the mass of a
+        lost message comes with it); a slot never heard from keeps what was
+        already taken (no mass).
+        """
+        sums = state.received[0].copy()
+        weights = state.received_weight[0].copy()
+        this_round = self.rounds.get((step, rnd), {})
+        for slot, src in enumerate(self.in_neighbours):
+            value = this_round.get(src) or self.last_known.get(src)
+            if value is not None:
+                sums[slot], weights[slot] = value.tau, value.weight
+        return sums[None], weights[None]
+
     def neighbour_values(self, step: int, rnd: int, state: AgentState) -> list[NeighbourValue]:
         """In-neighbour values of this round, in slot order; stand-ins where missing."""
         slot = self.rounds.get((step, rnd), {})
@@ -182,7 +212,8 @@ class AgentNode:
                 value = self.last_known.get(src)
                 if value is None:
                     # never heard: our own value contributes no disagreement
-                    value = NeighbourValue(step, rnd, state.tau[0], state.eta[0], state.centre[0])
+                    value = NeighbourValue(step, rnd, state.tau[0], state.eta[0] if
+                                           state.eta.size else None, state.centre[0])
             values.append(value)
         return values
 
@@ -244,7 +275,8 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
         log.info("agent %d ready: in %s, out %s", agent_id, node.in_neighbours,
                  node.out_neighbours)
 
-        state = initial_state(params, 1)
+        state = initial_state(params, 1, slots=len(node.in_neighbours))
+        ratio = params.consensus == "ratio"
         current_step = -1
         while node.stop_reason is None and not interrupted.is_set():
             if not node.pump(time.monotonic() + 0.5, lambda: node.latest_fix is not None,
@@ -270,10 +302,17 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
             )
             centres = None
             for rnd in range(params.rounds):
-                payload = codec.encode(
-                    "edge", agent_id, step, round=rnd, tau=state.tau[0], eta=state.eta[0],
-                    centre=complex(state.centre[0]),
-                )
+                if ratio:
+                    state = ratio_give_round(params, state, node.out_degree)
+                    payload = codec.encode(
+                        "edge", agent_id, step, round=rnd, tau=state.sent[0],
+                        weight=float(state.sent_weight[0]), centre=complex(state.centre[0]),
+                    )
+                else:
+                    payload = codec.encode(
+                        "edge", agent_id, step, round=rnd, tau=state.tau[0], eta=state.eta[0],
+                        centre=complex(state.centre[0]),
+                    )
                 sim_time = step * config.dt
                 for dst, publisher in edge_publishers.items():
                     cut = plan.faults.cut(agent_id, dst, sim_time)
@@ -288,11 +327,17 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
                 values = node.neighbour_values(step, rnd, state)
                 if rnd == 0:
                     centres = [v.centre for v in values]
-                state = consensus_round(
-                    params, state,
-                    _sum([v.tau for v in values])[None], _sum([v.eta for v in values])[None],
-                    node.in_degree,
-                )
+                if ratio:
+                    incoming, incoming_weight = node.running_sums(step, rnd, state)
+                    state = ratio_take_round(
+                        params, state, incoming, incoming_weight, node.out_degree
+                    )
+                else:
+                    state = consensus_round(
+                        params, state,
+                        _sum([v.tau for v in values])[None], _sum([v.eta for v in values])[None],
+                        node.in_degree,
+                    )
             centre_sum = np.array([_sum([np.array(c) for c in centres])])
             state, command = finish_step(params, state, centre_sum, node.in_degree)
             node.counters["sent"] += node.outbox.send(

@@ -51,6 +51,11 @@ def plan_swarm(config: RunConfig) -> SwarmPlan:
             "such as ring offsets [-2, -1, 1, 2]"
         )
     consensus = config["consensus"]
+    if params.consensus == "ratio":
+        # ratio consensus is a column-stochastic iteration: it converges on every
+        # strongly connected digraph, for any number of rounds
+        faults = plan_from_section(config["faults"], config.agents, graph.edges)
+        return SwarmPlan(params=params, graph=graph, spectral_radius=float("nan"), faults=faults)
     radius = check_stability(
         graph,
         float(consensus["k_p"]),

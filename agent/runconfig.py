@@ -8,7 +8,7 @@ of the scenario it starts from)::
     [basis]      mbar, nbar, first_index
     [flow]       kind and its parameters (see simworld.flowfields.build_flow)
     [topology]   kind and its parameters (see topologies.graph.build)
-    [consensus]  k_p, k_i, xi, rounds
+    [consensus]  method ("pi" | "ratio"), k_p, k_i, xi, rounds
     [estimator]  measurement, eps, clip
     [formation]  omega0, gain, law
     [world]      sigma, start_spread
@@ -46,7 +46,7 @@ _BASE: dict[str, dict[str, Any]] = {
     "basis": {"mbar": 2, "nbar": 5, "first_index": 0},
     "flow": {"kind": "basis", "max_speed": 0.5},
     "topology": {"kind": "ring", "offsets": [-2, -1, 1, 2]},
-    "consensus": {"k_p": 5.0, "k_i": 5.0, "xi": 1.0, "rounds": 10},
+    "consensus": {"method": "pi", "k_p": 5.0, "k_i": 5.0, "xi": 1.0, "rounds": 10},
     "estimator": {"measurement": "exact", "eps": 1e-3, "clip": 0.9},
     "formation": {"omega0": 1.0, "gain": 0.5, "law": "laplacian"},
     "world": {"sigma": 0.01, "start_spread": 1.0},
@@ -89,7 +89,8 @@ _TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
             "seed": int},
     "domain": {"width": (int, float), "height": (int, float)},
     "basis": {"mbar": int, "nbar": int, "first_index": int},
-    "consensus": {"k_p": (int, float), "k_i": (int, float), "xi": (int, float), "rounds": int},
+    "consensus": {"method": str, "k_p": (int, float), "k_i": (int, float), "xi": (int, float),
+                  "rounds": int},
     "estimator": {"measurement": str, "eps": (int, float), "clip": (int, float)},
     "formation": {"omega0": (int, float), "gain": (int, float), "law": str},
     "world": {"sigma": (int, float), "start_spread": (int, float)},
@@ -173,6 +174,13 @@ def _check_types(config: dict, where: str) -> None:
         raise ConfigError(f"{where}: consensus.rounds must be >= 1")
     if config["output"]["metrics_every"] < 1 or config["output"]["grid"] < 2:
         raise ConfigError(f"{where}: output.metrics_every must be >= 1 and output.grid >= 2")
+    if config["consensus"]["method"] not in ("pi", "ratio"):
+        raise ConfigError(
+            f"{where}: consensus.method must be 'pi' (the note's PI consensus) or 'ratio' "
+            f"(loss-robust ratio consensus), got {config['consensus']['method']!r}"
+        )
+    if config["consensus"]["method"] == "ratio" and config["engine"]["kernel"] == "operator":
+        raise ConfigError(f"{where}: engine.kernel = operator supports consensus.method = pi only")
     if config["engine"]["kernel"] not in ("messages", "operator"):
         raise ConfigError(
             f"{where}: engine.kernel must be 'messages' or 'operator', "
@@ -319,6 +327,7 @@ def agent_params(config: RunConfig) -> AgentParams:
         clip=float(estimator["clip"]),
         measurement=estimator["measurement"],
         eps=float(estimator["eps"]),
+        consensus=consensus["method"],
     )
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from agent import information, steering
 from agent.basis import CosineBasis
-from agent.consensus import PIGains, pi_round
+from agent.consensus import PIGains, pi_round, ratio_give, ratio_take
 from agent.errors import ConfigError, EstimateError, ShapeError
 from agent.measurement import METHODS, flow_measurement, measurement_variance
 
@@ -54,6 +54,9 @@ class AgentParams:
     measurement : {"exact", "paper"}
     eps : float
         Prior information ``I_0 = eps Id``.
+    consensus : {"pi", "ratio"}
+        The note's PI average consensus, or the loss-robust ratio consensus with
+        running sums (:mod:`agent.consensus`).
     """
 
     agents: int
@@ -68,8 +71,11 @@ class AgentParams:
     clip: float = 0.9
     measurement: str = "exact"
     eps: float = 1e-3
+    consensus: str = "pi"
 
     def __post_init__(self) -> None:
+        if self.consensus not in ("pi", "ratio"):
+            raise ConfigError(f"consensus method must be 'pi' or 'ratio', got {self.consensus!r}")
         if self.agents < 1:
             raise ConfigError(f"agents must be >= 1, got {self.agents}")
         if self.rounds < 1:
@@ -126,6 +132,12 @@ class AgentState:
         Whether the consensus state has been initialised (``tau = tau0``).
     solve_failures : int array (A,)
         Steps where ``I`` could not be factorised and the previous estimate was kept.
+    y, z, sent, sent_weight, received, received_weight : arrays
+        Ratio consensus only (empty otherwise): value and weight masses (A, c), (A,),
+        where ``y`` holds the running total of the inputs ``tau0``;
+        running sums given to each out-neighbour (A, c), (A,); the last running sums
+        taken from each in-neighbour slot (A, slots, c), (A, slots); ``tau0_total``,
+        this agent's inputs summed over all steps (A, c).
     """
 
     step: np.ndarray
@@ -140,17 +152,34 @@ class AgentState:
     centre: np.ndarray
     started: np.ndarray
     solve_failures: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    sent: np.ndarray
+    sent_weight: np.ndarray
+    received: np.ndarray
+    received_weight: np.ndarray
+    tau0_total: np.ndarray
 
     @property
     def count(self) -> int:
         return self.step.shape[0]
 
+    @property
+    def consensus_target(self) -> np.ndarray:
+        """What the agents' ``tau`` average: the current inputs (PI) or their totals (ratio)."""
+        return self.tau0_total if self.tau0_total.shape[1] else self.tau0
 
-def initial_state(params: AgentParams, count: int) -> AgentState:
-    """A fresh state for ``count`` agents: prior information, no fix yet."""
+
+def initial_state(params: AgentParams, count: int, slots: int = 0) -> AgentState:
+    """A fresh state for ``count`` agents: prior information, no fix yet.
+
+    ``slots`` is the number of in-neighbour slots (ratio consensus only).
+    """
     size = params.basis.size
     information_matrix, vector = information.prior(size, params.eps, (count,))
     zeros = np.zeros((count, params.channels))
+    ratio = params.consensus == "ratio"
+    width = params.channels if ratio else 0
     return AgentState(
         step=np.full(count, -1, dtype=np.int64),
         position=np.zeros(count, dtype=complex),
@@ -164,6 +193,13 @@ def initial_state(params: AgentParams, count: int) -> AgentState:
         centre=np.zeros(count, dtype=complex),
         started=np.zeros(count, dtype=bool),
         solve_failures=np.zeros(count, dtype=np.int64),
+        y=np.zeros((count, width)),
+        z=np.zeros(count if ratio else 0),
+        sent=np.zeros((count, width)),
+        sent_weight=np.zeros(count if ratio else 0),
+        received=np.zeros((count, slots if ratio else 0, width)),
+        received_weight=np.zeros((count, slots if ratio else 0)),
+        tau0_total=np.zeros((count, width)),
     )
 
 
@@ -216,16 +252,23 @@ def begin_step(
     else:
         tau0 = tau0_filter
     fresh = ~state.started[:, None]
+    consensus = {"tau": np.where(fresh, tau0, state.tau), "eta": np.where(fresh, 0.0, state.eta)}
+    if params.consensus == "ratio":
+        # the agents agree on the running total of everyone's inputs: each input
+        # enters the conserved mass once, and I_k is rebuilt from the total
+        y = np.where(fresh, tau0, state.y + tau0)
+        z = np.where(fresh[:, 0], 1.0, state.z)
+        total = np.where(fresh, tau0, state.tau0_total + tau0)
+        consensus.update(y=y, z=z, tau=y / z[:, None], tau0_total=total)
     return replace(
         state,
         step=np.full(state.count, step, dtype=np.int64),
         position=position,
         heading=heading,
         tau0=tau0,
-        tau=np.where(fresh, tau0, state.tau),
-        eta=np.where(fresh, 0.0, state.eta),
         centre=centre,
         started=np.ones(state.count, dtype=bool),
+        **consensus,
     )
 
 
@@ -248,6 +291,35 @@ def consensus_round(
     return replace(state, tau=tau, eta=eta)
 
 
+def ratio_give_round(params: AgentParams, state: AgentState, out_degree: np.ndarray) -> AgentState:
+    """Ratio consensus, first half of a round: the running sums to send this round."""
+    sent, sent_weight = ratio_give(state.y, state.z, state.sent, state.sent_weight, out_degree)
+    return replace(state, sent=sent, sent_weight=sent_weight)
+
+
+def ratio_take_round(
+    params: AgentParams,
+    state: AgentState,
+    incoming: np.ndarray,
+    incoming_weight: np.ndarray,
+    out_degree: np.ndarray,
+) -> AgentState:
+    """Ratio consensus, second half: take the in-neighbours' newest running sums.
+
+    ``tau = y / z`` is the agent's estimate of the average input afterwards.
+    """
+    if incoming.shape != state.received.shape:
+        raise ShapeError("incoming running sums", state.received.shape, incoming.shape)
+    y, z = ratio_take(
+        state.y, state.z, out_degree, incoming, incoming_weight, state.received,
+        state.received_weight,
+    )
+    return replace(
+        state, y=y, z=z, tau=y / z[:, None], received=incoming.copy(),
+        received_weight=incoming_weight.copy(),
+    )
+
+
 def finish_step(
     params: AgentParams,
     state: AgentState,
@@ -267,8 +339,16 @@ def finish_step(
         state.tau[:, : layout.channels], layout
     )
     agents = float(params.agents)
+    if params.consensus == "ratio":
+        # tau estimates the network mean of the inputs summed over all steps so far:
+        # I_k = I_0 + N Cbar_k, so an input not yet mixed in only shifts the newest
+        # information, and an error is never integrated
+        base_matrix, base_vector = information.prior(params.basis.size, params.eps,
+                                                     (state.count,))
+    else:
+        base_matrix, base_vector = state.information, state.vector
     information_matrix, vector = information.accumulate(
-        state.information, state.vector, agents * mean_information, agents * mean_vector
+        base_matrix, base_vector, agents * mean_information, agents * mean_vector
     )
     estimate, failures = _solve_or_keep(information_matrix, vector, state.estimate)
 

@@ -12,12 +12,23 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
 
 import numpy as np
 
 from agent import information
-from agent.consensus import PIGains
-from agent.step import AgentState, begin_step, consensus_round, finish_step, initial_state
+from agent.consensus import PIGains, sum_in_slot_order
+from agent.faults import FaultPlan, LinkState
+from agent.plan import plan_swarm
+from agent.step import (
+    AgentState,
+    begin_step,
+    consensus_round,
+    finish_step,
+    initial_state,
+    ratio_give_round,
+    ratio_take_round,
+)
 from simworld import metrics
 from simworld.scenario import Scenario
 from simworld.truth import Truth
@@ -89,6 +100,97 @@ class StepOperator:
         result = self.phi @ stacked + self.gamma @ state.tau0
         n = state.count
         return replace(state, tau=result[:n], eta=result[n:])
+
+
+class LossyExchange:
+    """In-memory messages with the run's injected loss and partitions.
+
+    Every directed edge draws from the same :class:`agent.faults.LinkState`
+    (same seed, one decision per round) as the sending agent's process would,
+    so the same messages are lost. Delay, jitter and reordering need wall-clock
+    time and are left to the distributed runtime. A receiver whose message was
+    lost uses the last value it received from that neighbour (its own value
+    before the first), as an agent process does.
+    """
+
+    def __init__(self, graph: Digraph, plan: FaultPlan, dt: float) -> None:
+        n = graph.n
+        self.width = max(len(nbrs) for nbrs in graph.in_neighbours)
+        self.index = np.full((n, self.width), n, dtype=np.intp)
+        self.links: list[list[LinkState | None]] = []
+        for k, nbrs in enumerate(graph.in_neighbours):
+            self.index[k, : len(nbrs)] = nbrs
+            row: list[LinkState | None] = [
+                LinkState(plan.edge_faults(src, k), plan.seed, (0, src, k)) for src in nbrs
+            ]
+            self.links.append(row + [None] * (self.width - len(nbrs)))
+        self.plan, self.dt = plan, dt
+        self.out_degree = np.array([len(o) for o in graph.out_neighbours], dtype=float)
+        self.known: dict[str, np.ndarray] = {}
+
+    def delivered(self, step: int) -> np.ndarray:
+        """Which slot messages of this round arrive: (N, slots) bool (padding: True)."""
+        sim_time = step * self.dt
+        mask = np.ones(self.index.shape, dtype=bool)
+        for k, row in enumerate(self.links):
+            for slot, link in enumerate(row):
+                if link is not None:
+                    src = int(self.index[k, slot])
+                    mask[k, slot] = bool(link.decide(self.plan.cut(src, k, sim_time)))
+        return mask
+
+    def gather(self, values: np.ndarray) -> np.ndarray:
+        """Each agent's in-neighbour values in slot order, zeros in padding slots."""
+        padded = np.concatenate([values, np.zeros_like(values[:1])], axis=0)
+        return padded[self.index]
+
+    def latest(self, name: str, values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Newest known value per slot after this round's deliveries."""
+        fresh = self.gather(values)
+        known = self.known.get(name)
+        if known is None:  # before anything arrived: the agent's own value
+            known = np.where(self.index[..., None] < len(values), values[:, None, :], 0.0)
+        known = np.where(mask[..., None], fresh, known)
+        self.known[name] = known
+        return known
+
+    def injected(self) -> dict[str, int]:
+        total: dict[str, int] = {}
+        for row in self.links:
+            for link in row:
+                if link is not None:
+                    for name, count in link.counts.items():
+                        total[name] = total.get(name, 0) + count
+        return total
+
+
+def consensus_step(
+    params, agents: AgentState, step: int, sums: NeighbourSums,
+    lossy: LossyExchange | None, operator: StepOperator | None,
+) -> AgentState:
+    """The ``p`` rounds of one step, as the agents would run them."""
+    if operator is not None:
+        return operator(agents)
+    for _ in range(params.rounds):
+        if params.consensus == "ratio":
+            out_degree = lossy.out_degree
+            agents = ratio_give_round(params, agents, out_degree)
+            mask = lossy.delivered(step)
+            incoming = np.where(mask[..., None], lossy.gather(agents.sent), agents.received)
+            incoming_weight = np.where(
+                mask, lossy.gather(agents.sent_weight[:, None])[..., 0], agents.received_weight
+            )
+            agents = ratio_take_round(params, agents, incoming, incoming_weight, out_degree)
+        elif lossy is not None:
+            mask = lossy.delivered(step)
+            tau = sum_in_slot_order(lossy.latest("tau", agents.tau, mask))
+            eta = sum_in_slot_order(lossy.latest("eta", agents.eta, mask))
+            agents = consensus_round(params, agents, tau, eta, sums.degree)
+        else:
+            agents = consensus_round(
+                params, agents, sums(agents.tau), sums(agents.eta), sums.degree
+            )
+    return agents
 
 
 @dataclass
@@ -165,7 +267,8 @@ class Recorder:
             "center_spread": spread,
             "radius_error": radius,
             "consensus_disagreement": metrics.consensus_disagreement(
-                agents.tau[:, : layout.channels], agents.tau0[:, : layout.channels], params.agents
+                agents.tau[:, : layout.channels], agents.target[:, : layout.channels],
+                params.agents,
             ),
         }
         self.rows["t"].append(t)
@@ -230,7 +333,11 @@ def run(
     steps = config.steps
     every = config["output"]["metrics_every"]
     truth = Truth(scenario)
-    agents = initial_state(params, params.agents)
+    plan = plan_swarm(config)
+    lossy = None
+    if params.consensus == "ratio" or plan.faults.active:
+        lossy = LossyExchange(scenario.graph, plan.faults, params.dt)
+    agents = initial_state(params, params.agents, slots=scenario.graph.max_in_degree)
     centralized = CentralizedFilter(params.layout, params.eps)
     sums = NeighbourSums(scenario.graph)
     recorder = Recorder(scenario)
@@ -242,17 +349,14 @@ def run(
     for step in range(steps + 1):
         position, heading = truth.fixes()
         agents = begin_step(params, agents, step, position, heading)
-        if operator is not None:
-            agents = operator(agents)
-        else:
-            for _ in range(params.rounds):
-                agents = consensus_round(
-                    params, agents, sums(agents.tau), sums(agents.eta), sums.degree
-                )
+        agents = consensus_step(params, agents, step, sums, lossy, operator)
         agents, commands = finish_step(params, agents, sums(agents.centre), sums.degree)
         centralized.update(agents.tau0)
         if step % every == 0 or step == steps:
-            latest = recorder.record(truth.time, truth, agents, centralized, commands)
+            view = SimpleNamespace(
+                estimate=agents.estimate, tau=agents.tau, target=agents.consensus_target
+            )
+            latest = recorder.record(truth.time, truth, view, centralized, commands)
             if progress is not None:
                 progress(step, steps, latest)
             if observer is not None:
@@ -263,6 +367,9 @@ def run(
             truth.advance(commands)
     elapsed = time.perf_counter() - started
     summary = _summary(scenario, recorder, agents, elapsed)
+    summary["consensus"] = params.consensus
+    if lossy is not None and plan.faults.active:
+        summary["injected"] = lossy.injected()
     return RunResult(summary=summary, series=recorder.series())
 
 

@@ -73,7 +73,7 @@ class WorldNode:
         params = scenario.params
         self.shapes = codec.Shapes(
             channels=params.channels, basis=params.basis.size, agents=params.agents,
-            filter_channels=params.layout.channels,
+            filter_channels=params.layout.channels, consensus=params.consensus,
         )
         self.commands = np.zeros(params.agents)
         self.command_step = np.full(params.agents, -1)
@@ -212,7 +212,8 @@ def run_world(
                     # made before waiting, so that states arriving meanwhile find it
                     snapshot = node.snapshots[step] = Snapshot(
                         truth.time, truth.position.copy(), truth.heading.copy(),
-                        observer.tau0.copy(), centralized.estimate.copy(), node.commands,
+                        observer.consensus_target.copy(), centralized.estimate.copy(),
+                        node.commands,
                     )
                 if lockstep:
                     if not node.pump(time.monotonic() + float(runtime["step_timeout"]),
@@ -311,7 +312,7 @@ def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int, fi
             if message["tau"] is not None:
                 tau[k] = message["tau"]
         last = SimpleNamespace(estimate=estimate, tau=tau)
-        agents = SimpleNamespace(estimate=estimate, tau=tau, tau0=snap.tau0)
+        agents = SimpleNamespace(estimate=estimate, tau=tau, target=snap.tau0)
         centralized = SimpleNamespace(estimate=snap.centralized)
         world = SimpleNamespace(position=snap.positions, heading=snap.headings)
         recorder.record(snap.t, world, agents, centralized, snap.commands)
