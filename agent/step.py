@@ -259,7 +259,7 @@ def begin_step(
         y = np.where(fresh, tau0, state.y + tau0)
         z = np.where(fresh[:, 0], 1.0, state.z)
         total = np.where(fresh, tau0, state.tau0_total + tau0)
-        consensus.update(y=y, z=z, tau=y / z[:, None], tau0_total=total)
+        consensus.update(y=y, z=z, tau=_ratio_estimate(y, z, state.tau), tau0_total=total)
     return replace(
         state,
         step=np.full(state.count, step, dtype=np.int64),
@@ -315,9 +315,20 @@ def ratio_take_round(
         state.received_weight,
     )
     return replace(
-        state, y=y, z=z, tau=y / z[:, None], received=incoming.copy(),
+        state, y=y, z=z, tau=_ratio_estimate(y, z, state.tau), received=incoming.copy(),
         received_weight=incoming_weight.copy(),
     )
+
+
+#: Below this weight an agent has given nearly all its mass away and received
+#: none back (cut off from its in-neighbours): y / z is then meaningless.
+_MIN_WEIGHT = 1e-9
+
+
+def _ratio_estimate(y: np.ndarray, z: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    """``y / z``, keeping the previous estimate of an agent whose weight has vanished."""
+    usable = z > _MIN_WEIGHT
+    return np.where(usable[:, None], y / np.where(usable, z, 1.0)[:, None], previous)
 
 
 def finish_step(
