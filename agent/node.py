@@ -49,6 +49,7 @@ from agent.transport import (
     Outbox,
     add_endpoint_options,
     endpoints_from_args,
+    for_run,
     open_session,
 )
 
@@ -402,11 +403,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = load(args.scenario, args.overrides, agents=args.agents,
                       duration=args.duration, seed=args.seed)
-        endpoints = endpoints_from_args(args)
-        if not endpoints.listen and not endpoints.connect:
-            endpoints = Endpoints(
-                listen=tuple(config["zenoh"]["listen"]), connect=tuple(config["zenoh"]["connect"])
-            )
+        endpoints = for_run(endpoints_from_args(args), config)
         return run_agent(config, args.agent_id, endpoints)
     except (ValueError, ArithmeticError, OSError) as error:
         if args.log:

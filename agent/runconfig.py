@@ -18,6 +18,7 @@ of the scenario it starts from)::
                  join_timeout, step_timeout, round_timeout (s), truth_every (steps)
     [zenoh]      listen, connect (lists of Zenoh endpoints)
     [faults]     injected loss, delay, duplication, partitions, crashes (agent.faults)
+    [auth]       user, password, dictionary_file: Zenoh authentication (agent.auth)
 
 A run file may name a preset with ``run.scenario = "fig2"``; its own values
 then override the preset's. Unknown sections and keys are refused, with the
@@ -64,6 +65,7 @@ _BASE: dict[str, dict[str, Any]] = {
     },
     "zenoh": {"listen": [], "connect": []},
     "faults": {},
+    "auth": {},
 }
 
 #: The note's two experiments (SPEC section 9).

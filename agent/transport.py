@@ -19,9 +19,10 @@ import json
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from agent.auth import Credentials, apply_credentials, credentials_from_section
 from agent.errors import ConfigError
 
 
@@ -37,12 +38,15 @@ class Endpoints:
         A Zenoh JSON5 config file; ``listen``/``connect`` are applied on top.
     multicast : bool
         Enable multicast scouting (off by default: it sends traffic to the LAN).
+    credentials : Credentials, optional
+        User/password authentication (the run file's ``[auth]``, see :mod:`agent.auth`).
     """
 
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     config_file: Path | None = None
     multicast: bool = False
+    credentials: Credentials | None = None
 
     def __post_init__(self) -> None:
         for endpoint in (*self.listen, *self.connect):
@@ -88,6 +92,21 @@ def endpoints_from_args(args: argparse.Namespace) -> Endpoints:
     )
 
 
+def for_run(endpoints: Endpoints, config: dict) -> Endpoints:
+    """The endpoints with the run's ``[zenoh]`` defaults and ``[auth]`` credentials.
+
+    Command-line endpoints win over the run file's; credentials always come
+    from the run file, so every process of a run authenticates alike.
+    """
+    if not endpoints.listen and not endpoints.connect:
+        endpoints = replace(
+            endpoints,
+            listen=tuple(config["zenoh"]["listen"]),
+            connect=tuple(config["zenoh"]["connect"]),
+        )
+    return replace(endpoints, credentials=credentials_from_section(config.get("auth")))
+
+
 def zenoh_config(endpoints: Endpoints):
     """A ``zenoh.Config`` for a peer with these endpoints."""
     import zenoh
@@ -116,6 +135,7 @@ def zenoh_config(endpoints: Endpoints):
         config.insert_json5("scouting/gossip/enabled", "true")
     except Exception as error:
         raise ConfigError(f"invalid Zenoh endpoint configuration: {error}") from None
+    apply_credentials(config, endpoints.credentials)
     return config
 
 

@@ -197,17 +197,13 @@ def _cmd_world(args: argparse.Namespace) -> int:
     import logging
 
     from agent.node import setup_logging
-    from agent.transport import Endpoints, endpoints_from_args
+    from agent.transport import endpoints_from_args, for_run
     from simworld.world import check_out_dir, run_world
 
     setup_logging(None)
     logging.getLogger("flowswarm").info("world starting")
     config = _runtime_config(args)
-    endpoints = endpoints_from_args(args)
-    if not endpoints.listen and not endpoints.connect:
-        endpoints = Endpoints(
-            listen=tuple(config["zenoh"]["listen"]), connect=tuple(config["zenoh"]["connect"])
-        )
+    endpoints = for_run(endpoints_from_args(args), config)
     return run_world(config, endpoints, check_out_dir(args.out), progress=not args.quiet)
 
 

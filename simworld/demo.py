@@ -30,7 +30,7 @@ from agent import codec
 from agent.errors import ConfigError
 from agent.keys import Keys, default_prefix
 from agent.runconfig import RunConfig, dump
-from agent.transport import Endpoints, Inbox, check_endpoint, open_session
+from agent.transport import Endpoints, Inbox, check_endpoint, for_run, open_session
 from simworld.progress import ProgressLine
 from simworld.scenario import build_scenario
 
@@ -157,7 +157,7 @@ def _follow(config, children, listen, progress, interrupted) -> tuple[int, str]:
     line = ProgressLine(f"demo {config['run']['scenario']}") if progress else None
     shapes = codec.Shapes(1, 1, config.agents, 1)
     omega0 = float(config["formation"]["omega0"])
-    with open_session(Endpoints(connect=(listen,))) as session:
+    with open_session(for_run(Endpoints(connect=(listen,)), config)) as session:
         subscriber = session.declare_subscriber(keys.truth, inbox.callback)
         while True:
             if interrupted():
