@@ -41,7 +41,7 @@ KINDS = ("fix", "cmd", "edge", "state", "truth", "control")
 #: Reasons a message is rejected, for the counters.
 REASONS = (
     "oversize", "msgpack", "version", "kind", "sender", "not_neighbour", "field", "dtype",
-    "shape", "nonfinite", "stale",
+    "shape", "nonfinite", "stale", "future",
 )
 #: Largest payload accepted (a fig3 edge message is about 85 kB).
 MAX_BYTES = 4 * 2**20

@@ -55,6 +55,9 @@ from agent.transport import (
 
 log = logging.getLogger("flowswarm.agent")
 
+#: How many steps ahead of this agent a neighbour's message may be.
+EDGE_WINDOW = 10
+
 
 @dataclass
 class NeighbourValue:
@@ -96,6 +99,7 @@ class AgentNode:
         )
         self.out_degree = np.array([float(len(self.out_neighbours))])
         self.in_degree = np.array([float(len(self.in_neighbours))])
+        self.last_step = self.config.steps
         self._reported: dict[str, float] = {}
         faults = self.plan.faults
         self.edge_links = {
@@ -129,6 +133,10 @@ class AgentNode:
             self._reject(error.reason, str(error))
             return
         self.counters["received"] += 1
+        if message["step"] > self.last_step:
+            self._reject("future", f"{kind} for step {message['step']} > last step "
+                                   f"{self.last_step} of the run")
+            return
         if kind == "fix":
             if ids[0] != self.agent_id:
                 self._reject("not_for_me", f"fix for agent {ids[0]}")
@@ -146,6 +154,13 @@ class AgentNode:
 
     def _store_edge(self, message: dict, current_step: int) -> None:
         src, step, rnd = message["from"], message["step"], message["round"]
+        if current_step >= 0 and step > current_step + EDGE_WINDOW:
+            # a neighbour cannot be this far ahead of us; bounded memory, no poisoning
+            self._reject("future", f"edge for step {step} at step {current_step}")
+            return
+        if rnd >= self.plan.params.rounds:
+            self._reject("field", f"round {rnd} >= {self.plan.params.rounds}")
+            return
         value = NeighbourValue(step, rnd, message["tau"], message["eta"], message["centre"],
                                message.get("weight", 0.0))
         known = self.last_known.get(src)

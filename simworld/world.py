@@ -78,6 +78,7 @@ class WorldNode:
         self.commands = np.zeros(params.agents)
         self.command_step = np.full(params.agents, -1)
         self.snapshots: dict[int, Snapshot] = {}
+        self.current_step = 0
         self.latest_states: dict[int, dict] = {}
         self._reported: dict[str, float] = {}
 
@@ -97,6 +98,10 @@ class WorldNode:
             return
         self.counters["received"] += 1
         step = message["step"]
+        if step > self.current_step:
+            self._reject("future", f"{kind} of agent {agent} for step {step} at step "
+                                   f"{self.current_step}")
+            return
         if kind == "cmd":
             if step <= self.command_step[agent]:
                 self._reject("stale", f"command of agent {agent} for old step {step}")
@@ -196,6 +201,7 @@ def run_world(
             for step in range(steps + 1):
                 if interrupted.is_set():
                     raise RunAbortedError("interrupted")
+                node.current_step = step
                 position, heading = truth.fixes()
                 for k in range(n):
                     node.counters["sent"] += node.outbox.send(fix_publishers[k], codec.encode(

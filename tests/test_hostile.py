@@ -1,0 +1,107 @@
+"""A hostile peer inside the swarm: garbage, impersonation, NaN, huge values, replays and a
+flood. No process crashes or hangs, nothing non-finite reaches an estimate, and every
+rejection is counted by reason."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import threading
+import time
+
+import msgpack
+import numpy as np
+
+from agent import codec
+from agent.keys import Keys
+from agent.plan import plan_swarm
+from agent.runconfig import load
+from agent.transport import Endpoints, open_session
+from tests.helpers import environment, flowswarm, free_port, kill_tree
+
+
+def _attacks(keys: Keys, channels: int) -> list[tuple[str, bytes]]:
+    zeros = np.zeros(channels)
+    nan = zeros.copy()
+    nan[3] = np.nan
+    return [
+        (keys.edge(0, 1), b"\x00garbage\xff"),                                  # msgpack
+        (keys.edge(0, 1), msgpack.packb({"v": 99, "kind": "edge"})),             # version
+        (keys.edge(0, 1), codec.encode("edge", 2, 5, round=0, tau=zeros, eta=zeros,
+                                       centre=0j)),                              # sender
+        (keys.edge(3, 1), codec.encode("edge", 3, 5, round=0, tau=zeros, eta=zeros,
+                                       centre=0j)),                              # not_neighbour
+        (keys.edge(0, 1), codec.encode("edge", 0, 5, round=0, tau=nan, eta=zeros,
+                                       centre=0j)),                              # nonfinite
+        (keys.edge(0, 1), codec.encode("edge", 0, 5, round=0, tau=zeros + 1e300,
+                                       eta=zeros, centre=0j)),                   # nonfinite
+        (keys.edge(0, 1), codec.encode("edge", 0, 5, round=0, tau=np.zeros(3), eta=zeros,
+                                       centre=0j)),                              # shape
+        (keys.edge(0, 1), codec.encode("edge", 0, 0, round=0, tau=zeros, eta=zeros,
+                                       centre=0j)),                              # replay
+        (keys.fix(2), codec.encode("fix", "world", 10**9, t=1.0, position=float("nan"),
+                                   heading=0.0)),                                # fix NaN
+        (keys.command(4), codec.encode("cmd", 4, 10**9, u=float("inf"))),         # cmd inf
+        (keys.command(4), codec.encode("cmd", 5, 3, u=0.0)),                     # sender
+        (keys.control, codec.encode("control", "world", 0, command="selfdestruct")),  # field
+        (keys.edge(0, 1), codec.encode("edge", 0, 10**6, round=0, tau=zeros, eta=zeros,
+                                       centre=0j)),                              # future
+        (keys.fix(2), codec.encode("fix", "world", 10**6, t=1.0, position=5 + 5j,
+                                   heading=0.0)),                                # future
+        (keys.command(4), codec.encode("cmd", 4, 10**6, u=0.3)),                 # future
+    ]
+
+
+def test_hostile_peer_cannot_crash_hang_or_poison_the_swarm(tmp_path):
+    port = free_port()
+    run_id = f"hostile-{port}"
+    listen = f"tcp/127.0.0.1:{port}"
+    args = ["--agents", "6", "--duration", "4", "--set", "topology.offsets=[-1, 1]",
+            "--set", f"runtime.run_id={run_id}"]
+    config = load("fig2", [a for a in args[4:] if a != "--set"], agents=6, duration=4.0)
+    channels = plan_swarm(config).params.channels
+    keys = Keys(f"flowswarm/{run_id}")
+    process = subprocess.Popen(
+        flowswarm("demo", "--quiet", "--listen", listen, "--out", str(tmp_path / "run"), *args),
+        env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    stop = threading.Event()
+    sent = []
+
+    def attacker() -> None:
+        time.sleep(0.5)
+        with open_session(Endpoints(connect=(listen,))) as session:
+            publishers: dict[str, object] = {}
+            while not stop.is_set():
+                for key, payload in _attacks(keys, channels):
+                    if key not in publishers:
+                        publishers[key] = session.declare_publisher(key)
+                    publishers[key].put(payload)
+                    sent.append(key)
+                for _ in range(200):  # a flood on one edge
+                    publishers[keys.edge(0, 1)].put(b"\x00flood")
+                stop.wait(0.05)
+
+    thread = threading.Thread(target=attacker, daemon=True)
+    thread.start()
+    try:
+        _, stderr = process.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        kill_tree(process)
+        raise AssertionError("the swarm hung under attack") from None
+    finally:
+        stop.set()
+        thread.join(10)
+    assert process.returncode == 0, stderr[-2000:]
+    assert sent, "the attacker never ran"
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    reasons = summary["network"]["rejected_by_reason"]
+    for reason in ("msgpack", "version", "sender", "not_neighbour", "nonfinite", "shape",
+                   "field", "future"):
+        assert reasons.get(reason, 0) > 0, f"no rejection counted for {reason}: {reasons}"
+    series = np.load(tmp_path / "run" / "timeseries.npz")
+    assert np.all(np.isfinite(series["estimates"]))
+    assert np.all(np.isfinite(series["positions"]))
+    # logged once per reason per interval, not once per message
+    log = (tmp_path / "run" / "agent-1.log").read_text()
+    assert 0 < log.count("rejected a message") < 50
