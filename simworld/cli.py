@@ -86,12 +86,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="endpoint the world listens on, for outside peers (default: a free port on "
         "127.0.0.1); the agents listen on the same host",
     )
+    demo.add_argument(
+        "--loss", type=float, metavar="P",
+        help="shortcut for --set faults.loss=P: lose each consensus message with probability P",
+    )
+    demo.add_argument(
+        "--delay", type=float, metavar="SECONDS",
+        help="shortcut for --set faults.delay=SECONDS: hold every consensus message back",
+    )
     demo.add_argument("--rerun", choices=["off"], default="off", help="viewer (off)")
     demo.add_argument("--quiet", action="store_true", help="no progress display")
     demo.set_defaults(handler=_cmd_demo)
 
     bench = commands.add_parser("bench", help="print speed and memory figures")
-    bench.add_argument("target", choices=["engine", "runtime"], help="what to measure")
+    bench.add_argument(
+        "target", choices=["engine", "runtime", "faults"], help="what to measure"
+    )
     bench.add_argument(
         "--repeat", type=int, default=3, help="timed runs per case; the best is shown"
     )
@@ -171,10 +181,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from simworld.bench import bench_engine
 
         report = bench_engine(repeat=args.repeat, quick=args.quick)
-    else:
+    elif args.target == "runtime":
         from simworld.bench_runtime import bench_runtime
 
         report = bench_runtime(quick=args.quick)
+    else:
+        from simworld.bench_faults import bench_faults
+
+        report = bench_faults(quick=args.quick)
+        print(report["table"])
+        return 0
     print(json.dumps(report, indent=2))
     return 0
 
@@ -183,11 +199,12 @@ def _runtime_config(args: argparse.Namespace):
     from agent.runconfig import load
 
     overrides = list(args.overrides)
-    for option, key in (("clock", "clock"), ("speed", "speed"), ("rate", "rate"),
-                        ("run_id", "run_id")):
+    for option, key in (("clock", "runtime.clock"), ("speed", "runtime.speed"),
+                        ("rate", "runtime.rate"), ("run_id", "runtime.run_id"),
+                        ("loss", "faults.loss"), ("delay", "faults.delay")):
         value = getattr(args, option, None)
         if value is not None:
-            overrides.append(f"runtime.{key}={json.dumps(value)}")
+            overrides.append(f"{key}={json.dumps(value)}")
     return load(
         args.scenario, overrides, agents=args.agents, duration=args.duration, seed=args.seed
     )

@@ -306,11 +306,15 @@ def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int, fi
     last = SimpleNamespace(estimate=np.zeros((params.agents, params.basis.size), complex),
                            tau=np.zeros((params.agents, params.layout.channels)))
     incomplete = 0
+    final_step = max(node.snapshots) if node.snapshots else -1
     for step in sorted(node.snapshots):
         snap = node.snapshots[step]
         estimate, tau = last.estimate.copy(), last.tau.copy()
         for k in range(params.agents):
             message = snap.states.get(k)
+            if message is None and step == final_step:
+                # an agent that skipped the last step: its final state is its newest
+                message = node.latest_states.get(k)
             if message is None:
                 incomplete += 1
                 continue
