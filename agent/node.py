@@ -51,6 +51,7 @@ from agent.transport import (
     endpoints_from_args,
     for_run,
     open_session,
+    publisher_options,
 )
 
 log = logging.getLogger("flowswarm.agent")
@@ -271,12 +272,16 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
         subscribers.append(
             session.declare_subscriber(keys.edges_to(agent_id), node.inbox.callback)
         )
+        options = publisher_options(runtime["clock"])
         edge_publishers = {
-            dst: session.declare_publisher(keys.edge(agent_id, dst), express=True)
+            dst: session.declare_publisher(keys.edge(agent_id, dst), **options)
             for dst in node.out_neighbours
         }
-        command_publisher = session.declare_publisher(keys.command(agent_id), express=True)
-        state_publisher = session.declare_publisher(keys.state(agent_id))
+        command_publisher = session.declare_publisher(keys.command(agent_id), **options)
+        # the world's metrics need every state: never drop one
+        state_publisher = session.declare_publisher(
+            keys.state(agent_id), **publisher_options("lockstep")
+        )
         # do not announce ourselves before every route exists, or the first
         # messages of a lockstep run would be lost
         deadline = time.monotonic() + float(runtime["join_timeout"])

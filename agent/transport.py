@@ -139,6 +139,22 @@ def zenoh_config(endpoints: Endpoints):
     return config
 
 
+def publisher_options(clock: str) -> dict:
+    """Options for the publishers of the step loop (fixes, edges, commands).
+
+    ``lockstep`` blocks rather than drops when Zenoh's queue is full: under CPU
+    load the default (drop after about 1 ms) silently loses messages that a
+    lockstep run then waits for. ``realtime`` keeps dropping: a late value is
+    useless there, and a blocked sender would fall further behind.
+    """
+    import zenoh
+
+    congestion = (
+        zenoh.CongestionControl.BLOCK if clock == "lockstep" else zenoh.CongestionControl.DROP
+    )
+    return {"express": True, "congestion_control": congestion}
+
+
 def open_session(endpoints: Endpoints):
     """``zenoh.open`` with a clear error when an endpoint cannot be used."""
     import zenoh

@@ -34,7 +34,7 @@ from agent.keys import Keys, default_prefix
 from agent.plan import plan_swarm
 from agent.runconfig import RunConfig, dump
 from agent.step import begin_step, initial_state
-from agent.transport import Endpoints, Inbox, Outbox, open_session
+from agent.transport import Endpoints, Inbox, Outbox, open_session, publisher_options
 from simworld.engine import CentralizedFilter, Recorder, _summary, focus_agent
 from simworld.outputs import write_summary, write_timeseries
 from simworld.progress import ProgressLine
@@ -186,11 +186,12 @@ def run_world(
             session.declare_subscriber(keys.all_commands, node.inbox.callback),
             session.declare_subscriber(keys.all_states, node.inbox.callback),
         ]
-        fix_publishers = [
-            session.declare_publisher(keys.fix(k), express=True) for k in range(n)
-        ]
+        options = publisher_options(runtime["clock"])
+        fix_publishers = [session.declare_publisher(keys.fix(k), **options) for k in range(n)]
         truth_publisher = session.declare_publisher(keys.truth)
-        control_publisher = session.declare_publisher(keys.control)
+        control_publisher = session.declare_publisher(
+            keys.control, **publisher_options("lockstep")
+        )
         token = session.liveliness().declare_token(keys.alive("world", 0))
         try:
             _wait_for_agents(session, keys, n, float(runtime["join_timeout"]), interrupted)
