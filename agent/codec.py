@@ -13,8 +13,9 @@ with numpy arrays as ``{"dtype": "<f8" | "<c16", "shape": [...], "data": bytes}`
             float (nil at step 0), so a measurement never spans a skipped step
 ``cmd``     ``u`` float (turn rate to hold over the next step)
 ``edge``    ``round`` int, ``tau`` f8 (channels,), ``eta`` f8 (channels,),
-            ``centre`` [x, y]; with ratio consensus ``tau`` is the running sum
-            sigma and ``weight`` float the running sum omega (no ``eta``)
+            ``centre`` [x, y], ``life`` int (the sender process's incarnation);
+            with ratio consensus ``tau`` is the running sum sigma and ``weight``
+            float the running sum omega (no ``eta``)
 ``state``   ``estimate`` c16 (l,), ``centre`` [x, y], ``tau`` f8 (d,) or nil,
             ``counters`` {name: int}
 ``truth``   ``t`` float, ``positions`` c16 (N,), ``headings`` f8 (N,),
@@ -227,6 +228,7 @@ def decode(
         out["u"] = _float(message, "u", bound=1e6)
     elif kind == "edge":
         out["round"] = _int(message, "round", high=10_000)
+        out["life"] = _int(message, "life", high=2**32) if "life" in message else 0
         out["tau"] = _array(message, "tau", "<f8", (shapes.channels,), bound=1e18)
         if shapes.consensus == "ratio":
             out["weight"] = _float(message, "weight", bound=1e15)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -68,6 +69,7 @@ class NeighbourValue:
     eta: np.ndarray | None
     centre: complex
     weight: float = 0.0
+    life: int = 0
 
 
 @dataclass
@@ -101,6 +103,12 @@ class AgentNode:
         self.out_degree = np.array([float(len(self.out_neighbours))])
         self.in_degree = np.array([float(len(self.in_neighbours))])
         self.last_step = self.config.steps
+        self.seen_alive: set[int] = set()
+        self.life = int.from_bytes(os.urandom(4), "little")
+        self.restarted: set[int] = set()  # ratio: neighbours whose running sums restart
+        self.baselined: set[int] = set()
+        self.joined_late = False
+        self.heard_step: dict[int, int] = {}
         self._reported: dict[str, float] = {}
         faults = self.plan.faults
         self.edge_links = {
@@ -163,8 +171,16 @@ class AgentNode:
             self._reject("field", f"round {rnd} >= {self.plan.params.rounds}")
             return
         value = NeighbourValue(step, rnd, message["tau"], message["eta"], message["centre"],
-                               message.get("weight", 0.0))
+                               message.get("weight", 0.0), message["life"])
+        self.heard_step[src] = max(self.heard_step.get(src, -1), step)
         known = self.last_known.get(src)
+        if known is not None and known.life != value.life:
+            # the neighbour restarted: its old values mean nothing now
+            log.warning("agent %d: neighbour %d restarted", self.agent_id, src)
+            self.counters["neighbour_restarted"] += 1
+            self.restarted.add(src)
+            known = None
+            self.last_known.pop(src, None)
         if known is None or (step, rnd) > (known.step, known.round):
             self.last_known[src] = value
         if step < current_step:
@@ -200,23 +216,74 @@ class AgentNode:
                 self.handle(item[0], item[1], current_step)
 
     # -- one round ------------------------------------------------------------------
+    def note_liveliness(self) -> None:
+        """Log neighbours that died or came back (liveliness tokens)."""
+        for key, alive in self.inbox.liveliness_changes():
+            parsed = self.keys.parse(key)
+            if parsed is None or parsed[0] != "alive":
+                continue
+            neighbour = parsed[1][0]
+            if neighbour in self.in_neighbours or neighbour in self.out_neighbours:
+                if alive and neighbour not in self.seen_alive:
+                    self.seen_alive.add(neighbour)
+                    continue
+                log.warning("agent %d: neighbour %d %s", self.agent_id, neighbour,
+                            "is back" if alive else "is gone (liveliness token dropped)")
+                self.counters["neighbour_joined" if alive else "neighbour_lost"] += 1
+
+    def awaited(self, step: int) -> set[int]:
+        """In-neighbours to wait for in this step: alive, and in step with us.
+
+        One that was silent in the step before (it just joined, or rejoined after
+        a crash) is not waited for until it has caught up: waiting would stall
+        every step while it synchronises.
+        """
+        return {
+            src for src in self.live_neighbours
+            if step == 0 or self.heard_step.get(src, -1) >= step - 1
+        }
+
+    @property
+    def live_neighbours(self) -> set[int]:
+        alive = set()
+        for key in self.inbox.alive():
+            parsed = self.keys.parse(key)
+            if parsed is not None and parsed[0] == "alive":
+                alive.add(parsed[1][0])
+        return alive & set(self.in_neighbours)
+
     def running_sums(
         self, step: int, rnd: int, state: AgentState
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> tuple[AgentState, np.ndarray, np.ndarray]:
         """Ratio consensus: each in-neighbour's running sums of this round, else its newest.
 
         Running sums only grow, so any newer sum is right too (the mass of a
         lost message comes with it); a slot never heard from keeps what was
-        already taken (no mass).
+        already taken (no mass). Returns the state with the baselines ``rho``
+        adjusted for restarts, and the sums to take.
         """
-        sums = state.received[0].copy()
-        weights = state.received_weight[0].copy()
+        received = state.received[0].copy()
+        received_weight = state.received_weight[0].copy()
         this_round = self.rounds.get((step, rnd), {})
+        for slot, src in enumerate(self.in_neighbours):
+            if src in self.restarted:
+                # its running sums start again from zero
+                self.restarted.discard(src)
+                received[slot], received_weight[slot] = 0.0, 0.0
+            value = this_round.get(src) or self.last_known.get(src)
+            if value is not None and src not in self.baselined:
+                self.baselined.add(src)
+                if self.joined_late:
+                    # we (re)started mid-run: what this neighbour gave our previous
+                    # life is gone with it, so its sums so far are the baseline
+                    received[slot], received_weight[slot] = value.tau, value.weight
+        sums, weights = received.copy(), received_weight.copy()
         for slot, src in enumerate(self.in_neighbours):
             value = this_round.get(src) or self.last_known.get(src)
             if value is not None:
                 sums[slot], weights[slot] = value.tau, value.weight
-        return sums[None], weights[None]
+        state = replace(state, received=received[None], received_weight=received_weight[None])
+        return state, sums[None], weights[None]
 
     def neighbour_values(self, step: int, rnd: int, state: AgentState) -> list[NeighbourValue]:
         """In-neighbour values of this round, in slot order; stand-ins where missing."""
@@ -272,6 +339,10 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
         subscribers.append(
             session.declare_subscriber(keys.edges_to(agent_id), node.inbox.callback)
         )
+        # neighbours that die are not waited for; their last values stand in
+        subscribers.append(session.liveliness().declare_subscriber(
+            keys.alive_role("agent"), node.inbox.liveliness_callback, history=True
+        ))
         options = publisher_options(runtime["clock"])
         edge_publishers = {
             dst: session.declare_publisher(keys.edge(agent_id, dst), **options)
@@ -306,7 +377,11 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
             fix = node.latest_fix
             node.latest_fix = None
             step = fix["step"]
-            if current_step >= 0 and step > current_step + 1:
+            if current_step < 0:
+                node.joined_late = step > 0
+                if node.joined_late:
+                    log.info("agent %d joins the run at step %d", agent_id, step)
+            elif step > current_step + 1:
                 node.counters["skipped_steps"] += step - current_step - 1
             current_step = step
             node.rounds = {k: v for k, v in node.rounds.items() if k[0] >= step}
@@ -328,28 +403,30 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
                     payload = codec.encode(
                         "edge", agent_id, step, round=rnd, tau=state.sent[0],
                         weight=float(state.sent_weight[0]), centre=complex(state.centre[0]),
+                        life=node.life,
                     )
                 else:
                     payload = codec.encode(
                         "edge", agent_id, step, round=rnd, tau=state.tau[0], eta=state.eta[0],
-                        centre=complex(state.centre[0]),
+                        centre=complex(state.centre[0]), life=node.life,
                     )
                 sim_time = step * config.dt
                 for dst, publisher in edge_publishers.items():
                     cut = plan.faults.cut(agent_id, dst, sim_time)
                     delays = node.edge_links[dst].decide(cut)
                     node.counters["sent"] += node.outbox.send(publisher, payload, delays)
-                needed = set(node.in_neighbours)
+                node.note_liveliness()
                 node.pump(
                     time.monotonic() + round_wait,
-                    lambda s=step, r=rnd, n=needed: n <= node.rounds.get((s, r), {}).keys(),
+                    lambda s=step, r=rnd: node.awaited(s)
+                    <= node.rounds.get((s, r), {}).keys(),
                     current_step,
                 )
                 values = node.neighbour_values(step, rnd, state)
                 if rnd == 0:
                     centres = [v.centre for v in values]
                 if ratio:
-                    incoming, incoming_weight = node.running_sums(step, rnd, state)
+                    state, incoming, incoming_weight = node.running_sums(step, rnd, state)
                     state = ratio_take_round(
                         params, state, incoming, incoming_weight, node.out_degree
                     )

@@ -184,10 +184,41 @@ class Inbox:
     overflow: int = 0
     _items: deque = field(init=False)
     _ready: threading.Condition = field(init=False)
+    _alive: set = field(init=False)
+    _changes: list = field(init=False)
 
     def __post_init__(self) -> None:
         self._items = deque(maxlen=self.capacity)
         self._ready = threading.Condition(threading.Lock())
+        self._alive = set()
+        self._changes = []
+
+    def liveliness_callback(self, sample) -> None:
+        """A liveliness subscriber callback: track which tokens exist, wake the loop."""
+        try:
+            import zenoh
+
+            key, gone = str(sample.key_expr), sample.kind == zenoh.SampleKind.DELETE
+        except Exception:
+            return
+        with self._ready:
+            if gone:
+                self._alive.discard(key)
+            else:
+                self._alive.add(key)
+            self._changes.append((key, not gone))
+            self._ready.notify()
+
+    def alive(self) -> set[str]:
+        """The liveliness tokens currently seen."""
+        with self._ready:
+            return set(self._alive)
+
+    def liveliness_changes(self) -> list[tuple[str, bool]]:
+        """``(key, alive)`` events since the last call, oldest first."""
+        with self._ready:
+            changes, self._changes = self._changes, []
+            return changes
 
     def callback(self, sample) -> None:
         """A Zenoh subscriber callback: copy the key and bytes, wake the loop."""

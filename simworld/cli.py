@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(sim)
     sim.add_argument("--out", type=Path, required=True, help="run directory to write")
     sim.add_argument("--quiet", action="store_true", help="no progress display")
+    from viz.cli import add_rerun_option, add_subcommands
+
+    add_rerun_option(sim, "off")
     sim.set_defaults(handler=_cmd_sim)
 
     from agent.transport import add_endpoint_options
@@ -94,9 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--delay", type=float, metavar="SECONDS",
         help="shortcut for --set faults.delay=SECONDS: hold every consensus message back",
     )
-    demo.add_argument("--rerun", choices=["off"], default="off", help="viewer (off)")
+    add_rerun_option(demo, "spawn where a display exists, else save OUT/recording.rrd")
     demo.add_argument("--quiet", action="store_true", help="no progress display")
     demo.set_defaults(handler=_cmd_demo)
+
+    add_subcommands(commands)
 
     bench = commands.add_parser("bench", help="print speed and memory figures")
     bench.add_argument(
@@ -142,7 +147,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                 },
             )
 
-    result = run(scenario, progress=progress)
+    from viz.cli import engine_recording
+
+    with engine_recording(scenario, args.rerun, out) as observer:
+        result = run(scenario, progress=progress, observer=observer)
     write_summary(out, result.summary)
     write_timeseries(out, result.series)
     _print_final(result.summary, out)
@@ -226,9 +234,12 @@ def _cmd_world(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from simworld.demo import check_listen, run_demo
+    from viz.sinks import default_mode, parse_mode
 
     config = _runtime_config(args)
-    return run_demo(config, args.out, listen=check_listen(args.listen), progress=not args.quiet)
+    rerun = parse_mode(args.rerun) if args.rerun else default_mode(args.out)
+    return run_demo(config, args.out, listen=check_listen(args.listen), progress=not args.quiet,
+                    rerun=rerun)
 
 
 class _UsageError(ValueError):

@@ -61,6 +61,8 @@ class Child:
     name: str
     process: subprocess.Popen
     log: Path
+    argv: list[str]
+    crashed: bool = False  # killed on purpose by a fault plan
 
     def tail(self, lines: int = 3) -> str:
         try:
@@ -77,7 +79,7 @@ def _spawn(name: str, argv: list[str], log: Path) -> Child:
         preexec_fn=_die_with_parent, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     handle.close()
-    return Child(name, process, log)
+    return Child(name, process, log, argv)
 
 
 def stop_all(children: list[Child], grace: float = 5.0) -> None:
@@ -101,10 +103,12 @@ def run_demo(
     listen: str | None = None,
     progress: bool = True,
     report: bool = True,
+    rerun: tuple[str, str | None] = ("off", None),
 ) -> int:
-    """Launch world + agents, follow the run, and return an exit status.
+    """Launch world + agents (+ the Rerun viewer peer), follow the run, return a status.
 
-    ``progress`` shows a live line; ``report`` prints the final summary.
+    ``progress`` shows a live line; ``report`` prints the final summary;
+    ``rerun`` is the viewer's ``(mode, target)`` (``("off", None)``: no viewer).
     """
     build_scenario(config)  # refuse a bad run before anything starts
     out.mkdir(parents=True, exist_ok=True)
@@ -134,7 +138,27 @@ def run_demo(
                 python, "-m", "agent", "--id", str(k), "--scenario", str(run_file),
                 "--listen", f"tcp/{host}:0", "--connect", listen,
             ], out / f"agent-{k}.log"))
+        viewer = None
+        mode, target = rerun
+        if mode != "off":
+            viewer = _spawn("viz", [
+                python, "-m", "simworld.cli", "viz", "--scenario", str(run_file), "--out", str(out),
+                "--listen", f"tcp/{host}:0", "--connect", listen, "--rerun", mode,
+                *([target] if target else []),
+            ], out / "viz.log")
+            children.append(viewer)
+            where = target if mode == "save" else mode
+            print(f"flowswarm demo: Rerun viewer peer started ({mode}: {where}); "
+                  f"its log is {out / 'viz.log'}", file=sys.stderr)
         status, reason = _follow(config, children, listen, progress, lambda: interrupted)
+        if viewer is not None:
+            try:  # it stops by itself when the world says stop
+                viewer.process.wait(15)
+            except subprocess.TimeoutExpired:
+                pass
+            if viewer.process.poll() not in (0, None):
+                print(f"flowswarm demo: the viewer exited with {viewer.process.poll()}: "
+                      f"{viewer.tail()}", file=sys.stderr)
     finally:
         stop_all(children)
         for signum, handler in previous.items():
@@ -149,8 +173,15 @@ def run_demo(
 
 
 def _follow(config, children, listen, progress, interrupted) -> tuple[int, str]:
-    """Watch the run until the world exits; (status, reason)."""
-    world, agents = children[0], children[1:]
+    """Watch the run until the world exits; (status, reason).
+
+    Also carries out the fault plan's crashes: agent k is killed (SIGKILL) when
+    simulated time reaches ``at`` and started again at ``restart``.
+    """
+    from agent.plan import plan_swarm
+
+    world = children[0]
+    crashes = list(plan_swarm(config).faults.crashes)
     keys = Keys(default_prefix(config["runtime"]["run_id"]))
     inbox = Inbox(capacity=64)
     steps = config.steps
@@ -166,32 +197,54 @@ def _follow(config, children, listen, progress, interrupted) -> tuple[int, str]:
             if code is not None:
                 if code == 0:
                     deadline = time.monotonic() + 15.0
-                    for child in agents:
+                    for child in children[1 : 1 + config.agents]:
                         try:
                             child.process.wait(max(0.0, deadline - time.monotonic()))
                         except subprocess.TimeoutExpired:
                             pass
                     return 0, "done"
                 return code, f"the world exited with status {code}: {world.tail()}"
-            for child in agents:
+            for child in children[1 : 1 + config.agents]:
                 code = child.process.poll()
                 # status 0 means the world told it to stop: the world is finishing
-                if code is not None and code != 0:
+                if code is not None and code != 0 and not child.crashed:
                     return 1, (
                         f"{child.name} exited with status {code} before the run ended; "
                         f"stopped every process. Its log ({child.log}): {child.tail()}"
                     )
             item = inbox.get(0.1)
-            if item is not None and line is not None:
+            if item is not None:
                 try:
                     message = codec.decode(item[1], "truth", "world", shapes)
                 except codec.WireError:
+                    continue
+                _carry_out_crashes(crashes, children, message["t"])
+                if line is None:
                     continue
                 centres = message["centres"]
                 spread = float(np.max(np.abs(centres - centres.mean())))
                 line(message["step"], steps, {"t": message["t"], "spread": spread,
                                               "radius": 1.0 / abs(omega0)})
         subscriber.undeclare()
+
+
+def _carry_out_crashes(crashes: list, children: list[Child], sim_time: float) -> None:
+    for crash in list(crashes):
+        index = 1 + crash.agent
+        child = children[index]
+        if not child.crashed and sim_time >= crash.at:
+            child.crashed = True
+            child.process.kill()
+            child.process.wait()
+            print(f"flowswarm demo: killed {child.name} at t={sim_time:.1f} s (fault plan)",
+                  file=sys.stderr)
+            if crash.restart is None:
+                crashes.remove(crash)
+        elif child.crashed and crash.restart is not None and sim_time >= crash.restart:
+            children[index] = _spawn(child.name, child.argv, child.log)
+            crashes.remove(crash)
+            print(f"flowswarm demo: restarted {child.name} at t={sim_time:.1f} s",
+                  file=sys.stderr)
 
 
 def _print_summary(summary: dict, out: Path) -> None:

@@ -79,6 +79,7 @@ class WorldNode:
         self.command_step = np.full(params.agents, -1)
         self.snapshots: dict[int, Snapshot] = {}
         self.current_step = 0
+        self.running = False
         self.latest_states: dict[int, dict] = {}
         self._reported: dict[str, float] = {}
 
@@ -115,6 +116,23 @@ class WorldNode:
                 self.final_states.add(agent)
             elif step in self.snapshots:
                 self.snapshots[step].states[agent] = message
+
+    def live_agents(self) -> np.ndarray:
+        """Which agents hold a liveliness token now (bool per agent)."""
+        live = np.zeros(self.scenario.params.agents, dtype=bool)
+        for key in self.inbox.alive():
+            parsed = self.keys.parse(key)
+            if parsed is not None and parsed[0] == "alive" and parsed[1][0] < len(live):
+                live[parsed[1][0]] = True
+        return live
+
+    def note_liveliness(self) -> None:
+        for key, alive in self.inbox.liveliness_changes():
+            parsed = self.keys.parse(key)
+            if parsed is not None and parsed[0] == "alive" and self.running:
+                log.warning("agent %d %s", parsed[1][0],
+                            "joined again" if alive else "is gone (liveliness token dropped)")
+                self.counters["agent_rejoined" if alive else "agent_lost"] += 1
 
     def _reject(self, reason: str, detail: str) -> None:
         self.counters["rejected"] += 1
@@ -185,6 +203,9 @@ def run_world(
         subscribers = [
             session.declare_subscriber(keys.all_commands, node.inbox.callback),
             session.declare_subscriber(keys.all_states, node.inbox.callback),
+            session.liveliness().declare_subscriber(
+                keys.alive_role("agent"), node.inbox.liveliness_callback, history=True
+            ),
         ]
         options = publisher_options(runtime["clock"])
         fix_publishers = [session.declare_publisher(keys.fix(k), **options) for k in range(n)]
@@ -196,6 +217,8 @@ def run_world(
         try:
             _wait_for_agents(session, keys, n, float(runtime["join_timeout"]), interrupted)
             log.info("all %d agents are up; running %d steps (%s)", n, steps, runtime["clock"])
+            node.note_liveliness()  # the joins so far are not news
+            node.running = True
             started = time.perf_counter()
             next_tick = time.monotonic()
             previous: tuple[np.ndarray, np.ndarray] | None = None
@@ -203,6 +226,11 @@ def run_world(
                 if interrupted.is_set():
                     raise RunAbortedError("interrupted")
                 node.current_step = step
+                node.note_liveliness()
+                # wait only for agents alive and in step (their command for the
+                # step before came): one that (re)joins is waited for once it has
+                # answered a step
+                expected = node.live_agents() & ((node.command_step >= step - 1) | (step == 0))
                 position, heading = truth.fixes()
                 for k in range(n):
                     node.counters["sent"] += node.outbox.send(fix_publishers[k], codec.encode(
@@ -223,8 +251,12 @@ def run_world(
                         node.commands,
                     )
                 if lockstep:
+                    # a dead agent (no liveliness token) is not waited for: its last
+                    # command is held until it comes back
                     if not node.pump(time.monotonic() + float(runtime["step_timeout"]),
-                                     lambda s=step: bool(np.all(node.command_step >= s))):
+                                     lambda s=step, e=expected: bool(np.all(
+                                         (node.command_step >= s) | ~e
+                                         | ~node.live_agents()))):
                         missing = np.flatnonzero(node.command_step < step).tolist()
                         node.counters["late"] += len(missing)
                         log.warning("step %d: no command from agents %s within %.1f s; "

@@ -22,7 +22,8 @@ def test_authenticated_swarm_runs_and_an_outsider_hears_nothing(tmp_path):
     listen = f"tcp/127.0.0.1:{port}"
     process = subprocess.Popen(
         flowswarm(
-            "demo", "--agents", "4", "--duration", "3", "--quiet", "--listen", listen,
+            "demo", "--rerun", "off", "--agents", "4", "--duration", "3", "--quiet",
+            "--listen", listen,
             "--out", str(tmp_path / "run"), "--set", "topology.offsets=[-1, 1]",
             "--set", f"runtime.run_id={run_id}",
             "--set", "auth.user=fleet", "--set", "auth.password=f-secret",

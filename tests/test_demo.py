@@ -13,8 +13,8 @@ from tests.helpers import children_of, environment, flowswarm, kill_tree, wait_g
 
 def _start_demo(tmp_path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(
-        flowswarm("demo", "--agents", "4", "--duration", "600", "--quiet", "--set",
-                  "topology.offsets=[-1, 1]", "--out", str(tmp_path / "run"), *extra),
+        flowswarm("demo", "--rerun", "off", "--agents", "4", "--duration", "600", "--quiet",
+                  "--set", "topology.offsets=[-1, 1]", "--out", str(tmp_path / "run"), *extra),
         env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
 
@@ -76,7 +76,7 @@ def test_ctrl_c_stops_every_process(tmp_path):
 )
 def test_bad_input_is_refused_before_anything_starts(tmp_path, args, reason):
     result = subprocess.run(
-        flowswarm("demo", "--quiet", "--out", str(tmp_path / "run"), *args),
+        flowswarm("demo", "--rerun", "off", "--quiet", "--out", str(tmp_path / "run"), *args),
         env=environment(), capture_output=True, text=True, timeout=60,
     )
     assert result.returncode == 2

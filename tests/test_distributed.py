@@ -100,9 +100,10 @@ def test_distributed_lockstep_equals_in_process_engine(distributed_run):
     assert network["sent"] > 0 and network["received"] > 0
     assert network["late"] == 0 and network["missing"] == 0 and network["rejected"] == 0
     assert network["agents_reporting"] == AGENTS
-    # one log per process
+    # one log per process, and the launcher's default viewer recorded the run (no display)
     logs = sorted(p.name for p in (out / "dist").glob("*.log"))
-    assert logs == sorted(["world.log", *[f"agent-{k}.log" for k in range(AGENTS)]])
+    assert logs == sorted(["world.log", "viz.log", *[f"agent-{k}.log" for k in range(AGENTS)]])
+    assert (out / "dist" / "recording.rrd").stat().st_size > 10_000
 
 
 def test_outside_peer_sees_consensus_only_on_topology_edges(distributed_run):

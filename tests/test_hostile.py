@@ -62,7 +62,8 @@ def test_hostile_peer_cannot_crash_hang_or_poison_the_swarm(tmp_path):
     channels = plan_swarm(config).params.channels
     keys = Keys(f"flowswarm/{run_id}")
     process = subprocess.Popen(
-        flowswarm("demo", "--quiet", "--listen", listen, "--out", str(tmp_path / "run"), *args),
+        flowswarm("demo", "--rerun", "off", "--quiet", "--listen", listen,
+                  "--out", str(tmp_path / "run"), *args),
         env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     stop = threading.Event()

@@ -1,0 +1,10 @@
+"""Rerun streaming and report figures of flowswarm runs.
+
+- :mod:`viz.entities`  the entities of one swarm frame (:class:`~viz.entities.SwarmLogger`),
+  shared by the live viewer and in-process runs
+- :mod:`viz.blueprint` the dashboard layout
+- :mod:`viz.sinks`     where a recording goes: save, serve, connect, spawn, off
+- :mod:`viz.node`      ``flowswarm viz``: a subscribe-only Zenoh peer
+- :mod:`viz.report`    ``flowswarm report``: PNG figures (needs the ``report`` extra)
+- :mod:`viz.cli`       the subcommands and the engine observer
+"""

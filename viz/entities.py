@@ -12,8 +12,8 @@ the in-process engine (:func:`viz.cli.engine_observer`) or from Zenoh
     swarm/velocity                        Arrows2D      inertial velocities e^{i theta} + f(r)
     swarm/trails                          LineStrips2D  the last ``trail`` positions of each agent
     swarm/centres                         Points2D      true circle centres c_k
-    swarm/centre_estimates                Points2D      the centres the agents sent (estimated flow)
-    swarm/target                          LineStrips2D  the circle of radius 1/|omega0| about mean(c)
+    swarm/centre_estimates                Points2D      the centres the agents sent
+    swarm/target                          LineStrips2D  circle of radius 1/|omega0| about mean(c)
     swarm/graph                           LineStrips2D  communication edges (undirected pairs)
     flow/estimate/focus                   Arrows2D      fhat of the focus agent (gold)
     flow/estimate/mean                    Arrows2D      fhat of the swarm-mean estimate
@@ -25,6 +25,7 @@ the in-process engine (:func:`viz.cli.engine_observer`) or from Zenoh
     network/<counter>                     Scalars       per agent: sent, received, late, missing,
                                                         rejected, dropped (live runs)
     network/total                         Scalars       sums of sent, late, missing, rejected
+    log/events                            TextLog       what the viewer noticed (live runs)
 
 Every temporal row is on the ``sim_time`` (duration) and ``step`` (sequence)
 timelines. Rerun's 2D views point y down, so y is logged as ``height - y``:
@@ -64,6 +65,7 @@ GRAPH = "swarm/graph"
 ESTIMATE_FOCUS = "flow/estimate/focus"
 ESTIMATE_MEAN = "flow/estimate/mean"
 ERROR_MAP = "flow/error/focus"
+EVENTS = "log/events"
 COEF_RMSE = "metrics/coef_rmse"
 FLOW_RMSE = "metrics/flow_rmse"
 SCALAR_METRICS = ("center_spread", "radius_error", "consensus_disagreement", "estimate_gap")
@@ -77,7 +79,7 @@ FRAME_ENTITIES = (AGENTS, HEADINGS, VELOCITY, TRAILS, CENTRES, TARGET, GRAPH)
 ENTITY_PATHS = (
     DOMAIN, TRUE_FLOW, *FRAME_ENTITIES, CENTRE_ESTIMATES, ESTIMATE_FOCUS, ESTIMATE_MEAN,
     ERROR_MAP, COEF_RMSE, FLOW_RMSE, *(f"metrics/{name}" for name in SCALAR_METRICS),
-    *(f"network/{name}" for name in COUNTERS), NETWORK_TOTAL,
+    *(f"network/{name}" for name in COUNTERS), NETWORK_TOTAL, EVENTS,
 )
 
 GREY = (150, 150, 150)
@@ -128,8 +130,9 @@ class Frame:
     ----------
     step, t : int, float
         Step and simulated time of the true state.
-    positions : complex array (N,)
-        True positions.
+    positions : complex array (N,) or None
+        True positions; ``None`` logs only the estimates, metrics and counters
+        (a last frame whose true state was logged already).
     headings : float array (N,)
         True headings.
     centres : complex array (N,), optional
@@ -154,8 +157,8 @@ class Frame:
 
     step: int
     t: float
-    positions: np.ndarray
-    headings: np.ndarray
+    positions: np.ndarray | None
+    headings: np.ndarray | None
     centres: np.ndarray | None = None
     estimates: np.ndarray | None = None
     centralized: np.ndarray | None = None
@@ -189,7 +192,12 @@ class _Columns:
 
     def send(self, recording: rr.RecordingStream, entity: str) -> int:
         rows = len(self.times)
-        if rows:
+        if rows == 1:  # one row: a plain log call is cheaper than a column batch
+            recording.set_time("sim_time", duration=self.times[0])
+            recording.set_time("step", sequence=self.steps[0])
+            recording.log(entity, self.archetype.from_fields(
+                **{name: values[0] for name, values in self.fields.items()}))
+        elif rows:
             data = {name: np.concatenate(values) for name, values in self.fields.items()}
             recording.send_columns(
                 entity,
@@ -214,8 +222,10 @@ class SwarmLogger:
         The run; gives the domain, the true flow, the basis and the graph.
     focus_agent : int
         The agent whose estimate and error map are shown.
-    trail : int
-        Frames of trajectory kept behind each agent.
+    trail_seconds : float
+        Simulated seconds of trajectory drawn behind each agent.
+    trail_points : int
+        Points per trail (the trail is sampled every ``trail_seconds / trail_points``).
     map_every : float
         Simulated seconds between refreshes of the estimated flow and the error map.
     batch : int
@@ -230,9 +240,10 @@ class SwarmLogger:
         scenario: Scenario,
         focus_agent: int,
         *,
-        trail: int = 40,
+        trail_seconds: float = 10.0,
+        trail_points: int = 50,
         map_every: float = 1.0,
-        batch: int = 64,
+        batch: int = 256,
         arrow_grid: int = 11,
     ) -> None:
         params = scenario.params
@@ -245,12 +256,12 @@ class SwarmLogger:
         self.height = float(scenario.config["domain"]["height"])
         self.width = float(scenario.config["domain"]["width"])
         self.radius = 1.0 / abs(params.omega0)
-        self.trail: deque[np.ndarray] = deque(maxlen=max(2, trail))
+        self.trail: deque[tuple[float, np.ndarray]] = deque(maxlen=max(2, trail_points))
+        self.trail_seconds = float(trail_seconds)
         self.map_every = float(map_every)
         self.batch = max(1, int(batch))
         self.arrows = FlowGrid.build(params.basis, scenario.flow, arrow_grid)
         self.grid = FlowGrid.build(params.basis, scenario.flow, scenario.config["output"]["grid"])
-        self.truth_coefficients = scenario.flow.coefficients if scenario.flow.in_span else None
         self.edges = _undirected_edges(scenario.graph.in_neighbours)
         self.colours = agent_colours(self.agents)
         self._columns: dict[str, _Columns] = {}
@@ -349,32 +360,9 @@ class SwarmLogger:
 
     def log(self, frame: Frame) -> None:
         """Log one frame (buffered: sent every ``batch`` frames and by :meth:`flush`)."""
-        flow = self.scenario.flow
         t, step = float(frame.t), int(frame.step)
-        positions = np.asarray(frame.positions, dtype=complex).copy()
-        headings = np.asarray(frame.headings, dtype=float)
-        local_flow = flow.velocity(positions)
-        centres = frame.centres
-        if centres is None:
-            _, unit = course(headings, local_flow)
-            centres = circle_centre(positions, unit, self.scenario.params.omega0)
-        points = self.xy(positions)
-        self._row(AGENTS, rr.Points2D, t, step, positions=points)
-        self._row(HEADINGS, rr.Arrows2D, t, step, origins=points,
-                  vectors=self.uv(0.35 * np.exp(1j * headings)))
-        self._row(VELOCITY, rr.Arrows2D, t, step, origins=points,
-                  vectors=self.uv(0.35 * (np.exp(1j * headings) + local_flow)))
-        self.trail.append(points)
-        history = list(self.trail)
-        history = [history[0]] * (self.trail.maxlen - len(history)) + history
-        self._row(TRAILS, rr.LineStrips2D, t, step,
-                  strips=np.ascontiguousarray(np.stack(history, axis=1)))
-        centres = np.asarray(centres, dtype=complex)
-        self._row(CENTRES, rr.Points2D, t, step, positions=self.xy(centres))
-        circle = centres.mean() + self.radius * np.exp(1j * np.linspace(0, 2 * np.pi, 65))
-        self._row(TARGET, rr.LineStrips2D, t, step, strips=self.xy(circle)[None])
-        if len(self.edges):
-            self._row(GRAPH, rr.LineStrips2D, t, step, strips=points[self.edges])
+        if frame.positions is not None:
+            self._log_swarm(frame, t, step)
         et = t if frame.estimate_t is None else float(frame.estimate_t)
         es = step if frame.estimate_step is None else int(frame.estimate_step)
         if frame.agent_centres is not None:
@@ -391,6 +379,46 @@ class SwarmLogger:
         self._pending += 1
         if self._pending >= self.batch:
             self.send()
+
+    def _log_swarm(self, frame: Frame, t: float, step: int) -> None:
+        """The true state: agents, headings, velocities, trails, centres, graph."""
+        flow = self.scenario.flow
+        positions = np.asarray(frame.positions, dtype=complex).copy()
+        headings = np.asarray(frame.headings, dtype=float)
+        local_flow = flow.velocity(positions)
+        centres = frame.centres
+        if centres is None:
+            _, unit = course(headings, local_flow)
+            centres = circle_centre(positions, unit, self.scenario.params.omega0)
+        points = self.xy(positions)
+        self._row(AGENTS, rr.Points2D, t, step, positions=points)
+        self._row(HEADINGS, rr.Arrows2D, t, step, origins=points,
+                  vectors=self.uv(0.35 * np.exp(1j * headings)))
+        self._row(VELOCITY, rr.Arrows2D, t, step, origins=points,
+                  vectors=self.uv(0.35 * (np.exp(1j * headings) + local_flow)))
+        self._row(TRAILS, rr.LineStrips2D, t, step, strips=self._trail(t, points))
+        centres = np.asarray(centres, dtype=complex)
+        self._row(CENTRES, rr.Points2D, t, step, positions=self.xy(centres))
+        circle = centres.mean() + self.radius * np.exp(1j * np.linspace(0, 2 * np.pi, 65))
+        self._row(TARGET, rr.LineStrips2D, t, step, strips=self.xy(circle)[None])
+        if len(self.edges):
+            self._row(GRAPH, rr.LineStrips2D, t, step, strips=points[self.edges])
+
+    def _trail(self, t: float, points: np.ndarray) -> np.ndarray:
+        """``(N, trail_points + 1, 2)`` strips: the sampled past and the current point."""
+        trail = self.trail
+        if trail and trail[-1][0] > t:  # time went back: start afresh
+            trail.clear()
+        while trail and trail[0][0] < t - self.trail_seconds:
+            trail.popleft()
+        spacing = self.trail_seconds / trail.maxlen
+        if not trail or t - trail[-1][0] >= spacing - 1e-9:
+            trail.append((t, points))
+        history = [p for _, p in trail]
+        if trail[-1][0] != t:
+            history.append(points)
+        history = [history[0]] * (trail.maxlen + 1 - len(history)) + history
+        return np.ascontiguousarray(np.stack(history, axis=1))
 
     def _log_metrics(self, metrics: Mapping[str, Any], t: float, step: int, et: float,
                      es: int) -> None:
@@ -435,14 +463,20 @@ class SwarmLogger:
         focus = estimates[self.focus]
         if np.all(np.isfinite(focus)):
             rec.log(ESTIMATE_FOCUS, rr.Arrows2D.from_fields(
-                vectors=self.uv(self.arrows.estimate(focus))))
-            percent = self.grid.percent_error(focus)
-            rec.log(ERROR_MAP, rr.Image(colourize(percent[::-1]), color_model="RGB"))
+                vectors=self.uv(on_grid(self.arrows, focus))))
+            rec.log(ERROR_MAP, rr.Image(colourize(np.ascontiguousarray(
+                percent_error(self.grid, focus)[::-1])), color_model="RGB"))
         heard = np.all(np.isfinite(estimates), axis=1)
         if heard.any():
             mean = estimates[heard].mean(axis=0)
             rec.log(ESTIMATE_MEAN, rr.Arrows2D.from_fields(
-                vectors=self.uv(self.arrows.estimate(mean))))
+                vectors=self.uv(on_grid(self.arrows, mean))))
+
+    def note(self, text: str, t: float | None = None) -> None:
+        """A line in the ``log/events`` text log (at ``t``, or the last frame's time)."""
+        if t is not None:
+            self.recording.set_time("sim_time", duration=t)
+        self.recording.log(EVENTS, rr.TextLog(text, level=rr.TextLogLevel.WARN))
 
     def send(self) -> int:
         """Send the buffered rows as columns; returns the number of rows sent."""
@@ -455,6 +489,25 @@ class SwarmLogger:
         """Send what is buffered and wait until the sink has it."""
         self.send()
         self.recording.flush()
+
+
+def on_grid(grid: FlowGrid, coefficients: np.ndarray) -> np.ndarray:
+    """``fhat`` on the grid points for coefficients ``(..., l)``.
+
+    The same values as :meth:`FlowGrid.estimate`, by ``einsum``: these
+    products are small, and a threaded BLAS burns more CPU on them than it
+    saves, which a viewer sharing the machine with the swarm should not do.
+    """
+    return np.einsum("pj,...j->...p", grid.psi, coefficients)
+
+
+def percent_error(grid: FlowGrid, coefficients: np.ndarray) -> np.ndarray:
+    """``100 |fhat - f| / |f|`` on the grid, shaped ``(y, x)``; NaN where ``f = 0``."""
+    speed = np.abs(grid.truth)
+    error = np.abs(on_grid(grid, coefficients) - grid.truth)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        percent = np.where(speed > 0, 100.0 * error / speed, np.nan)
+    return percent.reshape(grid.shape)
 
 
 def _undirected_edges(in_neighbours) -> np.ndarray:
