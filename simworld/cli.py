@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = commands.add_parser("bench", help="print speed and memory figures")
     bench.add_argument(
-        "target", choices=["engine", "runtime", "faults"], help="what to measure"
+        "target", choices=["engine", "runtime", "faults", "viz"], help="what to measure"
     )
     bench.add_argument(
         "--repeat", type=int, default=3, help="timed runs per case; the best is shown"
@@ -189,6 +189,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from simworld.bench import bench_engine
 
         report = bench_engine(repeat=args.repeat, quick=args.quick)
+    elif args.target == "viz":
+        from simworld.bench_viz import bench_viz
+
+        report = bench_viz(quick=args.quick)
     elif args.target == "runtime":
         from simworld.bench_runtime import bench_runtime
 

@@ -1,0 +1,25 @@
+"""The benchmark command runs and prints what it promises (figures are not judged here)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+from tests.helpers import environment, flowswarm
+
+
+def test_bench_engine_quick_prints_every_figure():
+    result = subprocess.run(
+        flowswarm("bench", "engine", "--quick", "--repeat", "1"),
+        env=environment(), capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout)
+    for preset in ("fig2", "fig3"):
+        case = report["cases"][preset]
+        for kernel in ("messages", "operator"):
+            assert case[kernel]["steps_per_s"] > 0
+            assert case[kernel]["us_per_agent_step"] > 0
+        assert case["straightforward"]["cpu_s_per_step"] > 0
+        assert case["peak_traced_memory_mib"] > 0
+        assert case["speedup_vs_straightforward"]["messages"] > 0
