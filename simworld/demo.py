@@ -72,11 +72,17 @@ class Child:
         return " | ".join(text[-lines:])
 
 
-def _spawn(name: str, argv: list[str], log: Path) -> Child:
+def _lowest_priority_dying_with_parent() -> None:  # the viewer: the swarm comes first
+    _die_with_parent()
+    os.nice(19)
+
+
+def _spawn(name: str, argv: list[str], log: Path, background: bool = False) -> Child:
     handle = open(log, "ab")  # noqa: SIM115 - the child owns it until it exits
     process = subprocess.Popen(
         argv, stdin=subprocess.DEVNULL, stdout=handle, stderr=subprocess.STDOUT,
-        preexec_fn=_die_with_parent, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        preexec_fn=_lowest_priority_dying_with_parent if background else _die_with_parent,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     handle.close()
     return Child(name, process, log, argv)
@@ -145,11 +151,12 @@ def run_demo(
                 python, "-m", "simworld.cli", "viz", "--scenario", str(run_file), "--out", str(out),
                 "--listen", f"tcp/{host}:0", "--connect", listen, "--rerun", mode,
                 *([target] if target else []),
-            ], out / "viz.log")
+            ], out / "viz.log", background=True)
             children.append(viewer)
             where = target if mode == "save" else mode
             print(f"flowswarm demo: Rerun viewer peer started ({mode}: {where}); "
-                  f"its log is {out / 'viz.log'}", file=sys.stderr)
+                  f"its log is {out / 'viz.log'} (it runs at the lowest CPU priority and drops "
+                  "frames rather than slow the swarm)", file=sys.stderr)
         status, reason = _follow(config, children, listen, progress, lambda: interrupted)
         if viewer is not None:
             try:  # it stops by itself when the world says stop

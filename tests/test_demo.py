@@ -6,6 +6,7 @@ import signal
 import subprocess
 import time
 
+import numpy as np
 import pytest
 
 from tests.helpers import children_of, environment, flowswarm, kill_tree, wait_gone
@@ -103,3 +104,28 @@ def test_agent_refuses_an_id_outside_the_swarm():
     )
     assert result.returncode == 2
     assert "--id must be in [0, 11], got 12" in result.stderr
+
+
+def test_a_crashed_agent_is_restarted_and_rejoins(tmp_path):
+    """faults.crashes: the launcher kills agent 2 at t=3 s and starts it again at t=5 s;
+    the others stop waiting for it while it is gone, the run completes, and the
+    restarted agent's estimate comes back towards the others'."""
+    result = subprocess.run(
+        flowswarm("demo", "--rerun", "off", "--agents", "6", "--duration", "20", "--quiet",
+                  "--out", str(tmp_path / "run"), "--set",
+                  "faults.crashes=[{agent = 2, at = 3.0, restart = 5.0}]"),
+        env=environment(), capture_output=True, text=True, timeout=180,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "killed agent 2 at t=3" in result.stderr
+    assert "restarted agent 2 at t=5" in result.stderr
+    world_log = (tmp_path / "run" / "world.log").read_text()
+    assert "agent 2 is gone" in world_log and "agent 2 joined again" in world_log
+    assert "neighbour 2 restarted" in (tmp_path / "run" / "agent-1.log").read_text()
+    assert "joins the run at step" in (tmp_path / "run" / "agent-2.log").read_text()
+    series = np.load(tmp_path / "run" / "timeseries.npz")
+    t, estimates = series["t"], series["estimates"]
+    others = np.delete(estimates, 2, axis=1).mean(axis=1)
+    distance = np.sqrt(np.mean(np.abs(estimates[:, 2] - others) ** 2, axis=1))
+    after = t > 5.5
+    assert distance[-1] < 0.35 * distance[after].max()
