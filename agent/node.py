@@ -48,6 +48,7 @@ from agent.transport import (
     Endpoints,
     Inbox,
     Outbox,
+    Rejections,
     add_endpoint_options,
     endpoints_from_args,
     for_run,
@@ -109,7 +110,7 @@ class AgentNode:
         self.baselined: set[int] = set()
         self.joined_late = False
         self.heard_step: dict[int, int] = {}
-        self._reported: dict[str, float] = {}
+        self._reject = Rejections(self.counters, log, f"agent {self.agent_id}")
         faults = self.plan.faults
         self.edge_links = {
             dst: LinkState(faults.edge_faults(self.agent_id, dst), faults.seed,
@@ -190,15 +191,6 @@ class AgentNode:
         if src in slot:
             self.counters["duplicate"] += 1
         slot[src] = value
-
-    def _reject(self, reason: str, detail: str) -> None:
-        self.counters["rejected"] += 1
-        self.counters[f"rejected_{reason}"] += 1
-        now = time.monotonic()
-        if now - self._reported.get(reason, -1e9) > 10.0:
-            self._reported[reason] = now
-            log.warning("agent %d rejected a message (%s); counted, logged at most every 10 s",
-                        self.agent_id, detail)
 
     def pump(self, until: float, done, current_step: int) -> bool:
         """Handle incoming samples until ``done()`` or the monotonic deadline ``until``."""

@@ -246,6 +246,28 @@ class Inbox:
             return items
 
 
+class Rejections:
+    """Counts refused messages by reason and logs each reason at most every ``interval`` s.
+
+    A flood of bad messages then costs a counter increment each, not a log line each.
+    """
+
+    def __init__(self, counters, logger, who: str, interval: float = 10.0) -> None:
+        self.counters, self.logger, self.who, self.interval = counters, logger, who, interval
+        self._reported: dict[str, float] = {}
+
+    def __call__(self, reason: str, detail: str) -> None:
+        self.counters["rejected"] += 1
+        self.counters[f"rejected_{reason}"] += 1
+        now = time.monotonic()
+        if now - self._reported.get(reason, -1e9) > self.interval:
+            self._reported[reason] = now
+            self.logger.warning(
+                "%s rejected a message (%s); counted, logged at most every %.0f s",
+                self.who, detail, self.interval,
+            )
+
+
 class Outbox:
     """Messages held back by injected delay, put when due (see :mod:`agent.faults`).
 

@@ -34,7 +34,14 @@ from agent.keys import Keys, default_prefix
 from agent.plan import plan_swarm
 from agent.runconfig import RunConfig, dump
 from agent.step import begin_step, initial_state
-from agent.transport import Endpoints, Inbox, Outbox, open_session, publisher_options
+from agent.transport import (
+    Endpoints,
+    Inbox,
+    Outbox,
+    Rejections,
+    open_session,
+    publisher_options,
+)
 from simworld.engine import CentralizedFilter, Recorder, _summary, focus_agent
 from simworld.outputs import write_summary, write_timeseries
 from simworld.progress import ProgressLine
@@ -81,7 +88,7 @@ class WorldNode:
         self.current_step = 0
         self.running = False
         self.latest_states: dict[int, dict] = {}
-        self._reported: dict[str, float] = {}
+        self._reject = Rejections(self.counters, log, "world")
 
     def handle(self, key: str, payload: bytes) -> None:
         parsed = self.keys.parse(key)
@@ -133,15 +140,6 @@ class WorldNode:
                 log.warning("agent %d %s", parsed[1][0],
                             "joined again" if alive else "is gone (liveliness token dropped)")
                 self.counters["agent_rejoined" if alive else "agent_lost"] += 1
-
-    def _reject(self, reason: str, detail: str) -> None:
-        self.counters["rejected"] += 1
-        self.counters[f"rejected_{reason}"] += 1
-        now = time.monotonic()
-        if now - self._reported.get(reason, -1e9) > 10.0:
-            self._reported[reason] = now
-            log.warning("world rejected a message (%s); counted, logged at most every 10 s",
-                        detail)
 
     def pump(self, until: float, done) -> bool:
         while True:
