@@ -154,6 +154,8 @@ def run_demo(
             ], out / "viz.log", background=True)
             children.append(viewer)
             where = target if mode == "save" else mode
+            if mode == "serve":
+                where = _viewer_url(target) or f"see {out / 'viz.log'} for the URL"
             print(f"flowswarm demo: Rerun viewer peer started ({mode}: {where}); "
                   f"its log is {out / 'viz.log'} (it runs at the lowest CPU priority and drops "
                   "frames rather than slow the swarm)", file=sys.stderr)
@@ -233,6 +235,19 @@ def _follow(config, children, listen, progress, interrupted) -> tuple[int, str]:
                 line(message["step"], steps, {"t": message["t"], "spread": spread,
                                               "radius": 1.0 / abs(omega0)})
         subscriber.undeclare()
+
+
+def _viewer_url(target: str | None) -> str | None:
+    """The web viewer's URL for ``--rerun serve [GRPC[:WEB]]`` when both ports are fixed."""
+    from viz.sinks import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT
+
+    grpc, web = DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT
+    if target:
+        first, _, second = target.partition(":")
+        grpc, web = int(first), int(second) if second else DEFAULT_WEB_PORT
+    if not grpc or not web:
+        return None
+    return f"http://127.0.0.1:{web}/?url=rerun%2Bhttp://127.0.0.1:{grpc}/proxy"
 
 
 def _carry_out_crashes(crashes: list, children: list[Child], sim_time: float) -> None:
