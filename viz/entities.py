@@ -23,7 +23,8 @@ the in-process engine (:func:`viz.cli.engine_observer`) or from Zenoh
     metrics/center_spread, metrics/radius_error, metrics/consensus_disagreement,
     metrics/estimate_gap                  Scalars
     network/<counter>                     Scalars       per agent: sent, received, late, missing,
-                                                        rejected, dropped (live runs)
+                                                        rejected, dropped, injected_loss,
+                                                        injected_delay (live runs)
     network/total                         Scalars       sums of sent, late, missing, rejected
     log/events                            TextLog       what the viewer noticed (live runs)
 
@@ -70,7 +71,10 @@ COEF_RMSE = "metrics/coef_rmse"
 FLOW_RMSE = "metrics/flow_rmse"
 SCALAR_METRICS = ("center_spread", "radius_error", "consensus_disagreement", "estimate_gap")
 #: Agent counters shown under ``network/`` (from the agents' state messages).
-COUNTERS = ("sent", "received", "late", "missing", "rejected", "dropped")
+COUNTERS = (
+    "sent", "received", "late", "missing", "rejected", "dropped", "injected_loss",
+    "injected_delay",
+)
 NETWORK_TOTAL = "network/total"
 TOTAL_COUNTERS = ("sent", "late", "missing", "rejected")
 
