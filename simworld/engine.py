@@ -366,19 +366,20 @@ def run(
         if step < steps:
             truth.advance(commands)
     elapsed = time.perf_counter() - started
-    summary = _summary(scenario, recorder, agents, elapsed)
+    summary = build_summary(scenario, recorder, agents, elapsed)
     summary["consensus"] = params.consensus
     if lossy is not None and plan.faults.active:
         summary["injected"] = lossy.injected()
     return RunResult(summary=summary, series=recorder.series())
 
 
-def _summary(scenario: Scenario, recorder: Recorder, agents, elapsed: float) -> dict:
+def build_summary(scenario: Scenario, recorder: Recorder, agents, elapsed: float) -> dict:
+    """``summary.json`` (DESIGN.md, Outputs) from a run's recorder; also used by the world."""
     from agent import __version__
 
     config = scenario.config
     rows = recorder.rows
-    final = {name: _jsonable(recorder_last(rows, name)) for name in metrics.SERIES}
+    final = {name: _jsonable(rows[name][-1]) for name in metrics.SERIES}
     if recorder.truth_coefficients is None:
         final["coef_rmse"] = None
         final["coef_rmse_centralized"] = None
@@ -405,10 +406,6 @@ def _summary(scenario: Scenario, recorder: Recorder, agents, elapsed: float) -> 
         "wall_time_s": elapsed,
         "config": dict(config),
     }
-
-
-def recorder_last(rows: dict[str, list], name: str):
-    return rows[name][-1]
 
 
 def _ratios(final: dict) -> dict:

@@ -42,7 +42,7 @@ from agent.transport import (
     open_session,
     publisher_options,
 )
-from simworld.engine import CentralizedFilter, Recorder, _summary, focus_agent
+from simworld.engine import CentralizedFilter, Recorder, build_summary, focus_agent
 from simworld.outputs import write_summary, write_timeseries
 from simworld.progress import ProgressLine
 from simworld.scenario import Scenario, build_scenario
@@ -360,7 +360,7 @@ def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int, fi
         if step in map_steps:
             recorder.record_map(snap.t, agents, centralized)
     failures = SimpleNamespace(solve_failures=np.zeros(1, np.int64))
-    summary = _summary(scenario, recorder, failures, elapsed)
+    summary = build_summary(scenario, recorder, failures, elapsed)
     summary["mode"] = "distributed"
     summary["clock"] = scenario.config["runtime"]["clock"]
     totals: Counter = Counter()

@@ -56,9 +56,9 @@ def test_hostile_peer_cannot_crash_hang_or_poison_the_swarm(tmp_path):
     port = free_port()
     run_id = f"hostile-{port}"
     listen = f"tcp/127.0.0.1:{port}"
-    args = ["--agents", "6", "--duration", "4", "--set", "topology.offsets=[-1, 1]",
+    args = ["--agents", "6", "--duration", "10", "--set", "topology.offsets=[-1, 1]",
             "--set", f"runtime.run_id={run_id}"]
-    config = load("fig2", [a for a in args[4:] if a != "--set"], agents=6, duration=4.0)
+    config = load("fig2", [a for a in args[4:] if a != "--set"], agents=6, duration=10.0)
     channels = plan_swarm(config).params.channels
     keys = Keys(f"flowswarm/{run_id}")
     process = subprocess.Popen(
@@ -72,6 +72,10 @@ def test_hostile_peer_cannot_crash_hang_or_poison_the_swarm(tmp_path):
     def attacker() -> None:
         time.sleep(0.5)
         with open_session(Endpoints(connect=(listen,))) as session:
+            # attack once connected to the world and every agent (gossip completes the mesh)
+            deadline = time.monotonic() + 30
+            while len(list(session.info.peers_zid())) < 7 and time.monotonic() < deadline:
+                time.sleep(0.05)
             publishers: dict[str, object] = {}
             while not stop.is_set():
                 for key, payload in _attacks(keys, channels):
