@@ -239,7 +239,9 @@ def run_world(
                     ), fix_links[k].decide())
                 previous = (position, heading)
                 observer = begin_step(params, observer, step, position, heading)
-                centralized.update(observer.tau0)
+                # the centralized filter takes the measurements the swarm can take: none
+                # from an agent that is down (multiplying by 1.0 changes nothing)
+                centralized.update(observer.tau0 * node.live_agents()[:, None])
                 snapshot = None
                 if step % every == 0 or step == steps:
                     # made before waiting, so that states arriving meanwhile find it
