@@ -323,7 +323,7 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: interrupted.set())
 
-    with open_session(endpoints) as session:
+    def declare(session):
         subscribers = [session.declare_subscriber(keys.fix(agent_id), node.inbox.callback),
                        session.declare_subscriber(keys.control, node.inbox.callback)]
         # one subscriber for all in-edges: one callback thread, not one per neighbour;
@@ -336,25 +336,38 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
             keys.alive_role("agent"), node.inbox.liveliness_callback, history=True
         ))
         options = publisher_options(runtime["clock"])
-        edge_publishers = {
+        edges = {
             dst: session.declare_publisher(keys.edge(agent_id, dst), **options)
             for dst in node.out_neighbours
         }
-        command_publisher = session.declare_publisher(keys.command(agent_id), **options)
+        command = session.declare_publisher(keys.command(agent_id), **options)
         # the world's metrics need every state: never drop one
-        state_publisher = session.declare_publisher(
-            keys.state(agent_id), **publisher_options("lockstep")
-        )
-        # do not announce ourselves before every route exists, or the first
-        # messages of a lockstep run would be lost
-        deadline = time.monotonic() + float(runtime["join_timeout"])
-        for publisher in (*edge_publishers.values(), command_publisher):
-            while not publisher.matching_status.matching:
-                if time.monotonic() > deadline or interrupted.is_set():
-                    log.error("agent %d: no subscriber for %s after %.0f s", agent_id,
-                              publisher.key_expr, runtime["join_timeout"])
-                    return 3
-                time.sleep(0.01)
+        state = session.declare_publisher(keys.state(agent_id), **publisher_options("lockstep"))
+        return subscribers, edges, command, state
+
+    # do not announce ourselves before every route exists, or the first messages of a
+    # lockstep run would be lost. A link that gossip failed to open (seen with
+    # authentication, when two peers dial each other at once) is not retried by Zenoh,
+    # so after a while the session is opened again
+    join_deadline = time.monotonic() + float(runtime["join_timeout"])
+    retry_after = min(5.0, float(runtime["join_timeout"]) / 2)
+    while True:
+        session = open_session(endpoints)
+        subscribers, edge_publishers, command_publisher, state_publisher = declare(session)
+        attempt_deadline = min(join_deadline, time.monotonic() + retry_after)
+        unmatched = [p for p in (*edge_publishers.values(), command_publisher)
+                     if not _wait_matching(p, attempt_deadline, interrupted)]
+        if not unmatched:
+            break
+        session.close()
+        if time.monotonic() >= join_deadline or interrupted.is_set():
+            log.error("agent %d: no subscriber for %s after %.0f s", agent_id,
+                      ", ".join(str(p.key_expr) for p in unmatched), runtime["join_timeout"])
+            return 3
+        log.warning("agent %d: no route yet to %s; opening the session again", agent_id,
+                    ", ".join(str(p.key_expr) for p in unmatched))
+        node.inbox.drain()
+    with session:
         token = session.liveliness().declare_token(keys.alive("agent", agent_id))
         log.info("agent %d ready: in %s, out %s", agent_id, node.in_neighbours,
                  node.out_neighbours)
@@ -445,6 +458,15 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
         for subscriber in subscribers:
             subscriber.undeclare()
     return 0 if node.stop_reason is not None else 130
+
+
+def _wait_matching(publisher, deadline: float, interrupted: threading.Event) -> bool:
+    """Wait until ``publisher`` has a matching subscriber; ``False`` at the deadline."""
+    while not publisher.matching_status.matching:
+        if time.monotonic() > deadline or interrupted.is_set():
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def _publish_state(publisher, node: AgentNode, state: AgentState, step: int, final: bool) -> None:
