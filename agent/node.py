@@ -110,6 +110,8 @@ class AgentNode:
         self.baselined: set[int] = set()
         self.joined_late = False
         self.heard_step: dict[int, int] = {}
+        self._live: set[int] = set()
+        self._live_generation = -1
         self._reject = Rejections(self.counters, log, f"agent {self.agent_id}")
         faults = self.plan.faults
         self.edge_links = {
@@ -237,12 +239,17 @@ class AgentNode:
 
     @property
     def live_neighbours(self) -> set[int]:
-        alive = set()
-        for key in self.inbox.alive():
-            parsed = self.keys.parse(key)
-            if parsed is not None and parsed[0] == "alive":
-                alive.add(parsed[1][0])
-        return alive & set(self.in_neighbours)
+        """In-neighbours holding a liveliness token (re-parsed only when tokens change)."""
+        generation = self.inbox.generation
+        if generation != self._live_generation:
+            alive = set()
+            for key in self.inbox.alive():
+                parsed = self.keys.parse(key)
+                if parsed is not None and parsed[0] == "alive":
+                    alive.add(parsed[1][0])
+            self._live = alive & set(self.in_neighbours)
+            self._live_generation = generation
+        return self._live
 
     def running_sums(
         self, step: int, rnd: int, state: AgentState

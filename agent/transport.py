@@ -192,6 +192,7 @@ class Inbox:
         self._ready = threading.Condition(threading.Lock())
         self._alive = set()
         self._changes = []
+        self.generation = 0  # bumped at every liveliness change, for callers' caches
 
     def liveliness_callback(self, sample) -> None:
         """A liveliness subscriber callback: track which tokens exist, wake the loop."""
@@ -207,6 +208,7 @@ class Inbox:
             else:
                 self._alive.add(key)
             self._changes.append((key, not gone))
+            self.generation += 1
             self._ready.notify()
 
     def alive(self) -> set[str]:

@@ -75,3 +75,12 @@ def kill_tree(process: subprocess.Popen) -> None:
         except ProcessLookupError:
             pass
     process.wait(10)
+
+
+def finish(process: subprocess.Popen, timeout: float, what: str) -> tuple[str, str]:
+    """``communicate`` with a bound; on timeout kill the whole tree and fail."""
+    try:
+        return process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        kill_tree(process)
+        raise AssertionError(f"{what} did not finish within {timeout:.0f} s") from None

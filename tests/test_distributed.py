@@ -22,7 +22,7 @@ from agent.keys import Keys
 from agent.plan import plan_swarm
 from agent.runconfig import load
 from agent.transport import Endpoints, Inbox, open_session
-from tests.helpers import environment, flowswarm, free_port, kill_tree
+from tests.helpers import environment, finish, flowswarm, free_port
 
 AGENTS = 6
 DURATION = 4.0
@@ -65,10 +65,7 @@ def distributed_run(tmp_path_factory):
     thread = threading.Thread(target=listener, daemon=True)
     thread.start()
     try:
-        stdout, stderr = process.communicate(timeout=240)
-    except subprocess.TimeoutExpired:
-        kill_tree(process)
-        pytest.fail("the distributed run did not finish within 240 s")
+        stdout, stderr = finish(process, 240, "the distributed run")
     finally:
         stop.set()
         thread.join(15)

@@ -17,7 +17,7 @@ from agent.keys import Keys
 from agent.plan import plan_swarm
 from agent.runconfig import load
 from agent.transport import Endpoints, open_session
-from tests.helpers import environment, flowswarm, free_port, kill_tree
+from tests.helpers import environment, finish, flowswarm, free_port
 
 
 def _attacks(keys: Keys, channels: int) -> list[tuple[str, bytes]]:
@@ -90,10 +90,7 @@ def test_hostile_peer_cannot_crash_hang_or_poison_the_swarm(tmp_path):
     thread = threading.Thread(target=attacker, daemon=True)
     thread.start()
     try:
-        _, stderr = process.communicate(timeout=240)
-    except subprocess.TimeoutExpired:
-        kill_tree(process)
-        raise AssertionError("the swarm hung under attack") from None
+        _, stderr = finish(process, 240, "the swarm under attack")
     finally:
         stop.set()
         thread.join(10)
