@@ -87,10 +87,6 @@ class Keys:
     def all_states(self) -> str:
         return f"{self.prefix}/agent/*/state"
 
-    @property
-    def all_edges(self) -> str:
-        return f"{self.prefix}/edge/*/*"
-
     def edges_to(self, destination: int) -> str:
         """Every edge key into ``destination`` (senders are checked on receipt)."""
         return f"{self.prefix}/edge/*/{destination}"
@@ -130,6 +126,16 @@ class Keys:
         except ValueError:
             return None
         return None
+
+
+    def alive_index(self, key: str) -> int | None:
+        """The index in a liveliness token's key, ``None`` if ``key`` is not one."""
+        parsed = self.parse(key)
+        return parsed[1][0] if parsed is not None and parsed[0] == "alive" else None
+
+    def alive_indices(self, keys) -> set[int]:
+        """Indices of the liveliness tokens among ``keys``."""
+        return {i for i in map(self.alive_index, keys) if i is not None}
 
 
 def _index(text: str) -> int:

@@ -213,10 +213,9 @@ class AgentNode:
     def note_liveliness(self) -> None:
         """Log neighbours that died or came back (liveliness tokens)."""
         for key, alive in self.inbox.liveliness_changes():
-            parsed = self.keys.parse(key)
-            if parsed is None or parsed[0] != "alive":
+            neighbour = self.keys.alive_index(key)
+            if neighbour is None:
                 continue
-            neighbour = parsed[1][0]
             if neighbour in self.in_neighbours or neighbour in self.out_neighbours:
                 if alive and neighbour not in self.seen_alive:
                     self.seen_alive.add(neighbour)
@@ -242,12 +241,7 @@ class AgentNode:
         """In-neighbours holding a liveliness token (re-parsed only when tokens change)."""
         generation = self.inbox.generation
         if generation != self._live_generation:
-            alive = set()
-            for key in self.inbox.alive():
-                parsed = self.keys.parse(key)
-                if parsed is not None and parsed[0] == "alive":
-                    alive.add(parsed[1][0])
-            self._live = alive & set(self.in_neighbours)
+            self._live = self.keys.alive_indices(self.inbox.alive()) & set(self.in_neighbours)
             self._live_generation = generation
         return self._live
 

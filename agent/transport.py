@@ -306,6 +306,3 @@ class Outbox:
         due = self.next_due()
         horizon = until if due is None else min(until, due)
         return max(0.0, horizon - time.monotonic())
-
-    def __len__(self) -> int:
-        return len(self._heap)

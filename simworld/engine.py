@@ -52,7 +52,6 @@ class NeighbourSums:
 
     def __init__(self, graph: Digraph) -> None:
         width = max(len(nbrs) for nbrs in graph.in_neighbours)
-        self.agents = graph.n
         self.degree = np.array([len(nbrs) for nbrs in graph.in_neighbours], dtype=float)
         self.regular = bool(np.all(self.degree == width))
         index = np.full((graph.n, width), graph.n, dtype=np.intp)

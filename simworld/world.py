@@ -127,17 +127,15 @@ class WorldNode:
     def live_agents(self) -> np.ndarray:
         """Which agents hold a liveliness token now (bool per agent)."""
         live = np.zeros(self.scenario.params.agents, dtype=bool)
-        for key in self.inbox.alive():
-            parsed = self.keys.parse(key)
-            if parsed is not None and parsed[0] == "alive" and parsed[1][0] < len(live):
-                live[parsed[1][0]] = True
+        indices = [i for i in self.keys.alive_indices(self.inbox.alive()) if i < len(live)]
+        live[indices] = True
         return live
 
     def note_liveliness(self) -> None:
         for key, alive in self.inbox.liveliness_changes():
-            parsed = self.keys.parse(key)
-            if parsed is not None and parsed[0] == "alive" and self.running:
-                log.warning("agent %d %s", parsed[1][0],
+            agent = self.keys.alive_index(key)
+            if agent is not None and self.running:
+                log.warning("agent %d %s", agent,
                             "joined again" if alive else "is gone (liveliness token dropped)")
                 self.counters["agent_rejoined" if alive else "agent_lost"] += 1
 
@@ -154,15 +152,13 @@ class WorldNode:
 
 
 def _alive_agents(session, keys: Keys) -> set[int]:
-    alive = set()
+    found = []
     for reply in session.liveliness().get(keys.alive_role("agent"), timeout=2.0):
         try:
-            parsed = keys.parse(str(reply.ok.key_expr))
-        except Exception:
+            found.append(str(reply.ok.key_expr))
+        except Exception:  # an error reply has no key
             continue
-        if parsed is not None and parsed[0] == "alive":
-            alive.add(parsed[1][0])
-    return alive
+    return keys.alive_indices(found)
 
 
 def run_world(
