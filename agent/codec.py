@@ -31,6 +31,7 @@ is one of :data:`REASONS`, for counting; it never yields a partial message.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -115,7 +116,7 @@ def _float(message: dict, name: str, bound: float = 1e12) -> float:
     if not isinstance(value, int | float) or isinstance(value, bool):
         raise _fail("field", f"{name} must be a number, got {type(value).__name__}")
     value = float(value)
-    if not np.isfinite(value) or abs(value) > bound:
+    if not math.isfinite(value) or abs(value) > bound:
         raise _fail("nonfinite", f"{name} = {value!r} is not finite or exceeds {bound:g}")
     return value
 
@@ -129,7 +130,7 @@ def _complex(message: dict, name: str, bound: float = 1e12) -> complex:
     ):
         raise _fail("field", f"{name} must be [x, y], got {value!r}"[:200])
     point = complex(float(value[0]), float(value[1]))
-    if not np.isfinite(point) or abs(point) > bound:
+    if not (math.isfinite(point.real) and math.isfinite(point.imag)) or abs(point) > bound:
         raise _fail("nonfinite", f"{name} = {value!r} is not finite or exceeds {bound:g}")
     return point
 
@@ -145,7 +146,7 @@ def _array(
     if not isinstance(value["shape"], list) or tuple(value["shape"]) != shape:
         raise _fail("shape", f"{name} shape must be {list(shape)}, got {value['shape']!r}"[:200])
     data = value["data"]
-    expected = int(np.prod(shape)) * _DTYPES[dtype].itemsize
+    expected = math.prod(shape) * _DTYPES[dtype].itemsize
     if not isinstance(data, bytes) or len(data) != expected:
         raise _fail("shape", f"{name} must carry {expected} bytes")
     array = np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape)

@@ -41,6 +41,7 @@ from agent.step import (
     consensus_round,
     finish_step,
     initial_state,
+    interval_information,
     ratio_give_round,
     ratio_take_round,
 )
@@ -60,6 +61,12 @@ log = logging.getLogger("flowswarm.agent")
 
 #: How many steps ahead of this agent a neighbour's message may be.
 EDGE_WINDOW = 10
+#: Realtime: the share of the world's tick one step's rounds wait for neighbours, in all,
+#: and the share after which no new round starts (the command is due by the next tick).
+ROUND_WAIT_SHARE = 0.7
+ROUND_SHARE = 0.85
+#: Fixes kept for the next step (a realtime agent folds in those it skipped).
+MAX_PENDING_FIXES = 1000
 
 
 @dataclass
@@ -85,7 +92,7 @@ class AgentNode:
     outbox: Outbox = field(default_factory=Outbox)
     counters: Counter = field(default_factory=Counter)
     stop_reason: str | None = None
-    latest_fix: dict | None = None
+    fixes: dict = field(default_factory=dict)  # step -> fix not yet stepped on
     rounds: dict = field(default_factory=dict)
     last_known: dict = field(default_factory=dict)
 
@@ -110,6 +117,7 @@ class AgentNode:
         self.baselined: set[int] = set()
         self.joined_late = False
         self.heard_step: dict[int, int] = {}
+        self.taken: dict[int, tuple[int, int]] = {}  # ratio: (step, round) of the sums taken
         self._live: set[int] = set()
         self._live_generation = -1
         self._reject = Rejections(self.counters, log, f"agent {self.agent_id}")
@@ -154,8 +162,11 @@ class AgentNode:
                 self._reject("not_for_me", f"fix for agent {ids[0]}")
             elif message["step"] <= current_step:
                 self._reject("stale", f"fix for step {message['step']} at step {current_step}")
-            elif self.latest_fix is None or message["step"] > self.latest_fix["step"]:
-                self.latest_fix = message
+            else:
+                if len(self.fixes) >= MAX_PENDING_FIXES:
+                    self.fixes.pop(min(self.fixes))
+                    self.counters["fixes_dropped"] += 1
+                self.fixes[message["step"]] = message
         elif kind == "edge":
             if ids[1] != self.agent_id:
                 self._reject("not_for_me", f"edge to {ids[1]}")
@@ -204,10 +215,40 @@ class AgentNode:
                 return False
             remaining = until - time.monotonic()
             if remaining <= 0:
-                return False
+                # out of time: what already waits may still complete the round
+                self.catch_up(current_step)
+                return done()
             item = self.inbox.get(min(self.outbox.wait_bound(until), 0.5))
             if item is not None:
                 self.handle(item[0], item[1], current_step)
+
+    def catch_up(self, current_step: int) -> None:
+        """Handle every sample already waiting, without waiting for more."""
+        self.outbox.flush()
+        for key, payload in self.inbox.drain():
+            self.handle(key, payload, current_step)
+
+    def take_fixes(self) -> tuple[dict, list[dict]]:
+        """The newest pending fix, and the older ones this agent will not step on."""
+        newest = max(self.fixes)
+        fix = self.fixes.pop(newest)
+        skipped = [self.fixes[step] for step in sorted(self.fixes)]
+        self.fixes.clear()
+        return fix, skipped
+
+    def skipped_information(self, skipped: list[dict]) -> np.ndarray | None:
+        """Information of the intervals of skipped fixes (:func:`interval_information`)."""
+        usable = [fix for fix in skipped if fix["previous_position"] is not None]
+        if not usable:
+            return None
+        self.counters["intervals_folded"] += len(usable)
+        return interval_information(
+            self.plan.params,
+            np.array([fix["previous_position"] for fix in usable]),
+            np.array([fix["position"] for fix in usable]),
+            np.array([fix["previous_heading"] for fix in usable]),
+            np.array([fix["heading"] for fix in usable]),
+        )[None]
 
     # -- one round ------------------------------------------------------------------
     def note_liveliness(self) -> None:
@@ -262,6 +303,7 @@ class AgentNode:
             if src in self.restarted:
                 # its running sums start again from zero
                 self.restarted.discard(src)
+                self.taken.pop(src, None)
                 received[slot], received_weight[slot] = 0.0, 0.0
             value = this_round.get(src) or self.last_known.get(src)
             if value is not None and src not in self.baselined:
@@ -273,8 +315,15 @@ class AgentNode:
         sums, weights = received.copy(), received_weight.copy()
         for slot, src in enumerate(self.in_neighbours):
             value = this_round.get(src) or self.last_known.get(src)
-            if value is not None:
-                sums[slot], weights[slot] = value.tau, value.weight
+            if value is None:
+                continue
+            if (value.step, value.round) < self.taken.get(src, (-1, -1)):
+                # a newer sum of this neighbour was taken already (it ran ahead of us):
+                # going back to an older one would take mass away
+                self.counters["older_sum_ignored"] += 1
+                continue
+            self.taken[src] = (value.step, value.round)
+            sums[slot], weights[slot] = value.tau, value.weight
         state = replace(state, received=received[None], received_weight=received_weight[None])
         return state, sums[None], weights[None]
 
@@ -316,7 +365,7 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
     step_budget = config.dt / float(runtime["speed"])
     round_wait = float(runtime["round_timeout"])
     if realtime:
-        round_wait = min(round_wait, 0.8 * step_budget / params.rounds)
+        round_wait = min(round_wait, ROUND_WAIT_SHARE * step_budget / params.rounds)
     every = config["output"]["metrics_every"]
     steps = config.steps
 
@@ -377,11 +426,13 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
         ratio = params.consensus == "ratio"
         current_step = -1
         while node.stop_reason is None and not interrupted.is_set():
-            if not node.pump(time.monotonic() + 0.5, lambda: node.latest_fix is not None,
-                             current_step):
+            if not node.pump(time.monotonic() + 0.5, lambda: bool(node.fixes), current_step):
                 continue
-            fix = node.latest_fix
-            node.latest_fix = None
+            # whatever queued up meanwhile (a realtime agent that fell behind): take it
+            # all in, so the step below is the newest one and not the oldest waiting
+            node.catch_up(current_step)
+            started = time.monotonic()
+            fix, skipped = node.take_fixes()
             step = fix["step"]
             if current_step < 0:
                 node.joined_late = step > 0
@@ -400,10 +451,17 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
                     heading=np.array([fix["previous_heading"]]),
                 )
             state = begin_step(
-                params, state, step, np.array([fix["position"]]), np.array([fix["heading"]])
+                params, state, step, np.array([fix["position"]]), np.array([fix["heading"]]),
+                extra=node.skipped_information(skipped),
             )
             centres = None
+            # realtime: the command is due before the world's next tick, so the rounds
+            # get a share of the step and those that do not fit are left out (counted)
+            rounds_until = started + ROUND_SHARE * step_budget if realtime else float("inf")
             for rnd in range(params.rounds):
+                if rnd > 0 and time.monotonic() >= rounds_until:
+                    node.counters["rounds_cut"] += params.rounds - rnd
+                    break
                 if ratio:
                     state = ratio_give_round(params, state, node.out_degree)
                     payload = codec.encode(
@@ -423,7 +481,7 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
                     node.counters["sent"] += node.outbox.send(publisher, payload, delays)
                 node.note_liveliness()
                 node.pump(
-                    time.monotonic() + round_wait,
+                    min(time.monotonic() + round_wait, max(rounds_until, time.monotonic())),
                     lambda s=step, r=rnd: node.awaited(s)
                     <= node.rounds.get((s, r), {}).keys(),
                     current_step,

@@ -214,24 +214,76 @@ def estimated_flow(
     return steering.clip_flow(flow, flow_x, flow_y, params.clip)
 
 
+def interval_information(
+    params: AgentParams,
+    previous_position: np.ndarray,
+    position: np.ndarray,
+    previous_heading: np.ndarray,
+    heading: np.ndarray,
+) -> np.ndarray:
+    """The filter channels of several one-step measurement intervals, summed.
+
+    For fixes ``(r_{j-1}, theta_{j-1})``, ``(r_j, theta_j)`` of intervals
+    ``j = 1..m`` (one step ``dt`` each), SPEC sections 5-7 give
+
+        tau0 = sum_j [triu(psi_j psi_j^T / R), Re(psi_j ftilde_j / R), Im(psi_j ftilde_j / R)]
+
+    with ``ftilde_j`` the measured flow of interval ``j`` and ``psi_j`` the basis
+    where it applies. Information adds, so a realtime agent that could not
+    keep up with the world's fixes folds the measurements of the steps it
+    skipped into the next step it does run (:func:`begin_step`'s ``extra``)
+    instead of losing them.
+
+    Parameters
+    ----------
+    previous_position, position : complex arrays (m,)
+    previous_heading, heading : float arrays (m,)
+
+    Returns
+    -------
+    float array (d,)
+        ``d = params.layout.channels``; zeros when ``m = 0``.
+    """
+    arrays = [np.asarray(previous_position, dtype=complex), np.asarray(position, dtype=complex),
+              np.asarray(previous_heading, dtype=float), np.asarray(heading, dtype=float)]
+    count = arrays[0].shape
+    for name, value in zip(("previous position", "position", "previous heading", "heading"),
+                           arrays, strict=True):
+        if value.ndim != 1 or value.shape != count:
+            raise ShapeError(f"interval {name}", count, value.shape)
+    if count[0] == 0:
+        return np.zeros(params.layout.channels)
+    ftilde, where = flow_measurement(*arrays[:2], *arrays[2:], params.dt, params.measurement)
+    channels = information.measurement_channels(
+        params.basis.evaluate(where), ftilde, params.variance
+    )
+    return channels.sum(axis=0)
+
+
 def begin_step(
     params: AgentParams,
     state: AgentState,
     step: int,
     position: np.ndarray,
     heading: np.ndarray,
+    extra: np.ndarray | None = None,
 ) -> AgentState:
     """Table 1, items 1-3: take the fix of ``step``, form ``tau0`` and the centre.
 
     An agent without a previous fix (the first step, or after a restart)
     contributes zero information this step. The consensus state is initialised
-    ``tau = tau0``, ``eta = 0`` the first time.
+    ``tau = tau0``, ``eta = 0`` the first time. ``extra`` (A, d), when given, is
+    information of other intervals added to this step's (the steps a realtime
+    agent skipped, from :func:`interval_information`).
     """
     position = np.asarray(position, dtype=complex)
     heading = np.asarray(heading, dtype=float)
     for name, value in (("fix position", position), ("fix heading", heading)):
         if value.shape != (state.count,):
             raise ShapeError(name, (state.count,), value.shape)
+    if extra is not None and extra.shape != (state.count, params.layout.channels):
+        raise ShapeError("extra information", (state.count, params.layout.channels),
+                         extra.shape)
     has_previous = (state.step >= 0) & (state.step < step)
     elapsed = np.where(has_previous, step - state.step, 1) * params.dt
     ftilde, where = flow_measurement(
@@ -243,6 +295,8 @@ def begin_step(
     weight_scale = (elapsed / params.dt) ** 2
     tau0_filter = information.measurement_channels(psi, ftilde, params.variance)
     tau0_filter = tau0_filter * np.where(has_previous, weight_scale, 0.0)[:, None]
+    if extra is not None:
+        tau0_filter = tau0_filter + extra
 
     previous_flow = estimated_flow(params, state.estimate, position)[0]
     _, course_unit = steering.course(heading, previous_flow)
@@ -320,9 +374,11 @@ def ratio_take_round(
     )
 
 
-#: Below this weight an agent has given nearly all its mass away and received
-#: none back (cut off from its in-neighbours): y / z is then meaningless.
-_MIN_WEIGHT = 1e-9
+#: Below this weight an agent has given most of its mass away and received little
+#: back (cut off, or its neighbours' sums late): y / z is then dominated by its own
+#: newest input over a small weight, a spike, and the previous estimate is kept.
+#: (Synchronous rounds on a regular graph keep z = 1.)
+_MIN_WEIGHT = 0.05
 
 
 def _ratio_estimate(y: np.ndarray, z: np.ndarray, previous: np.ndarray) -> np.ndarray:

@@ -145,7 +145,11 @@ class WorldNode:
             if done():
                 return True
             if time.monotonic() >= until:
-                return False
+                # behind schedule: still take in what is waiting, or a world that
+                # runs late would never hear a command
+                for item in self.inbox.drain():
+                    self.handle(*item)
+                return done()
             item = self.inbox.get(min(self.outbox.wait_bound(until), 0.5))
             if item is not None:
                 self.handle(*item)
@@ -385,6 +389,9 @@ def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int, fi
             if name.startswith("injected_")
         },
         "skipped_steps": int(totals["skipped_steps"]),
+        "intervals_folded": int(totals["intervals_folded"]),
+        "rounds_cut": int(totals["rounds_cut"]),
+        "fixes_dropped": int(totals["fixes_dropped"]),
         "agent_states_missing": incomplete,
         "agents_reporting": len(node.agent_counters),
     }

@@ -1,0 +1,158 @@
+"""Realtime agents that cannot keep up: newest fix, folded measurements, cut rounds.
+
+The pure parts (``interval_information``, ``begin_step``'s ``extra``) are checked
+against the step functions themselves; the agent's bookkeeping on a real
+``AgentNode`` fed with real codec payloads; the whole on real processes at a
+speed no machine keeps up with.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from agent import codec
+from agent.errors import ShapeError
+from agent.keys import Keys, default_prefix
+from agent.node import AgentNode
+from agent.plan import plan_swarm
+from agent.runconfig import load
+from agent.step import begin_step, initial_state, interval_information, ratio_take_round
+from tests.helpers import environment, flowswarm
+
+RNG = np.random.default_rng(7)
+
+
+def _fixes(count: int) -> tuple[np.ndarray, np.ndarray]:
+    """A short noisy track: positions and headings of ``count + 1`` fixes."""
+    steps = np.arange(count + 1)
+    positions = 2.0 + 0.1 * steps * (1 + 0.3j) + 0.01 * (RNG.normal(size=count + 1)
+                                                          + 1j * RNG.normal(size=count + 1))
+    headings = 0.2 + 0.05 * steps
+    return positions, headings
+
+
+@pytest.mark.parametrize("measurement", ["exact", "paper"])
+def test_interval_information_is_the_sum_of_single_steps(measurement):
+    config = load("fig2", overrides=[f"estimator.measurement={measurement}"])
+    params = plan_swarm(config).params
+    positions, headings = _fixes(5)
+    expected = np.zeros(params.layout.channels)
+    state = initial_state(params, 1)
+    state = begin_step(params, state, 0, positions[:1], headings[:1])
+    for step in range(1, 6):
+        state = begin_step(params, state, step, positions[step:step + 1],
+                           headings[step:step + 1])
+        expected += state.tau0[0, :params.layout.channels]
+    folded = interval_information(params, positions[:-1], positions[1:], headings[:-1],
+                                  headings[1:])
+    np.testing.assert_allclose(folded, expected, rtol=1e-12)
+    assert np.any(folded != 0)
+
+
+def test_interval_information_of_nothing_is_zero_and_shapes_are_checked():
+    params = plan_swarm(load("fig2")).params
+    empty = np.zeros(0)
+    assert not np.any(interval_information(params, empty, empty, empty, empty))
+    with pytest.raises(ShapeError, match=r"expected shape \(2,\), got \(3,\)"):
+        interval_information(params, np.zeros(2), np.zeros(3), np.zeros(2), np.zeros(2))
+
+
+def test_begin_step_adds_extra_information_to_the_input():
+    params = plan_swarm(load("fig2")).params
+    positions, headings = _fixes(1)
+    state = begin_step(params, initial_state(params, 1), 0, positions[:1], headings[:1])
+    extra = RNG.normal(size=(1, params.layout.channels))
+    plain = begin_step(params, state, 1, positions[1:], headings[1:])
+    folded = begin_step(params, state, 1, positions[1:], headings[1:], extra=extra)
+    np.testing.assert_array_equal(folded.tau0, plain.tau0 + extra)
+    with pytest.raises(ShapeError, match="extra information"):
+        begin_step(params, state, 1, positions[1:], headings[1:], extra=extra[:, :3])
+
+
+def _node(*overrides: str) -> AgentNode:
+    config = load("fig2", overrides=list(overrides))
+    return AgentNode(config, plan_swarm(config), 0, Keys(default_prefix("test")))
+
+
+def test_agent_steps_on_the_newest_fix_and_folds_the_ones_it_skipped():
+    node = _node()
+    positions, headings = _fixes(5)
+    # out of order, and one duplicate: what a late agent may find in its inbox
+    for step in (3, 1, 5, 2, 4, 4):
+        node.handle(node.keys.fix(0), codec.encode(
+            "fix", "world", step, t=0.1 * step, position=complex(positions[step]),
+            heading=float(headings[step]), previous_position=complex(positions[step - 1]),
+            previous_heading=float(headings[step - 1]),
+        ), current_step=0)
+    fix, skipped = node.take_fixes()
+    assert fix["step"] == 5
+    assert [f["step"] for f in skipped] == [1, 2, 3, 4]
+    assert not node.fixes
+    folded = node.skipped_information(skipped)
+    expected = interval_information(node.plan.params, positions[:4], positions[1:5],
+                                    headings[:4], headings[1:5])
+    np.testing.assert_allclose(folded[0], expected, rtol=1e-12)
+    assert node.counters["intervals_folded"] == 4
+    # a fix at or before the step already taken is stale, not stepped on again
+    node.handle(node.keys.fix(0), codec.encode(
+        "fix", "world", 5, t=0.5, position=1j, heading=0.0, previous_position=None,
+        previous_heading=None), current_step=5)
+    assert not node.fixes and node.counters["rejected_stale"] == 1
+
+
+def _edge(sender: int, step: int, rnd: int, total: float, weight: float, channels: int) -> bytes:
+    return codec.encode("edge", sender, step, round=rnd, tau=np.full(channels, total),
+                        weight=weight, centre=0j, life=1)
+
+
+def test_ratio_consensus_never_takes_an_older_running_sum():
+    """A neighbour that ran ahead: its newer sum is taken first, and its older message of
+    a later round, arriving after, must not take mass away (a negative weight)."""
+    node = _node("consensus.method=ratio")
+    params = node.plan.params
+    channels = params.channels
+    neighbour = node.in_neighbours[0]
+    slot = node.in_neighbours.index(neighbour)
+    key = node.keys.edge(neighbour, 0)
+    state = initial_state(params, 1, slots=len(node.in_neighbours))
+    state = begin_step(params, state, 0, np.array([1 + 1j]), np.array([0.1]))
+    node.handle(key, _edge(neighbour, 0, 2, total=3.0, weight=0.6, channels=channels), 0)
+    state, incoming, weights = node.running_sums(0, 0, state)
+    assert weights[0, slot] == pytest.approx(0.6)
+    state = ratio_take_round(params, state, incoming, weights, node.out_degree)
+    node.handle(key, _edge(neighbour, 0, 1, total=2.0, weight=0.4, channels=channels), 0)
+    state, incoming, weights = node.running_sums(0, 1, state)
+    assert weights[0, slot] == pytest.approx(0.6)  # the sum already taken, not 0.4
+    assert np.all(incoming[0, slot] == 3.0)
+    assert node.counters["older_sum_ignored"] == 1
+    state = ratio_take_round(params, state, incoming, weights, node.out_degree)
+    assert state.z[0] > 0
+
+
+def test_a_world_that_cannot_keep_up_still_applies_commands(tmp_path):
+    """Realtime at a speed no machine keeps up with (a 0.1 ms tick): the world runs
+    late every step, the agents skip steps and cut rounds. The world must still hear
+    the commands (it once did not: running late it never read its inbox), the agents
+    must fold the skipped fixes in and count what they left out."""
+    out = tmp_path / "run"
+    result = subprocess.run(
+        flowswarm("demo", "--rerun", "off", "--quiet", "--agents", "4", "--out", str(out),
+                  "--duration", "30", "--clock", "realtime", "--speed", "1000",
+                  "--set", "topology.offsets=[-1, 1]", "--set", "consensus.method=ratio"),
+        env=environment(), capture_output=True, text=True, timeout=240,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    series = dict(np.load(out / "timeseries.npz"))
+    network = summary["network"]
+    assert network["skipped_steps"] > 0
+    assert network["intervals_folded"] > 0
+    assert network["rounds_cut"] > 0
+    commands = series["commands"]
+    # commands arrived and kept changing through the run, not only at the start
+    assert np.count_nonzero(np.diff(commands[len(commands) // 2:], axis=0)) > 10
+    assert np.all(np.isfinite(series["estimates"]))
