@@ -48,6 +48,8 @@ REASONS = (
 #: Largest payload accepted (a fig3 edge message is about 85 kB).
 MAX_BYTES = 4 * 2**20
 _DTYPES = {"<f8": np.dtype("<f8"), "<c16": np.dtype("<c16")}
+_NUMBER_TYPES = (int, float)
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 
 
 class WireError(ValueError):
@@ -123,10 +125,9 @@ def _float(message: dict, name: str, bound: float = 1e12) -> float:
 
 def _complex(message: dict, name: str, bound: float = 1e12) -> complex:
     value = message.get(name)
-    if (
-        not isinstance(value, list)
-        or len(value) != 2
-        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+    # exact types: msgpack yields int or float, and bool must not pass as a number
+    if type(value) is not list or len(value) != 2 or not (
+        type(value[0]) in _NUMBER_TYPES and type(value[1]) in _NUMBER_TYPES
     ):
         raise _fail("field", f"{name} must be [x, y], got {value!r}"[:200])
     point = complex(float(value[0]), float(value[1]))
@@ -139,7 +140,7 @@ def _array(
     message: dict, name: str, dtype: str, shape: tuple[int, ...], bound: float = 1e15
 ) -> np.ndarray:
     value = message.get(name)
-    if not isinstance(value, dict) or set(value) != {"dtype", "shape", "data"}:
+    if not isinstance(value, dict) or value.keys() != _ARRAY_KEYS:
         raise _fail("field", f"{name} must be an array map {{dtype, shape, data}}")
     if value["dtype"] != dtype:
         raise _fail("dtype", f"{name} dtype must be {dtype}, got {value['dtype']!r}"[:200])

@@ -65,7 +65,10 @@ class LinkFaults:
 
     @property
     def active(self) -> bool:
-        return self != LinkFaults()
+        return self != _NO_FAULTS  # asked for every message sent: compare, do not build
+
+
+_NO_FAULTS = LinkFaults()
 
 
 @dataclass(frozen=True)

@@ -177,9 +177,11 @@ class AgentNode:
 
     def _store_edge(self, message: dict, current_step: int) -> None:
         src, step, rnd = message["from"], message["step"], message["round"]
-        if current_step >= 0 and step > current_step + EDGE_WINDOW:
+        # the newest fix is where this agent is about to be (it may be catching up)
+        reference = max(current_step, max(self.fixes, default=-1))
+        if reference >= 0 and step > reference + EDGE_WINDOW:
             # a neighbour cannot be this far ahead of us; bounded memory, no poisoning
-            self._reject("future", f"edge for step {step} at step {current_step}")
+            self._reject("future", f"edge for step {step} at step {reference}")
             return
         if rnd >= self.plan.params.rounds:
             self._reject("field", f"round {rnd} >= {self.plan.params.rounds}")

@@ -8,8 +8,10 @@ longer run, and reports from the difference (so start-up is left out):
 - CPU seconds per agent-round, over all processes (world included);
 - bytes of one edge message;
 
-and the round-trip time of a bare Zenoh ping-pong between two Python
-processes on 127.0.0.1 — the floor that one consensus round cannot beat.
+the round-trip time of a bare Zenoh ping-pong between two Python processes on
+127.0.0.1 — the floor that one consensus round cannot beat — and the CPU that
+Zenoh costs per message, sending and receiving (:func:`message_cost`) — the
+floor under the CPU of an agent-round, 4 messages out and 4 in.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -93,6 +96,73 @@ def ping_pong(rounds: int = 1000, size: int = 600) -> dict:
     }
 
 
+def message_cost(count: int = 8000, rate: float = 4000.0, size: int = 1323) -> dict:
+    """CPU per message that Zenoh itself costs here, send side and receive side.
+
+    One process puts ``count`` messages of ``size`` bytes at ``rate`` per second;
+    another receives them with a callback that only counts. The CPU time of each
+    process (all its threads) per message is the floor under every edge message
+    of a consensus round, whatever the agent does with it.
+    """
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sink = subprocess.Popen(
+        [sys.executable, "-m", "simworld.bench_runtime", "sink", endpoint, str(count)],
+        stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        assert sink.stdout is not None
+        if sink.stdout.readline().strip() != "ready":
+            raise RuntimeError("the sink process did not start")
+        with open_session(Endpoints(connect=(endpoint,))) as session:
+            publisher = session.declare_publisher("flowswarm-bench/sink", express=True)
+            deadline = time.monotonic() + 10
+            while not publisher.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(0.2)
+            payload, burst = bytes(size), 4  # an agent-round puts 4 at once
+            started_cpu, next_burst = time.process_time(), time.monotonic()
+            for index in range(count):
+                publisher.put(payload)
+                if index % burst == burst - 1:
+                    next_burst += burst / rate
+                    time.sleep(max(0.0, next_burst - time.monotonic()))
+            send_cpu = time.process_time() - started_cpu
+            received = json.loads(sink.stdout.readline())
+    finally:
+        sink.terminate()
+        sink.wait(10)
+    if received["messages"] < count // 2:
+        raise RuntimeError(f"the sink received {received['messages']} of {count} messages")
+    send_us, receive_us = 1e6 * send_cpu / count, received["cpu_us_per_message"]
+    return {
+        "bytes": size, "messages": count, "rate_per_s": rate,
+        "send_cpu_us": round(send_us, 1), "receive_cpu_us": round(receive_us, 1),
+        "cpu_us_per_message": round(send_us + receive_us, 1),
+    }
+
+
+def _sink(endpoint: str, count: int) -> None:
+    state = {"messages": 0, "first": 0.0, "last": 0.0}
+    done = threading.Event()
+
+    def count_only(_sample) -> None:
+        state["messages"] += 1
+        if state["messages"] == 1:
+            state["first"] = time.process_time()
+        state["last"] = time.process_time()
+        if state["messages"] >= count:
+            done.set()
+
+    with open_session(Endpoints(listen=(endpoint,))) as session:
+        subscriber = session.declare_subscriber("flowswarm-bench/sink", count_only)
+        print("ready", flush=True)
+        done.wait(max(30.0, 4 * count / 1000))
+        subscriber.undeclare()
+    messages = state["messages"]
+    cpu = (state["last"] - state["first"]) / max(1, messages - 1)
+    print(json.dumps({"messages": messages, "cpu_us_per_message": 1e6 * cpu}), flush=True)
+
+
 def _pong(endpoint: str) -> None:
     inbox = Inbox()
     with open_session(Endpoints(listen=(endpoint,))) as session:
@@ -129,9 +199,12 @@ def bench_runtime(quick: bool = False, sizes: tuple[int, ...] = (6, 12, 24)) -> 
                 "center_spread_at_end": summary["final"]["center_spread"],
             }
     report["zenoh_ping_pong"] = ping_pong(rounds=300 if quick else 1000)
+    report["zenoh_message_cost"] = message_cost(count=2000 if quick else 8000)
     return report
 
 
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "pong":
         _pong(sys.argv[2])
+    elif len(sys.argv) == 4 and sys.argv[1] == "sink":
+        _sink(sys.argv[2], int(sys.argv[3]))

@@ -6,7 +6,7 @@ Subcommands:
 - ``flowswarm world``  the world peer (truth, GPS, outputs) of a distributed run
 - ``flowswarm agent``  one agent peer (also ``python -m agent``)
 - ``flowswarm demo``   world + N agents as separate processes on this machine
-- ``flowswarm bench``  print speed and memory figures (``bench engine``, ``bench runtime``)
+- ``flowswarm bench``  print speed and memory figures (``bench engine|runtime|realtime|...``)
 
 Invalid input of any kind exits with status 2 and a one-line reason.
 """
@@ -105,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = commands.add_parser("bench", help="print speed and memory figures")
     bench.add_argument(
-        "target", choices=["engine", "runtime", "faults", "viz"], help="what to measure"
+        "target", choices=["engine", "runtime", "realtime", "faults", "viz"],
+        help="what to measure"
     )
     bench.add_argument(
         "--repeat", type=int, default=3, help="timed runs per case; the best is shown"
@@ -197,6 +198,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from simworld.bench_runtime import bench_runtime
 
         report = bench_runtime(quick=args.quick)
+    elif args.target == "realtime":
+        from simworld.bench_realtime import bench_realtime
+
+        report = bench_realtime(quick=args.quick)
     else:
         from simworld.bench_faults import bench_faults
 

@@ -23,3 +23,20 @@ def test_bench_engine_quick_prints_every_figure():
         assert case["straightforward"]["cpu_s_per_step"] > 0
         assert case["peak_traced_memory_mib"] > 0
         assert case["speedup_vs_straightforward"]["messages"] > 0
+
+
+def test_bench_realtime_quick_prints_every_figure():
+    result = subprocess.run(
+        flowswarm("bench", "realtime", "--quick"),
+        env=environment(), capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout)
+    cost = report["zenoh_message_cost"]
+    assert cost["send_cpu_us"] > 0 and cost["receive_cpu_us"] > 0
+    (case,) = report["cases"]
+    assert case["speed"] == 5.0 and case["consensus"] == "ratio"
+    assert 0 < case["rounds_done_per_step"] <= 10
+    assert 0 <= case["skipped_step_fraction"] < 1
+    assert isinstance(case["meets_fig2_bounds"], bool)
+    assert case["zenoh_cpu_s_per_s_for_all_rounds"] > 0
