@@ -12,6 +12,14 @@ Each step (SPEC section 8, the note's Table 1):
 
 Zenoh callbacks only append raw samples to an :class:`agent.transport.Inbox`;
 everything else — decoding, validation, counting — runs on this loop.
+
+With the ``realtime`` clock an agent that cannot keep up degrades instead of
+falling ever further behind: before a step it takes in everything waiting and
+steps on the *newest* fix; the measurements of the fixes it skipped are folded
+into that step (:func:`agent.step.interval_information`, counted as
+``intervals_folded``), so no information is lost; and no round starts later than
+``ROUND_SHARE`` of a tick after the fix arrived, so the command is not late
+(the rounds left out are counted as ``rounds_cut``).
 """
 
 from __future__ import annotations
@@ -64,7 +72,7 @@ EDGE_WINDOW = 10
 #: Realtime: the share of the world's tick one step's rounds wait for neighbours, in all,
 #: and the share after which no new round starts (the command is due by the next tick).
 ROUND_WAIT_SHARE = 0.7
-ROUND_SHARE = 0.85
+ROUND_SHARE = 0.7
 #: Fixes kept for the next step (a realtime agent folds in those it skipped).
 MAX_PENDING_FIXES = 1000
 
@@ -376,7 +384,9 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
         signal.signal(signum, lambda *_: interrupted.set())
 
     def declare(session):
-        subscribers = [session.declare_subscriber(keys.fix(agent_id), node.inbox.callback),
+        # fixes are stamped on arrival: a realtime step's deadline counts from then
+        subscribers = [session.declare_subscriber(keys.fix(agent_id),
+                                                  node.inbox.stamping_callback),
                        session.declare_subscriber(keys.control, node.inbox.callback)]
         # one subscriber for all in-edges: one callback thread, not one per neighbour;
         # a sender that is not an in-neighbour is rejected (and counted) on receipt
@@ -433,7 +443,8 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
             # whatever queued up meanwhile (a realtime agent that fell behind): take it
             # all in, so the step below is the newest one and not the oldest waiting
             node.catch_up(current_step)
-            started = time.monotonic()
+            # the world's next tick comes a tick after the fix came, not after we got to it
+            started = min(time.monotonic(), node.inbox.last_arrival or time.monotonic())
             fix, skipped = node.take_fixes()
             step = fix["step"]
             if current_step < 0:

@@ -193,6 +193,7 @@ class Inbox:
         self._alive = set()
         self._changes = []
         self.generation = 0  # bumped at every liveliness change, for callers' caches
+        self.last_arrival = 0.0
 
     def liveliness_callback(self, sample) -> None:
         """A liveliness subscriber callback: track which tokens exist, wake the loop."""
@@ -233,6 +234,12 @@ class Inbox:
                 self.overflow += 1
             self._items.append(item)
             self._ready.notify()
+
+    def stamping_callback(self, sample) -> None:
+        """:meth:`callback` that also notes the arrival time in ``last_arrival``
+        (monotonic seconds): when the newest sample came, not when it was handled."""
+        self.last_arrival = time.monotonic()
+        self.callback(sample)
 
     def get(self, timeout: float) -> tuple[str, bytes] | None:
         """The oldest item, waiting up to ``timeout`` seconds; ``None`` if none came."""

@@ -37,9 +37,7 @@ def _case(agents: int, duration: float, speed: float, method: str, out: Path) ->
         raise RuntimeError(f"the realtime run at speed {speed} ({method}) failed; see {out}")
     summary = json.loads((out / "summary.json").read_text())
     network = summary["network"]
-    plan = plan_swarm(config)
     steps = config.steps + 1
-    rounds = plan.params.rounds
     agent_steps = agents * steps - network["skipped_steps"]
     spread = summary["final"]["center_spread"]
     ratio = summary["ratios"]["coef_rmse_worst"]
@@ -51,17 +49,16 @@ def _case(agents: int, duration: float, speed: float, method: str, out: Path) ->
         "center_spread": round(spread, 4),
         "coef_rmse_ratio_worst": round(ratio, 3),
         "meets_fig2_bounds": bool(spread < SPREAD_BOUND and ratio <= RATIO_BOUND),
-        "skipped_step_fraction": round(network["skipped_steps"] / (agents * steps), 3),
-        "rounds_done_per_step": round(rounds - network["rounds_cut"] / max(1, agent_steps), 2),
-        "missing_per_agent_round": round(
-            network["missing"] / max(1, agent_steps * rounds), 3),
+        "skipped_step_fraction": network["skipped_step_fraction"],
+        "rounds_done_per_step": network["rounds_done_per_step"],
+        "missing_per_agent_step": round(network["missing"] / max(1, agent_steps), 2),
         "late": network["late"],
     }
 
 
 def bench_realtime(
     quick: bool = False,
-    speeds: tuple[float, ...] = (1.0, 3.0, 10.0),
+    speeds: tuple[float, ...] = (1.0, 2.0, 3.0, 5.0, 10.0),
     methods: tuple[str, ...] = ("pi", "ratio"),
 ) -> dict:
     """The figures described in the module docstring, as a dict."""

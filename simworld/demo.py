@@ -282,8 +282,25 @@ def _print_summary(summary: dict, out: Path) -> None:
         f"  network: sent {network.get('sent')}, received {network.get('received')}, "
         f"late {network.get('late')}, missing {network.get('missing')}, "
         f"rejected {network.get('rejected')}, dropped {network.get('dropped')}\n"
+        f"{_behind(summary)}"
         f"  run directory {out} (summary.json, timeseries.npz, one log per process)"
     )
+
+
+def _behind(summary: dict) -> str:
+    """A line saying how far realtime agents fell behind, or nothing if they kept up."""
+    network = summary.get("network", {})
+    skipped, done = network.get("skipped_step_fraction"), network.get("rounds_done_per_step")
+    if not network.get("skipped_steps") and not network.get("rounds_cut"):
+        return ""
+    line = (f"  behind: the agents skipped {100 * skipped:.1f} % of the steps (their fixes "
+            f"folded in) and ran {done:.1f} consensus rounds per step on average")
+    if skipped > 0.05 or done < 5:
+        line += "; this machine does not keep up with this speed: lower --speed"
+        if summary.get("config", {}).get("consensus", {}).get("method") == "pi":
+            line += (" (or use --set consensus.method=ratio, which tolerates cut rounds "
+                     "far better than the PI consensus)")
+    return line + "\n"
 
 
 def check_listen(listen: str | None) -> str | None:

@@ -369,6 +369,7 @@ def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int, fi
     for counters in node.agent_counters.values():
         totals.update(counters)
     world = node.counters
+    agent_steps = params.agents * (steps + 1)
     for link in fix_links:
         world.update(link.counts)
     summary["network"] = {
@@ -392,6 +393,10 @@ def _outputs(scenario: Scenario, node: WorldNode, elapsed: float, steps: int, fi
         "intervals_folded": int(totals["intervals_folded"]),
         "rounds_cut": int(totals["rounds_cut"]),
         "fixes_dropped": int(totals["fixes_dropped"]),
+        "skipped_step_fraction": round(totals["skipped_steps"] / agent_steps, 4),
+        "rounds_done_per_step": round(
+            params.rounds - totals["rounds_cut"] / max(1, agent_steps - totals["skipped_steps"]),
+            3),
         "agent_states_missing": incomplete,
         "agents_reporting": len(node.agent_counters),
     }

@@ -152,7 +152,45 @@ def test_a_world_that_cannot_keep_up_still_applies_commands(tmp_path):
     assert network["skipped_steps"] > 0
     assert network["intervals_folded"] > 0
     assert network["rounds_cut"] > 0
+    assert 0 < network["skipped_step_fraction"] < 1
+    assert 1 <= network["rounds_done_per_step"] < 10
+    assert "behind: the agents skipped" in result.stdout and "lower --speed" in result.stdout
     commands = series["commands"]
     # commands arrived and kept changing through the run, not only at the start
     assert np.count_nonzero(np.diff(commands[len(commands) // 2:], axis=0)) > 10
     assert np.all(np.isfinite(series["estimates"]))
+
+
+def test_fixes_are_stamped_when_they_arrive_not_when_handled():
+    """The realtime deadline counts from a fix's arrival (a real Zenoh session)."""
+    import time
+
+    from agent.transport import Endpoints, Inbox, open_session
+
+    inbox = Inbox()
+    with open_session(Endpoints(listen=("tcp/127.0.0.1:0",))) as session:
+        subscriber = session.declare_subscriber("flowswarm-test/fix", inbox.stamping_callback)
+        before = time.monotonic()
+        session.put("flowswarm-test/fix", b"payload")
+        deadline = time.monotonic() + 5
+        while inbox.last_arrival == 0.0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)  # handled well after it came
+        assert before <= inbox.last_arrival <= time.monotonic() - 0.15
+        assert inbox.drain() == [("flowswarm-test/fix", b"payload")]
+        subscriber.undeclare()
+
+
+def test_the_demo_says_when_agents_fell_behind_and_what_to_do():
+    from simworld.demo import _behind
+
+    kept_up = {"network": {"skipped_steps": 0, "rounds_cut": 0}}
+    assert _behind(kept_up) == ""
+    behind = {"network": {"skipped_steps": 300, "rounds_cut": 9000,
+                          "skipped_step_fraction": 0.3, "rounds_done_per_step": 2.0},
+              "config": {"consensus": {"method": "pi"}}}
+    line = _behind(behind)
+    assert "skipped 30.0 % of the steps" in line and "2.0 consensus rounds" in line
+    assert "lower --speed" in line and "consensus.method=ratio" in line
+    behind["config"]["consensus"]["method"] = "ratio"
+    assert "consensus.method=ratio" not in _behind(behind)
