@@ -69,9 +69,9 @@ log = logging.getLogger("flowswarm.agent")
 
 #: How many steps ahead of this agent a neighbour's message may be.
 EDGE_WINDOW = 10
-#: Realtime: the share of the world's tick one step's rounds wait for neighbours, in all,
-#: and the share after which no new round starts (the command is due by the next tick).
-ROUND_WAIT_SHARE = 0.7
+#: Realtime: the share of the world's tick after the fix that a step's rounds may take
+#: (the command is due by the next tick). Round r waits for its neighbours until the
+#: end of its slot, r + 1 of p equal parts of that share; none starts after it.
 ROUND_SHARE = 0.7
 #: Fixes kept for the next step (a realtime agent folds in those it skipped).
 MAX_PENDING_FIXES = 1000
@@ -374,8 +374,6 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
     realtime = runtime["clock"] == "realtime"
     step_budget = config.dt / float(runtime["speed"])
     round_wait = float(runtime["round_timeout"])
-    if realtime:
-        round_wait = min(round_wait, ROUND_WAIT_SHARE * step_budget / params.rounds)
     every = config["output"]["metrics_every"]
     steps = config.steps
 
@@ -470,11 +468,13 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
             centres = None
             # realtime: the command is due before the world's next tick, so the rounds
             # get a share of the step and those that do not fit are left out (counted)
-            rounds_until = started + ROUND_SHARE * step_budget if realtime else float("inf")
+            rounds_share = ROUND_SHARE * step_budget if realtime else float("inf")
             for rnd in range(params.rounds):
-                if rnd > 0 and time.monotonic() >= rounds_until:
+                if rnd > 0 and time.monotonic() >= started + rounds_share:
                     node.counters["rounds_cut"] += params.rounds - rnd
                     break
+                # a slow round leaves the later ones less waiting, not the command late
+                slot_end = started + (rnd + 1) / params.rounds * rounds_share
                 if ratio:
                     state = ratio_give_round(params, state, node.out_degree)
                     payload = codec.encode(
@@ -494,7 +494,7 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
                     node.counters["sent"] += node.outbox.send(publisher, payload, delays)
                 node.note_liveliness()
                 node.pump(
-                    min(time.monotonic() + round_wait, max(rounds_until, time.monotonic())),
+                    min(time.monotonic() + round_wait, max(slot_end, time.monotonic())),
                     lambda s=step, r=rnd: node.awaited(s)
                     <= node.rounds.get((s, r), {}).keys(),
                     current_step,

@@ -378,7 +378,7 @@ def ratio_take_round(
 #: back (cut off, or its neighbours' sums late): y / z is then dominated by its own
 #: newest input over a small weight, a spike, and the previous estimate is kept.
 #: (Synchronous rounds on a regular graph keep z = 1.)
-_MIN_WEIGHT = 0.05
+_MIN_WEIGHT = 0.01
 
 
 def _ratio_estimate(y: np.ndarray, z: np.ndarray, previous: np.ndarray) -> np.ndarray:

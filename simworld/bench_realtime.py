@@ -48,6 +48,7 @@ def _case(agents: int, duration: float, speed: float, method: str, out: Path) ->
         "world_steps_per_s": round(steps / summary["wall_time_s"], 1),
         "center_spread": round(spread, 4),
         "coef_rmse_ratio_worst": round(ratio, 3),
+        "estimate_gap": summary["final"].get("estimate_gap"),
         "meets_fig2_bounds": bool(spread < SPREAD_BOUND and ratio <= RATIO_BOUND),
         "skipped_step_fraction": network["skipped_step_fraction"],
         "rounds_done_per_step": network["rounds_done_per_step"],
