@@ -194,3 +194,34 @@ def test_the_demo_says_when_agents_fell_behind_and_what_to_do():
     assert "lower --speed" in line and "consensus.method=ratio" in line
     behind["config"]["consensus"]["method"] = "ratio"
     assert "consensus.method=ratio" not in _behind(behind)
+
+
+def test_ratio_estimate_is_held_while_the_weight_is_tiny():
+    """An agent that hears nothing back keeps 1/(D+1) of its weight each round; a new
+    input over z < 0.01 would be blown up into a spike, so tau is held then."""
+    from agent.step import ratio_give_round
+
+    node = _node("consensus.method=ratio")
+    params = node.plan.params
+    positions, headings = _fixes(3)
+    state = initial_state(params, 1, slots=len(node.in_neighbours))
+    state = begin_step(params, state, 0, positions[:1], headings[:1])
+
+    def silent_rounds(state, count):
+        for _ in range(count):
+            state = ratio_give_round(params, state, node.out_degree)
+            # nothing new from any in-neighbour: what is taken equals what was taken
+            state = ratio_take_round(params, state, state.received, state.received_weight,
+                                     node.out_degree)
+        return state
+
+    state = silent_rounds(state, 2)  # D = 4: z = 1/25
+    assert state.z[0] == pytest.approx(0.04)
+    before = state.tau[0].copy()
+    state = begin_step(params, state, 1, positions[1:2], headings[1:2])
+    np.testing.assert_allclose(state.tau[0], state.y[0] / state.z[0])  # still y / z
+    assert not np.allclose(state.tau[0], before)
+    state = silent_rounds(state, 1)  # z = 1/125
+    held = state.tau[0].copy()
+    state = begin_step(params, state, 2, positions[2:3], headings[2:3])
+    np.testing.assert_array_equal(state.tau[0], held)
