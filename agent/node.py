@@ -72,7 +72,7 @@ EDGE_WINDOW = 10
 #: Realtime: the share of the world's tick after the fix that a step's rounds may take
 #: (the command is due by the next tick). Round r waits for its neighbours until the
 #: end of its slot, r + 1 of p equal parts of that share; none starts after it.
-ROUND_SHARE = 0.7
+ROUND_SHARE = 0.8
 #: Fixes kept for the next step (a realtime agent folds in those it skipped).
 MAX_PENDING_FIXES = 1000
 
@@ -442,7 +442,8 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
             # all in, so the step below is the newest one and not the oldest waiting
             node.catch_up(current_step)
             # the world's next tick comes a tick after the fix came, not after we got to it
-            started = min(time.monotonic(), node.inbox.last_arrival or time.monotonic())
+            now = time.monotonic()
+            started = min(now, node.inbox.last_arrival or now)
             fix, skipped = node.take_fixes()
             step = fix["step"]
             if current_step < 0:

@@ -7,6 +7,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -84,3 +85,16 @@ def finish(process: subprocess.Popen, timeout: float, what: str) -> tuple[str, s
     except subprocess.TimeoutExpired:
         kill_tree(process)
         raise AssertionError(f"{what} did not finish within {timeout:.0f} s") from None
+
+
+def finish_alongside(
+    process: subprocess.Popen, peer, stop: threading.Event, timeout: float, what: str
+) -> tuple[str, str]:
+    """:func:`finish` while ``peer()`` runs on a thread; ``stop`` it and join it either way."""
+    thread = threading.Thread(target=peer, daemon=True)
+    thread.start()
+    try:
+        return finish(process, timeout, what)
+    finally:
+        stop.set()
+        thread.join(15)

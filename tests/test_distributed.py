@@ -22,7 +22,7 @@ from agent.keys import Keys
 from agent.plan import plan_swarm
 from agent.runconfig import load
 from agent.transport import Endpoints, Inbox, open_session
-from tests.helpers import environment, finish, flowswarm, free_port
+from tests.helpers import environment, finish_alongside, flowswarm, free_port
 
 AGENTS = 6
 DURATION = 4.0
@@ -62,13 +62,7 @@ def distributed_run(tmp_path_factory):
     process = subprocess.Popen(
         args, env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
-    thread = threading.Thread(target=listener, daemon=True)
-    thread.start()
-    try:
-        stdout, stderr = finish(process, 240, "the distributed run")
-    finally:
-        stop.set()
-        thread.join(15)
+    stdout, stderr = finish_alongside(process, listener, stop, 240, "the distributed run")
     assert process.returncode == 0, f"demo failed: {stderr[-2000:]}"
     sim = subprocess.run(
         flowswarm("sim", "--scenario", str(out / "dist" / "run.toml"), "--out",

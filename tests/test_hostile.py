@@ -17,7 +17,7 @@ from agent.keys import Keys
 from agent.plan import plan_swarm
 from agent.runconfig import load
 from agent.transport import Endpoints, open_session
-from tests.helpers import environment, finish, flowswarm, free_port
+from tests.helpers import environment, finish_alongside, flowswarm, free_port
 
 
 def _attacks(keys: Keys, channels: int) -> list[tuple[str, bytes]]:
@@ -87,13 +87,7 @@ def test_hostile_peer_cannot_crash_hang_or_poison_the_swarm(tmp_path):
                     publishers[keys.edge(0, 1)].put(b"\x00flood")
                 stop.wait(0.05)
 
-    thread = threading.Thread(target=attacker, daemon=True)
-    thread.start()
-    try:
-        _, stderr = finish(process, 240, "the swarm under attack")
-    finally:
-        stop.set()
-        thread.join(10)
+    _, stderr = finish_alongside(process, attacker, stop, 240, "the swarm under attack")
     assert process.returncode == 0, stderr[-2000:]
     assert sent, "the attacker never ran"
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
