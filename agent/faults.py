@@ -82,7 +82,12 @@ class Partition:
 
 @dataclass(frozen=True)
 class Crash:
-    """Agent ``agent`` killed at ``at`` and started again at ``restart`` (sim time)."""
+    """Agent ``agent`` killed at ``at`` and started again at ``restart`` (sim time).
+
+    The launcher (``flowswarm demo``) carries these out when the world's truth
+    stream reaches each time; a launcher short of CPU may act a little later,
+    and it reports the simulated time it acted at.
+    """
 
     agent: int
     at: float

@@ -221,12 +221,8 @@ def _follow(config, children, listen, progress, interrupted) -> tuple[int, str]:
                         f"{child.name} exited with status {code} before the run ended; "
                         f"stopped every process. Its log ({child.log}): {child.tail()}"
                     )
-            item = inbox.get(0.1)
-            if item is not None:
-                try:
-                    message = codec.decode(item[1], "truth", "world", shapes)
-                except codec.WireError:
-                    continue
+            message = _newest_truth(inbox, shapes)
+            if message is not None:
                 _carry_out_crashes(crashes, children, message["t"])
                 if line is None:
                     continue
@@ -248,6 +244,23 @@ def _viewer_url(target: str | None) -> str | None:
     if not grpc or not web:
         return None
     return f"http://127.0.0.1:{web}/?url=rerun%2Bhttp://127.0.0.1:{grpc}/proxy"
+
+
+def _newest_truth(inbox: Inbox, shapes: codec.Shapes) -> dict | None:
+    """The newest well-formed truth message waiting (up to 0.1 s for one), or ``None``.
+
+    Older ones are skipped: a launcher that fell behind acts on the time the
+    world has reached, so a crash is carried out (and reported) at that time.
+    """
+    first = inbox.get(0.1)
+    if first is None:
+        return None
+    for _, payload in reversed([first, *inbox.drain()]):
+        try:
+            return codec.decode(payload, "truth", "world", shapes)
+        except codec.WireError:
+            continue
+    return None
 
 
 def _carry_out_crashes(crashes: list, children: list[Child], sim_time: float) -> None:

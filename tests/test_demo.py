@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import time
@@ -106,6 +107,38 @@ def test_agent_refuses_an_id_outside_the_swarm():
     assert "--id must be in [0, 11], got 12" in result.stderr
 
 
+def test_the_launcher_acts_on_the_newest_truth_it_has():
+    """A launcher that fell behind the world's truth stream acts on the newest
+    well-formed message (so a crash is carried out at the time the world has
+    reached), skipping older ones and anything malformed after it."""
+    from agent import codec
+    from agent.transport import Endpoints, Inbox, open_session
+    from simworld.demo import _newest_truth
+
+    shapes = codec.Shapes(1, 1, 2, 1)
+    inbox = Inbox(capacity=64)
+
+    def truth(step: int) -> bytes:
+        return codec.encode("truth", "world", step, t=step * 0.01,
+                            positions=np.zeros(2, complex), headings=np.zeros(2),
+                            centres=np.zeros(2, complex))
+
+    with open_session(Endpoints(listen=("tcp/127.0.0.1:0",))) as session:
+        subscriber = session.declare_subscriber("flowswarm-test/truth", inbox.callback)
+        assert _newest_truth(inbox, shapes) is None  # nothing came within 0.1 s
+        for payload in (truth(100), truth(300), truth(500), b"\xc1 not msgpack"):
+            session.put("flowswarm-test/truth", payload)
+        deadline = time.monotonic() + 5
+        message = None
+        while message is None and time.monotonic() < deadline:
+            time.sleep(0.2)  # all four are waiting by then
+            message = _newest_truth(inbox, shapes)
+        assert message is not None and message["step"] == 500
+        assert message["t"] == pytest.approx(5.0)
+        assert inbox.drain() == []
+        subscriber.undeclare()
+
+
 def test_a_crashed_agent_is_restarted_and_rejoins(tmp_path):
     """faults.crashes: the launcher kills agent 2 at t=3 s and starts it again at t=5 s;
     the others stop waiting for it while it is gone, the run completes, and the
@@ -117,8 +150,13 @@ def test_a_crashed_agent_is_restarted_and_rejoins(tmp_path):
         env=environment(), capture_output=True, text=True, timeout=180,
     )
     assert result.returncode == 0, result.stderr[-2000:]
-    assert "killed agent 2 at t=3" in result.stderr
-    assert "restarted agent 2 at t=5" in result.stderr
+    # the launcher acts on the world's truth stream (best effort), so under CPU load it
+    # may act a little late; it reports the time it acted at
+    killed = re.search(r"killed agent 2 at t=([0-9.]+) s", result.stderr)
+    restarted = re.search(r"restarted agent 2 at t=([0-9.]+) s", result.stderr)
+    assert killed and restarted, result.stderr[-2000:]
+    assert 3.0 <= float(killed.group(1)) < 5.0
+    assert 5.0 <= float(restarted.group(1)) < 10.0
     world_log = (tmp_path / "run" / "world.log").read_text()
     assert "agent 2 is gone" in world_log and "agent 2 joined again" in world_log
     assert "neighbour 2 restarted" in (tmp_path / "run" / "agent-1.log").read_text()
