@@ -22,6 +22,7 @@ import numpy as np
 from agent.runconfig import load
 from simworld.demo import run_demo
 from simworld.engine import run
+from simworld.progress import CaseProgress
 from simworld.scenario import build_scenario
 
 METHODS = ("pi", "ratio")
@@ -51,8 +52,10 @@ def _row(label: str, method: str, summary: dict, series) -> dict:
 def bench_faults(quick: bool = False) -> dict:
     rows = []
     duration = 20.0 if quick else 150.0
+    announce = CaseProgress("bench faults", 4 * len(METHODS) + 2 * len(METHODS))
     for loss in (0.0, 0.1, 0.3, 0.5):
         for method in METHODS:
+            announce(f"engine, loss {loss:.0%}, {method}")
             config = load("fig2", [f"consensus.method={method}", f"faults.loss={loss}"],
                           duration=duration)
             result = run(build_scenario(config))
@@ -61,6 +64,7 @@ def bench_faults(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory(prefix="flowswarm-faults-") as scratch:
         for delay in (0.0, 0.05):
             for method in METHODS:
+                announce(f"6 agent processes, loss 20 %, delay {delay * 1e3:.0f} ms, {method}")
                 config = load("fig2", [
                     f"consensus.method={method}", "faults.loss=0.2", f"faults.delay={delay}",
                     "runtime.clock=realtime",

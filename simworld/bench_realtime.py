@@ -23,6 +23,7 @@ from agent.plan import plan_swarm
 from agent.runconfig import load
 from simworld.bench_runtime import message_cost
 from simworld.demo import run_demo
+from simworld.progress import CaseProgress
 
 #: The fig2 issue's bounds on the final state.
 SPREAD_BOUND = 0.05
@@ -76,10 +77,12 @@ def bench_realtime(
         "bounds": {"center_spread": SPREAD_BOUND, "coef_rmse_ratio_worst": RATIO_BOUND},
         "zenoh_message_cost": cost, "cases": [],
     }
+    announce = CaseProgress("bench realtime", len(speeds) * len(methods))
     with tempfile.TemporaryDirectory(prefix="flowswarm-bench-") as scratch:
         for speed in speeds:
             needed = edges * plan.params.rounds * config["runtime"]["rate"] * speed
             for method in methods:
+                announce(f"{agents} agents, {duration:g} s at speed {speed:g}, {method}")
                 case = _case(agents, duration, speed, method,
                              Path(scratch) / f"{speed}-{method}")
                 case["edge_messages_per_s_for_all_rounds"] = round(needed)

@@ -33,6 +33,7 @@ from agent.plan import plan_swarm
 from agent.runconfig import load
 from agent.transport import Endpoints, Inbox, open_session
 from simworld.demo import free_port, run_demo
+from simworld.progress import CaseProgress
 
 
 def _children_cpu() -> float:
@@ -183,8 +184,10 @@ def bench_runtime(quick: bool = False, sizes: tuple[int, ...] = (6, 12, 24)) -> 
     rounds = load("fig2")["consensus"]["rounds"]
     report: dict = {"clock": "lockstep", "scenario": "fig2", "rounds_per_step": rounds,
                     "cases": {}}
+    announce = CaseProgress("bench runtime", len(sizes) + 1)
     with tempfile.TemporaryDirectory(prefix="flowswarm-bench-") as scratch:
         for agents in sizes:
+            announce(f"{agents} agents in lockstep, {short:g} s and {long:g} s")
             wall_a, cpu_a, _ = _run(agents, short, Path(scratch) / f"{agents}-a")
             wall_b, cpu_b, summary = _run(agents, long, Path(scratch) / f"{agents}-b")
             steps = round((long - short) / 0.1)
@@ -198,6 +201,7 @@ def bench_runtime(quick: bool = False, sizes: tuple[int, ...] = (6, 12, 24)) -> 
                 "messages_sent_in_long_run": summary["network"]["sent"],
                 "center_spread_at_end": summary["final"]["center_spread"],
             }
+    announce("Zenoh ping-pong and message cost between two processes")
     report["zenoh_ping_pong"] = ping_pong(rounds=300 if quick else 1000)
     report["zenoh_message_cost"] = message_cost(count=2000 if quick else 8000)
     return report

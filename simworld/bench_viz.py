@@ -20,6 +20,7 @@ from pathlib import Path
 
 from agent.runconfig import load
 from simworld.demo import run_demo
+from simworld.progress import CaseProgress
 
 
 def _children_cpu() -> float:
@@ -49,8 +50,10 @@ def _run(clock: str, viewer: bool, duration: float, out: Path) -> dict:
 def bench_viz(quick: bool = False) -> dict:
     duration = 5.0 if quick else 30.0
     report: dict = {"agents": 12, "scenario": "fig2", "sim_seconds": duration}
+    announce = CaseProgress("bench viz", 2)
     with tempfile.TemporaryDirectory(prefix="flowswarm-bench-viz-") as scratch:
         for clock in ("lockstep", "realtime"):
+            announce(f"{clock}, {duration:g} s without and with a viewer")
             without = _run(clock, False, duration, Path(scratch) / f"{clock}-off")
             with_viewer = _run(clock, True, duration, Path(scratch) / f"{clock}-on")
             report[clock] = {

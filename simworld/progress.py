@@ -50,3 +50,27 @@ class ProgressLine:
         else:
             self.stream.write(text + "\n")
         self.stream.flush()
+
+
+class CaseProgress:
+    """One line per benchmark case on stderr: which case starts, and the time left.
+
+    A benchmark that runs for minutes then says what it is doing; the figures
+    themselves still go to stdout, so ``bench ... > figures.json`` keeps them apart.
+    """
+
+    def __init__(self, label: str, cases: int, stream: TextIO | None = None) -> None:
+        self.label, self.cases = label, cases
+        self.stream = stream if stream is not None else sys.stderr
+        self.started = time.perf_counter()
+        self.done = 0
+
+    def __call__(self, name: str) -> None:
+        """Announce case ``name``; call once per case, just before it runs."""
+        elapsed = time.perf_counter() - self.started
+        left = ""
+        if self.done:
+            left = f", about {elapsed / self.done * (self.cases - self.done) / 60:.1f} min left"
+        self.done += 1
+        self.stream.write(f"{self.label} [{self.done}/{self.cases}] {name}{left}\n")
+        self.stream.flush()

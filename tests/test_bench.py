@@ -40,3 +40,21 @@ def test_bench_realtime_quick_prints_every_figure():
     assert 0 <= case["skipped_step_fraction"] < 1
     assert isinstance(case["meets_fig2_bounds"], bool)
     assert case["zenoh_cpu_s_per_s_for_all_rounds"] > 0
+    assert "bench realtime [1/1] 6 agents, 5 s at speed 5, ratio" in result.stderr
+
+
+def test_case_progress_names_each_case_and_the_time_left():
+    import io
+    import re
+
+    from simworld.progress import CaseProgress
+
+    stream = io.StringIO()
+    announce = CaseProgress("bench x", 3, stream=stream)
+    announce("first")
+    announce("second")
+    announce("third")
+    lines = stream.getvalue().splitlines()
+    assert lines[0] == "bench x [1/3] first"  # nothing measured yet, so no estimate
+    assert re.fullmatch(r"bench x \[2/3\] second, about [0-9.]+ min left", lines[1])
+    assert re.fullmatch(r"bench x \[3/3\] third, about [0-9.]+ min left", lines[2])
