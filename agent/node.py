@@ -160,7 +160,8 @@ class AgentNode:
         except codec.WireError as error:
             self._reject(error.reason, str(error))
             return
-        self.counters["received"] += 1
+        if kind != "control":  # one stop reaches every agent; sent and received count steps
+            self.counters["received"] += 1
         if message["step"] > self.last_step:
             self._reject("future", f"{kind} for step {message['step']} > last step "
                                    f"{self.last_step} of the run")
@@ -544,6 +545,7 @@ def _wait_matching(publisher, deadline: float, interrupted: threading.Event) -> 
 
 def _publish_state(publisher, node: AgentNode, state: AgentState, step: int, final: bool) -> None:
     layout = node.plan.params.layout
+    node.counters["sent"] += 1  # before the counters go out: the final state counts itself
     publisher.put(
         codec.encode(
             "state", node.agent_id, step, estimate=state.estimate[0],

@@ -88,7 +88,9 @@ def test_distributed_lockstep_equals_in_process_engine(distributed_run):
     assert summary["mode"] == "distributed"
     assert summary["agents"] == AGENTS
     network = summary["network"]
-    assert network["sent"] > 0 and network["received"] > 0
+    # lockstep without faults loses nothing: every fix, command, edge and state sent
+    # is received exactly once
+    assert network["sent"] > 0 and network["received"] == network["sent"]
     assert network["late"] == 0 and network["missing"] == 0 and network["rejected"] == 0
     assert network["agents_reporting"] == AGENTS
     # one log per process, and the launcher's default viewer recorded the run (no display)
