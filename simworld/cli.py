@@ -84,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="run directory")
     demo.add_argument("--clock", choices=["lockstep", "realtime"], help="runtime.clock")
     demo.add_argument("--speed", type=float, help="runtime.speed (realtime)")
+    demo.add_argument("--rate", type=float, help="runtime.rate, steps per second at speed 1")
     demo.add_argument(
         "--listen", metavar="ENDPOINT",
         help="endpoint the world listens on, for outside peers (default: a free port on "

@@ -317,6 +317,33 @@ def _behind(summary: dict) -> str:
 
 
 def check_listen(listen: str | None) -> str | None:
-    if listen is not None and not listen.startswith("tcp/"):
+    """Refuse a ``--listen`` the demo cannot use, before any process starts.
+
+    A numeric address is bound for a moment (nothing is sent): an address that
+    is not this machine's, or a port in use, is then one clear error instead of
+    every child failing to open its session.
+    """
+    if listen is None:
+        return None
+    if not listen.startswith("tcp/"):
         raise ConfigError(f"--listen for the demo must be a tcp endpoint, got {listen!r}")
+    address = check_endpoint(listen).partition("/")[2]
+    host, sep, port_text = address.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+        raise ConfigError(f"--listen {listen}: expected tcp/ADDRESS:PORT with a port in "
+                          "[0, 65535], like tcp/0.0.0.0:7447")
+    try:
+        family = socket.getaddrinfo(host, None, flags=socket.AI_NUMERICHOST)[0][0]
+    except (socket.gaierror, UnicodeError):
+        return listen  # a host name: Zenoh resolves it and says what is wrong
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, int(port_text)))
+        except OSError as error:
+            raise ConfigError(
+                f"--listen {listen}: cannot listen there on this machine ({error.strerror}); "
+                "give an address of this machine and a free port, e.g. tcp/0.0.0.0:7447"
+            ) from None
     return listen

@@ -74,6 +74,11 @@ def test_ctrl_c_stops_every_process(tmp_path):
          "does not converge"),
         (["--scenario", "nope"], "unknown scenario"),
         (["--listen", "udp/127.0.0.1:1"], "tcp endpoint"),
+        (["--clock", "realtime", "--rate", "0"], "runtime.rate must be > 0"),
+        (["--listen", "tcp/127.0.0.1"], "expected tcp/ADDRESS:PORT"),
+        (["--listen", "tcp/127.0.0.1:70000"], "expected tcp/ADDRESS:PORT"),
+        # a documentation address (RFC 5737): bound locally for the check, nothing is sent
+        (["--listen", "tcp/192.0.2.1:7447"], "cannot listen there on this machine"),
     ],
 )
 def test_bad_input_is_refused_before_anything_starts(tmp_path, args, reason):
@@ -84,6 +89,24 @@ def test_bad_input_is_refused_before_anything_starts(tmp_path, args, reason):
     assert result.returncode == 2
     assert reason in result.stderr
     assert "Traceback" not in result.stderr
+    assert not (tmp_path / "run" / "world.log").exists()
+
+
+def test_a_listen_port_in_use_is_refused_before_anything_starts(tmp_path):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        result = subprocess.run(
+            flowswarm("demo", "--rerun", "off", "--quiet", "--out", str(tmp_path / "run"),
+                      "--listen", f"tcp/127.0.0.1:{port}"),
+            env=environment(), capture_output=True, text=True, timeout=60,
+        )
+    assert result.returncode == 2
+    assert f"--listen tcp/127.0.0.1:{port}: cannot listen there on this machine" in result.stderr
+    assert "in use" in result.stderr
     assert not (tmp_path / "run" / "world.log").exists()
 
 
