@@ -35,6 +35,9 @@ from simworld.progress import ProgressLine
 from simworld.scenario import build_scenario
 
 _PR_SET_PDEATHSIG = 1
+#: Seconds the viewer peer gets to finish after the run, and more when it saves a file.
+VIEWER_GRACE = 15.0
+VIEWER_SAVE_GRACE = 60.0
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -161,13 +164,7 @@ def run_demo(
                   "frames rather than slow the swarm)", file=sys.stderr)
         status, reason = _follow(config, children, listen, progress, lambda: interrupted)
         if viewer is not None:
-            try:  # it stops by itself when the world says stop
-                viewer.process.wait(15)
-            except subprocess.TimeoutExpired:
-                pass
-            if viewer.process.poll() not in (0, None):
-                print(f"flowswarm demo: the viewer exited with {viewer.process.poll()}: "
-                      f"{viewer.tail()}", file=sys.stderr)
+            _wait_for_viewer(viewer, mode, out)
     finally:
         stop_all(children)
         for signum, handler in previous.items():
@@ -179,6 +176,35 @@ def run_demo(
     if report and summary_path.exists():
         _print_summary(json.loads(summary_path.read_text()), out)
     return 0
+
+
+def _wait_for_viewer(viewer: Child, mode: str, out: Path) -> None:
+    """Give the viewer peer time to finish after the run, and say so if it did not.
+
+    It stops by itself when the world says stop. At the lowest CPU priority on
+    a busy machine it can lag far behind; when it is writing the recording
+    (``save``) it gets up to a minute more, since that file is what it is for.
+    """
+    waits = [VIEWER_GRACE] + ([VIEWER_SAVE_GRACE] if mode == "save" else [])
+    for index, wait in enumerate(waits):
+        if index:
+            print(f"flowswarm demo: the viewer is still writing {out / 'recording.rrd'} "
+                  f"(lowest CPU priority); waiting up to {wait:.0f} s more", file=sys.stderr)
+        try:
+            viewer.process.wait(wait)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    code = viewer.process.poll()
+    if code is None:
+        incomplete = "its recording may be incomplete; " if mode == "save" else ""
+        print(f"flowswarm demo: stopped the viewer, which had not finished "
+              f"{sum(waits):g} s after the run (it runs at the lowest CPU priority; "
+              f"the machine was busy); {incomplete}its log is {out / 'viz.log'}",
+              file=sys.stderr)
+    elif code != 0:
+        print(f"flowswarm demo: the viewer exited with {code}: {viewer.tail()}",
+              file=sys.stderr)
 
 
 def _follow(config, children, listen, progress, interrupted) -> tuple[int, str]:

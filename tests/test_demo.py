@@ -192,3 +192,45 @@ def test_a_crashed_agent_is_restarted_and_rejoins(tmp_path):
     # its estimate heads back (with the PI consensus it lacks what it missed, so it
     # does not return to the others exactly in 15 s)
     assert distance[-1] < 0.5 * distance[after].max()
+
+
+def test_the_launcher_says_when_the_viewer_did_not_finish(tmp_path, monkeypatch, capsys):
+    """A viewer peer starved of CPU (lowest priority, busy machine) gets more time when it
+    writes the recording, and the launcher says when it had to stop it anyway."""
+    import sys
+
+    from simworld import demo
+
+    monkeypatch.setattr(demo, "VIEWER_GRACE", 0.5)
+    monkeypatch.setattr(demo, "VIEWER_SAVE_GRACE", 5.0)
+
+    def viewer(code: str) -> demo.Child:
+        argv = [sys.executable, "-c", code]
+        return demo.Child("viz", subprocess.Popen(argv), tmp_path / "viz.log", argv)
+
+    quick = viewer("pass")
+    demo._wait_for_viewer(quick, "save", tmp_path)
+    assert capsys.readouterr().err == ""
+
+    slow_but_in_time = viewer("import time; time.sleep(1.0)")  # needs the save grace
+    demo._wait_for_viewer(slow_but_in_time, "save", tmp_path)
+    err = capsys.readouterr().err
+    assert "still writing" in err and "stopped the viewer" not in err
+
+    stuck = viewer("import time; time.sleep(30)")
+    try:
+        demo._wait_for_viewer(stuck, "save", tmp_path)
+        err = capsys.readouterr().err
+        assert "stopped the viewer, which had not finished 5.5 s after the run" in err
+        assert "its recording may be incomplete" in err
+        demo._wait_for_viewer(stuck, "serve", tmp_path)  # no file to wait for
+        err = capsys.readouterr().err
+        assert "still writing" not in err and "may be incomplete" not in err
+    finally:
+        stuck.process.kill()
+        stuck.process.wait()
+
+    failed = viewer("raise SystemExit(3)")
+    (tmp_path / "viz.log").write_text("flowswarm viz: error: no display\n")
+    demo._wait_for_viewer(failed, "spawn", tmp_path)
+    assert "the viewer exited with 3: flowswarm viz: error: no display" in capsys.readouterr().err
