@@ -373,7 +373,7 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
     node = AgentNode(config, plan, agent_id, keys)
     params = plan.params
     realtime = runtime["clock"] == "realtime"
-    step_budget = config.dt / float(runtime["speed"])
+    step_budget = config.tick  # the world's realtime tick
     round_wait = float(runtime["round_timeout"])
     every = config["output"]["metrics_every"]
     steps = config.steps

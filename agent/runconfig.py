@@ -130,6 +130,16 @@ class RunConfig(dict):
         """Consensus sub-step ``h = dt / p``."""
         return self.dt / self["consensus"]["rounds"]
 
+    @property
+    def tick(self) -> float:
+        """Wall seconds between realtime world steps: ``1 / (rate * speed)``.
+
+        The world ticks at this period and each agent fits its rounds into a
+        share of it; both read it here so that they agree for any ``rate``.
+        """
+        runtime = self["runtime"]
+        return 1.0 / (float(runtime["rate"]) * float(runtime["speed"]))
+
 
 def _merge(base: dict, override: dict, where: str) -> dict:
     merged = copy.deepcopy(base)

@@ -163,7 +163,7 @@ def run_demo(
                   f"its log is {out / 'viz.log'} (it runs at the lowest CPU priority and drops "
                   "frames rather than slow the swarm)", file=sys.stderr)
         status, reason = _follow(config, children, listen, progress, lambda: interrupted)
-        if viewer is not None:
+        if viewer is not None and status == 0:  # after a failure, stop everything now
             _wait_for_viewer(viewer, mode, out)
     finally:
         stop_all(children)
@@ -356,9 +356,11 @@ def check_listen(listen: str | None) -> str | None:
     address = check_endpoint(listen).partition("/")[2]
     host, sep, port_text = address.rpartition(":")
     host = host.strip("[]")
-    if not sep or not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+    if not sep or not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
+        # port 0 too: the agents must be told the world's port, so it must be fixed
         raise ConfigError(f"--listen {listen}: expected tcp/ADDRESS:PORT with a port in "
-                          "[0, 65535], like tcp/0.0.0.0:7447")
+                          "[1, 65535], like tcp/0.0.0.0:7447 (leave --listen out for a "
+                          "free port on 127.0.0.1)")
     try:
         family = socket.getaddrinfo(host, None, flags=socket.AI_NUMERICHOST)[0][0]
     except (socket.gaierror, UnicodeError):

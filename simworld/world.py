@@ -181,8 +181,7 @@ def run_world(
     every = config["output"]["metrics_every"]
     truth_every = runtime["truth_every"]
     lockstep = runtime["clock"] == "lockstep"
-    # realtime: rate steps per second of wall time at speed 1
-    tick = 1.0 / (float(runtime["speed"]) * float(runtime["rate"]))
+    tick = config.tick  # realtime: rate steps per second of wall time at speed 1
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.toml").write_text(dump(config))
 

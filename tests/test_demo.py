@@ -21,7 +21,8 @@ def _start_demo(tmp_path, *extra: str) -> subprocess.Popen:
     )
 
 
-def _wait_running(process: subprocess.Popen, tmp_path, agents: int = 4) -> list[int]:
+def _wait_running(process: subprocess.Popen, tmp_path, agents: int = 4,
+                  viewer: bool = False) -> list[int]:
     """Wait until the world is stepping; return the launcher's children."""
     deadline = time.monotonic() + 60
     log = tmp_path / "run" / "world.log"
@@ -30,7 +31,7 @@ def _wait_running(process: subprocess.Popen, tmp_path, agents: int = 4) -> list[
             pytest.fail(f"demo ended early: {process.stderr.read()[-2000:]}")
         if log.exists() and "running" in log.read_text(errors="replace"):
             children = children_of(process.pid)
-            assert len(children) == agents + 1
+            assert len(children) == agents + 1 + viewer
             return children
         time.sleep(0.1)
     kill_tree(process)
@@ -49,6 +50,22 @@ def test_a_dying_agent_stops_every_process_and_says_why(tmp_path):
         raise
     assert process.returncode != 0
     assert "agent 1 exited" in stderr
+    assert wait_gone(children, 10) == []
+
+
+def test_a_dying_agent_does_not_wait_for_the_viewer(tmp_path):
+    """The viewer only stops when the world says stop; after a failure the launcher
+    must stop everything at once, not give the viewer its grace (75 s in save mode)."""
+    process = _start_demo(tmp_path, "--rerun", "save", str(tmp_path / "run.rrd"))
+    try:
+        children = _wait_running(process, tmp_path, viewer=True)
+        subprocess.run(["kill", "-9", str(children[2])], check=True)
+        _, stderr = process.communicate(timeout=40)
+    except BaseException:
+        kill_tree(process)
+        raise
+    assert process.returncode != 0
+    assert "agent 1 exited" in stderr and "still writing" not in stderr
     assert wait_gone(children, 10) == []
 
 
@@ -77,6 +94,7 @@ def test_ctrl_c_stops_every_process(tmp_path):
         (["--clock", "realtime", "--rate", "0"], "runtime.rate must be > 0"),
         (["--listen", "tcp/127.0.0.1"], "expected tcp/ADDRESS:PORT"),
         (["--listen", "tcp/127.0.0.1:70000"], "expected tcp/ADDRESS:PORT"),
+        (["--listen", "tcp/127.0.0.1:0"], "expected tcp/ADDRESS:PORT"),
         # a documentation address (RFC 5737): bound locally for the check, nothing is sent
         (["--listen", "tcp/192.0.2.1:7447"], "cannot listen there on this machine"),
     ],

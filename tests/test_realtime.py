@@ -161,6 +161,23 @@ def test_a_world_that_cannot_keep_up_still_applies_commands(tmp_path):
     assert np.all(np.isfinite(series["estimates"]))
 
 
+def test_agents_fit_their_rounds_into_the_worlds_tick_at_any_rate(tmp_path):
+    """runtime.rate = 40 (a 25 ms tick where dt = 0.1 s): with 30 % loss the rounds
+    wait for missing values, so an agent that sized its rounds from dt / speed (100 ms)
+    instead of the world's tick came late and skipped about 64 % of the steps."""
+    out = tmp_path / "run"
+    result = subprocess.run(
+        flowswarm("demo", "--rerun", "off", "--quiet", "--agents", "6", "--out", str(out),
+                  "--duration", "10", "--clock", "realtime", "--rate", "40", "--loss", "0.3"),
+        env=environment(), capture_output=True, text=True, timeout=240,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    network = json.loads((out / "summary.json").read_text())["network"]
+    assert network["missing"] > 0  # the rounds did wait
+    assert network["skipped_step_fraction"] < 0.25
+    assert network["late"] < 0.25 * 6 * 101
+
+
 def test_fixes_are_stamped_when_they_arrive_not_when_handled():
     """The realtime deadline counts from a fix's arrival (a real Zenoh session)."""
     import time
