@@ -10,7 +10,9 @@ with numpy arrays as ``{"dtype": "<f8" | "<c16", "shape": [...], "data": bytes}`
 ==========  ==================================================================
 ``fix``     ``t`` float, ``position`` [x, y], ``heading`` float, and the fix of the
             step before, ``previous_position`` [x, y] and ``previous_heading``
-            float (nil at step 0), so a measurement never spans a skipped step
+            float (nil at step 0), so a measurement never spans a skipped step;
+            ``restarted`` bool (optional, false): the agent's token went away
+            mid-run, so a process taking this fix is a new life of that agent
 ``cmd``     ``u`` float (turn rate to hold over the next step)
 ``edge``    ``round`` int, ``tau`` f8 (channels,), ``eta`` f8 (channels,),
             ``centre`` [x, y], ``life`` int (the sender process's incarnation);
@@ -226,6 +228,10 @@ def decode(
         else:
             out["previous_position"] = _complex(message, "previous_position", bound=1e6)
             out["previous_heading"] = _float(message, "previous_heading", bound=1e9)
+        restarted = message.get("restarted", False)
+        if type(restarted) is not bool:
+            raise _fail("field", f"restarted must be a bool, got {type(restarted).__name__}")
+        out["restarted"] = restarted
     elif kind == "cmd":
         out["u"] = _float(message, "u", bound=1e6)
     elif kind == "edge":

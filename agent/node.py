@@ -123,7 +123,9 @@ class AgentNode:
         self.life = int.from_bytes(os.urandom(4), "little")
         self.restarted: set[int] = set()  # ratio: neighbours whose running sums restart
         self.baselined: set[int] = set()
-        self.joined_late = False
+        # a new life of an agent that was in the run before (the world's first fix says
+        # so): what its neighbours gave the previous life is gone with it
+        self.new_life = False
         self.heard_step: dict[int, int] = {}
         self.taken: dict[int, tuple[int, int]] = {}  # ratio: (step, round) of the sums taken
         self._live: set[int] = set()
@@ -239,6 +241,16 @@ class AgentNode:
         for key, payload in self.inbox.drain():
             self.handle(key, payload, current_step)
 
+    def start(self, fix: dict) -> None:
+        """Note this process's first fix: a restart (the world says so), or a late start."""
+        self.new_life = bool(fix.get("restarted", False))
+        if self.new_life:
+            log.info("agent %d joins the run at step %d as a restarted process",
+                     self.agent_id, fix["step"])
+        elif fix["step"] > 0:
+            log.info("agent %d joins the run at step %d (it missed the first fixes)",
+                     self.agent_id, fix["step"])
+
     def take_fixes(self) -> tuple[dict, list[dict]]:
         """The newest pending fix, and the older ones this agent will not step on."""
         newest = max(self.fixes)
@@ -319,9 +331,10 @@ class AgentNode:
             value = this_round.get(src) or self.last_known.get(src)
             if value is not None and src not in self.baselined:
                 self.baselined.add(src)
-                if self.joined_late:
-                    # we (re)started mid-run: what this neighbour gave our previous
-                    # life is gone with it, so its sums so far are the baseline
+                if self.new_life:
+                    # what this neighbour gave our previous life is gone with it, so
+                    # its sums so far are the baseline (an original member that only
+                    # missed the first fixes takes them all: that mass is its own)
                     received[slot], received_weight[slot] = value.tau, value.weight
         sums, weights = received.copy(), received_weight.copy()
         for slot, src in enumerate(self.in_neighbours):
@@ -448,9 +461,7 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
             fix, skipped = node.take_fixes()
             step = fix["step"]
             if current_step < 0:
-                node.joined_late = step > 0
-                if node.joined_late:
-                    log.info("agent %d joins the run at step %d", agent_id, step)
+                node.start(fix)
             elif step > current_step + 1:
                 node.counters["skipped_steps"] += step - current_step - 1
             current_step = step

@@ -87,6 +87,9 @@ class WorldNode:
         self.snapshots: dict[int, Snapshot] = {}
         self.current_step = 0
         self.running = False
+        # agents whose token went away mid-run: a process that gets their fixes now is
+        # a new life of that agent (its fixes say so), not an original member
+        self.left = np.zeros(params.agents, dtype=bool)
         self.latest_states: dict[int, dict] = {}
         self._reject = Rejections(self.counters, log, "world")
 
@@ -138,6 +141,8 @@ class WorldNode:
                 log.warning("agent %d %s", agent,
                             "joined again" if alive else "is gone (liveliness token dropped)")
                 self.counters["agent_rejoined" if alive else "agent_lost"] += 1
+                if not alive and agent < len(self.left):
+                    self.left[agent] = True
 
     def pump(self, until: float, done) -> bool:
         while True:
@@ -235,6 +240,7 @@ def run_world(
                         heading=float(heading[k]),
                         previous_position=None if previous is None else complex(previous[0][k]),
                         previous_heading=None if previous is None else float(previous[1][k]),
+                        restarted=bool(node.left[k]),
                     ), fix_links[k].decide())
                 previous = (position, heading)
                 observer = begin_step(params, observer, step, position, heading)

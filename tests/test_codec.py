@@ -55,6 +55,19 @@ def test_round_trip_preserves_values_exactly():
     assert np.array_equal(state["estimate"], estimate) and state["tau"] is None
 
 
+def test_a_fix_says_whether_its_agent_restarted():
+    fix = codec.encode("fix", "world", 4, t=0.4, position=1j, heading=0.3)
+    assert codec.decode(fix, "fix", "world", SHAPES)["restarted"] is False  # optional
+    again = codec.encode("fix", "world", 4, t=0.4, position=1j, heading=0.3, restarted=True)
+    assert codec.decode(again, "fix", "world", SHAPES)["restarted"] is True
+    for bad in (1, "yes", None):
+        payload = msgpack.packb({"v": 1, "kind": "fix", "from": "world", "step": 4, "t": 0.4,
+                                 "position": [0.0, 1.0], "heading": 0.3, "restarted": bad})
+        with pytest.raises(codec.WireError) as error:
+            codec.decode(payload, "fix", "world", SHAPES)
+        assert error.value.reason == "field"
+
+
 def _raw(**fields) -> bytes:
     base = {"v": 1, "kind": "edge", "from": 1, "step": 4, "round": 0,
             "tau": codec.pack_array(np.zeros(7)), "eta": codec.pack_array(np.zeros(7)),

@@ -201,7 +201,8 @@ def test_a_crashed_agent_is_restarted_and_rejoins(tmp_path):
     world_log = (tmp_path / "run" / "world.log").read_text()
     assert "agent 2 is gone" in world_log and "agent 2 joined again" in world_log
     assert "neighbour 2 restarted" in (tmp_path / "run" / "agent-1.log").read_text()
-    assert "joins the run at step" in (tmp_path / "run" / "agent-2.log").read_text()
+    assert "as a restarted process" in (tmp_path / "run" / "agent-2.log").read_text()
+    assert "restarted process" not in (tmp_path / "run" / "agent-1.log").read_text()
     series = np.load(tmp_path / "run" / "timeseries.npz")
     t, estimates = series["t"], series["estimates"]
     others = np.delete(estimates, 2, axis=1).mean(axis=1)

@@ -133,6 +133,36 @@ def test_ratio_consensus_never_takes_an_older_running_sum():
     assert state.z[0] > 0
 
 
+@pytest.mark.parametrize("restarted", [False, True])
+def test_only_a_restarted_agent_gives_up_what_its_neighbours_gave(restarted):
+    """Ratio consensus: an original member whose first fixes were lost takes its
+    neighbours' running sums in full (that mass is its own; dropping it lost up to
+    three quarters of the swarm's weight); a restarted process, which the world's
+    fix marks, takes them as its baseline (what they gave its previous life died
+    with it)."""
+    node = _node("consensus.method=ratio")
+    params = node.plan.params
+    neighbour = node.in_neighbours[0]
+    slot = node.in_neighbours.index(neighbour)
+    positions, headings = _fixes(4)
+    node.handle(node.keys.fix(0), codec.encode(
+        "fix", "world", 3, t=0.3, position=complex(positions[3]), heading=float(headings[3]),
+        previous_position=complex(positions[2]), previous_heading=float(headings[2]),
+        restarted=restarted,
+    ), current_step=-1)
+    fix, _ = node.take_fixes()
+    node.start(fix)
+    assert node.new_life is restarted
+    state = initial_state(params, 1, slots=len(node.in_neighbours))
+    state = begin_step(params, state, 3, positions[3:4], headings[3:4])
+    key = node.keys.edge(neighbour, 0)
+    node.handle(key, _edge(neighbour, 3, 0, total=5.0, weight=0.8,
+                           channels=params.channels), 3)
+    state, incoming, weights = node.running_sums(3, 0, state)
+    taken = weights[0, slot] - state.received_weight[0, slot]
+    assert taken == pytest.approx(0.0 if restarted else 0.8)
+
+
 def test_a_world_that_cannot_keep_up_still_applies_commands(tmp_path):
     """Realtime at a speed no machine keeps up with (a 0.1 ms tick): the world runs
     late every step, the agents skip steps and cut rounds. The world must still hear
