@@ -17,9 +17,9 @@ With the ``realtime`` clock an agent that cannot keep up degrades instead of
 falling ever further behind: before a step it takes in everything waiting and
 steps on the *newest* fix; the measurements of the fixes it skipped are folded
 into that step (:func:`agent.step.interval_information`, counted as
-``intervals_folded``), so no information is lost; and no round starts later than
-``ROUND_SHARE`` of a tick after the fix arrived, so the command is not late
-(the rounds left out are counted as ``rounds_cut``).
+``intervals_folded``), so no information is lost; and no round after the first
+starts later than ``ROUND_SHARE`` of a tick after the fix arrived, so the command
+is not late (the rounds left out are counted as ``rounds_cut``).
 """
 
 from __future__ import annotations
@@ -440,7 +440,7 @@ def run_agent(config: RunConfig, agent_id: int, endpoints: Endpoints) -> int:
             return 3
         log.warning("agent %d: no route yet to %s; opening the session again", agent_id,
                     ", ".join(str(p.key_expr) for p in unmatched))
-        node.inbox.drain()
+        node.inbox.reset()  # a token that went away meanwhile must not stay alive
     with session:
         token = session.liveliness().declare_token(keys.alive("agent", agent_id))
         log.info("agent %d ready: in %s, out %s", agent_id, node.in_neighbours,

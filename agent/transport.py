@@ -254,6 +254,15 @@ class Inbox:
             self._items.clear()
             return items
 
+    def reset(self) -> None:
+        """Forget everything, liveliness too: for a session opened again, whose own
+        liveliness subscriber reports the tokens that exist now."""
+        with self._ready:
+            self._items.clear()
+            self._alive.clear()
+            self._changes.clear()
+            self.generation += 1
+
 
 class Rejections:
     """Counts refused messages by reason and logs each reason at most every ``interval`` s.

@@ -26,8 +26,12 @@ def flowswarm(*args: str) -> list[str]:
 
 
 def environment() -> dict[str, str]:
+    """The environment of every process a test starts: this checkout importable, and
+    no display, so the demo's default viewer saves a recording on any machine."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    for name in ("DISPLAY", "WAYLAND_DISPLAY"):
+        env.pop(name, None)
     return env
 
 

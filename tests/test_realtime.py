@@ -228,6 +228,30 @@ def test_fixes_are_stamped_when_they_arrive_not_when_handled():
         subscriber.undeclare()
 
 
+def test_an_inbox_reset_forgets_liveliness_too():
+    """An agent that opens its session again resets its inbox: tokens seen by the old
+    session must not stay alive (a neighbour gone meanwhile would be awaited)."""
+    import time
+
+    from agent.transport import Endpoints, Inbox, open_session
+
+    inbox = Inbox()
+    with open_session(Endpoints(listen=("tcp/127.0.0.1:0",))) as session:
+        token = session.liveliness().declare_token("flowswarm-test/alive/agent/1")
+        subscriber = session.liveliness().declare_subscriber(
+            "flowswarm-test/alive/agent/*", inbox.liveliness_callback, history=True)
+        deadline = time.monotonic() + 5
+        while not inbox.alive() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert inbox.alive() == {"flowswarm-test/alive/agent/1"}
+        generation = inbox.generation
+        inbox.reset()
+        assert inbox.alive() == set() and inbox.liveliness_changes() == []
+        assert inbox.generation > generation  # callers' caches see the change
+        subscriber.undeclare()
+        token.undeclare()
+
+
 def test_the_demo_says_when_agents_fell_behind_and_what_to_do():
     from simworld.demo import _behind
 
