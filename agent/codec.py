@@ -12,7 +12,9 @@ with numpy arrays as ``{"dtype": "<f8" | "<c16", "shape": [...], "data": bytes}`
             step before, ``previous_position`` [x, y] and ``previous_heading``
             float (nil at step 0), so a measurement never spans a skipped step;
             ``restarted`` bool (optional, false): the agent's token went away
-            mid-run, so a process taking this fix is a new life of that agent
+            mid-run, so a process taking this fix is a new life of that agent;
+            ``no_fix`` [int] (optional, empty): the agents whose fix of this step
+            the world's injected faults dropped, so nobody waits for them
 ``cmd``     ``u`` float (turn rate to hold over the next step)
 ``edge``    ``round`` int, ``tau`` f8 (channels,), ``eta`` f8 (channels,),
             ``centre`` [x, y], ``life`` int (the sender process's incarnation);
@@ -232,6 +234,11 @@ def decode(
         if type(restarted) is not bool:
             raise _fail("field", f"restarted must be a bool, got {type(restarted).__name__}")
         out["restarted"] = restarted
+        no_fix = message.get("no_fix", [])
+        if (not isinstance(no_fix, list) or len(no_fix) > shapes.agents
+                or any(type(k) is not int or not 0 <= k < shapes.agents for k in no_fix)):
+            raise _fail("field", f"no_fix must be a list of agent ids in [0, {shapes.agents - 1}]")
+        out["no_fix"] = frozenset(no_fix)
     elif kind == "cmd":
         out["u"] = _float(message, "u", bound=1e6)
     elif kind == "edge":

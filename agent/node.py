@@ -127,6 +127,8 @@ class AgentNode:
         # so): what its neighbours gave the previous life is gone with it
         self.new_life = False
         self.heard_step: dict[int, int] = {}
+        # (step, in-neighbours whose fix of that step the world's faults dropped)
+        self.no_fix: tuple[int, frozenset[int]] = (-1, frozenset())
         self.taken: dict[int, tuple[int, int]] = {}  # ratio: (step, round) of the sums taken
         self._live: set[int] = set()
         self._live_generation = -1
@@ -252,11 +254,20 @@ class AgentNode:
                      self.agent_id, fix["step"])
 
     def take_fixes(self) -> tuple[dict, list[dict]]:
-        """The newest pending fix, and the older ones this agent will not step on."""
+        """The newest pending fix, and the older ones this agent will not step on.
+
+        Also notes the in-neighbours without a fix this step (the fix's ``no_fix``):
+        they are not waited for now, and still count as in step for the next one.
+        """
         newest = max(self.fixes)
         fix = self.fixes.pop(newest)
         skipped = [self.fixes[step] for step in sorted(self.fixes)]
         self.fixes.clear()
+        fixless = frozenset(fix.get("no_fix", frozenset())) & set(self.in_neighbours)
+        self.no_fix = (newest, fixless)
+        for src in fixless:
+            if self.heard_step.get(src, -1) >= newest - 1:
+                self.heard_step[src] = newest
         return fix, skipped
 
     def skipped_information(self, skipped: list[dict]) -> np.ndarray | None:
@@ -295,9 +306,10 @@ class AgentNode:
         a crash) is not waited for until it has caught up: waiting would stall
         every step while it synchronises.
         """
+        fixless = self.no_fix[1] if self.no_fix[0] == step else frozenset()
         return {
             src for src in self.live_neighbours
-            if step == 0 or self.heard_step.get(src, -1) >= step - 1
+            if (step == 0 or self.heard_step.get(src, -1) >= step - 1) and src not in fixless
         }
 
     @property

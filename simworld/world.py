@@ -90,6 +90,9 @@ class WorldNode:
         # agents whose token went away mid-run: a process that gets their fixes now is
         # a new life of that agent (its fixes say so), not an original member
         self.left = np.zeros(params.agents, dtype=bool)
+        # in the run and answering: cleared when the token goes away, set by a command
+        # (so one that lost a fix, or rejoined, is waited for again once it answers)
+        self.responsive = np.ones(params.agents, dtype=bool)
         self.latest_states: dict[int, dict] = {}
         self._reject = Rejections(self.counters, log, "world")
 
@@ -119,6 +122,7 @@ class WorldNode:
                 return
             self.commands[agent] = message["u"]
             self.command_step[agent] = step
+            self.responsive[agent] = True
         else:
             self.agent_counters[agent] = message["counters"]
             self.latest_states[agent] = message
@@ -143,6 +147,7 @@ class WorldNode:
                 self.counters["agent_rejoined" if alive else "agent_lost"] += 1
                 if not alive and agent < len(self.left):
                     self.left[agent] = True
+                    self.responsive[agent] = False
 
     def pump(self, until: float, done) -> bool:
         while True:
@@ -229,24 +234,31 @@ def run_world(
                     raise RunAbortedError("interrupted")
                 node.current_step = step
                 node.note_liveliness()
-                # wait only for agents alive and in step (their command for the
-                # step before came): one that (re)joins is waited for once it has
-                # answered a step
-                expected = node.live_agents() & ((node.command_step >= step - 1) | (step == 0))
                 position, heading = truth.fixes()
+                copies = [fix_links[k].decide() for k in range(n)]
+                # a fix the injected faults dropped cannot be answered: nobody waits
+                # for that agent this step (the world here, its neighbours by no_fix)
+                no_fix = [k for k in range(n) if not copies[k]]
                 for k in range(n):
                     node.counters["sent"] += node.outbox.send(fix_publishers[k], codec.encode(
                         "fix", "world", step, t=truth.time, position=complex(position[k]),
                         heading=float(heading[k]),
                         previous_position=None if previous is None else complex(previous[0][k]),
                         previous_heading=None if previous is None else float(previous[1][k]),
-                        restarted=bool(node.left[k]),
-                    ), fix_links[k].decide())
+                        restarted=bool(node.left[k]), no_fix=no_fix,
+                    ), copies[k])
+                # wait only for agents alive, answering, and sent a fix: one that
+                # (re)joins is waited for once it has answered a step
+                expected = node.live_agents() & node.responsive
+                expected[no_fix] = False
                 previous = (position, heading)
                 observer = begin_step(params, observer, step, position, heading)
                 # the centralized filter takes the measurements the swarm can take: none
-                # from an agent that is down (multiplying by 1.0 changes nothing)
-                centralized.update(observer.tau0 * node.live_agents()[:, None])
+                # from an agent that is down or whose fix was dropped, since its
+                # next fix measures from this one on (multiplying by 1.0 changes nothing)
+                measured = node.live_agents()
+                measured[no_fix] = False
+                centralized.update(observer.tau0 * measured[:, None])
                 snapshot = None
                 if step % every == 0 or step == steps:
                     # made before waiting, so that states arriving meanwhile find it

@@ -68,6 +68,19 @@ def test_a_fix_says_whether_its_agent_restarted():
         assert error.value.reason == "field"
 
 
+def test_a_fix_names_the_agents_without_a_fix_this_step():
+    fix = codec.encode("fix", "world", 4, t=0.4, position=1j, heading=0.3)
+    assert codec.decode(fix, "fix", "world", SHAPES)["no_fix"] == frozenset()  # optional
+    some = codec.encode("fix", "world", 4, t=0.4, position=1j, heading=0.3, no_fix=[0, 3])
+    assert codec.decode(some, "fix", "world", SHAPES)["no_fix"] == {0, 3}
+    for bad in (3, [SHAPES.agents], [-1], [True], [0.0], list(range(SHAPES.agents)) + [0]):
+        payload = msgpack.packb({"v": 1, "kind": "fix", "from": "world", "step": 4, "t": 0.4,
+                                 "position": [0.0, 1.0], "heading": 0.3, "no_fix": bad})
+        with pytest.raises(codec.WireError) as error:
+            codec.decode(payload, "fix", "world", SHAPES)
+        assert error.value.reason == "field", bad
+
+
 def _raw(**fields) -> bytes:
     base = {"v": 1, "kind": "edge", "from": 1, "step": 4, "round": 0,
             "tau": codec.pack_array(np.zeros(7)), "eta": codec.pack_array(np.zeros(7)),

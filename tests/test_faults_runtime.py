@@ -36,6 +36,25 @@ def test_loss_and_delay_ratio_consensus_still_converges(tmp_path):
     assert summary["network"]["missing"] > 0  # the faults really bit
 
 
+def test_lost_fixes_in_lockstep_neither_stall_nor_break_the_swarm(tmp_path):
+    """5 % of the world's fixes dropped, lockstep, ratio consensus. Nobody may wait for
+    an agent that has no fix (the fix's no_fix says who), an agent that lost one is
+    waited for again once it answers (the world once stopped waiting for it for good,
+    ran free, and the formation flew apart: spread 27), and the centralized filter
+    drops the same measurements, so ratio consensus still matches it."""
+    summary, series = _demo(
+        tmp_path, "--duration", "20", "--set", "consensus.method=ratio",
+        "--set", "faults.fixes={loss = 0.05}",
+    )
+    network = summary["network"]
+    assert network["skipped_steps"] > 0  # fixes were lost
+    assert network["late"] == 0  # and nobody waited out a timeout for them
+    assert summary["final"]["center_spread"] < 0.05
+    assert np.max(series["center_spread"][len(series["t"]) // 2:]) < 0.1
+    assert summary["final"]["estimate_gap"] < 0.01
+    assert summary["ratios"]["coef_rmse_worst"] < 1.05
+
+
 def test_half_the_messages_lost_in_bursts_completes_and_counts(tmp_path):
     summary, series = _demo(
         tmp_path, "--duration", "4", "--set", "runtime.round_timeout=0.02",

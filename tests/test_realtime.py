@@ -163,6 +163,29 @@ def test_only_a_restarted_agent_gives_up_what_its_neighbours_gave(restarted):
     assert taken == pytest.approx(0.0 if restarted else 0.8)
 
 
+def test_a_neighbour_without_a_fix_is_not_waited_for_that_step_only():
+    node = _node()
+    neighbour = node.in_neighbours[0]
+    node.inbox.alive = lambda: {node.keys.alive("agent", k) for k in node.in_neighbours}
+    node.heard_step = {k: 4 for k in node.in_neighbours}  # all in step at step 4
+    positions, headings = _fixes(6)
+
+    def take(step: int, no_fix: list[int]) -> None:
+        node.handle(node.keys.fix(0), codec.encode(
+            "fix", "world", step, t=0.1 * step, position=complex(positions[step]),
+            heading=float(headings[step]), previous_position=complex(positions[step - 1]),
+            previous_heading=float(headings[step - 1]), no_fix=no_fix,
+        ), current_step=step - 1)
+        node.take_fixes()
+
+    take(5, [neighbour, 0])  # the list may name anyone, this agent too
+    assert node.awaited(5) == set(node.in_neighbours) - {neighbour}
+    for k in set(node.in_neighbours) - {neighbour}:
+        node.heard_step[k] = 5  # the others sent their step-5 values
+    take(6, [])  # the one without a fix at 5 counts as in step: waited for at 6
+    assert node.awaited(6) == set(node.in_neighbours)
+
+
 def test_a_world_that_cannot_keep_up_still_applies_commands(tmp_path):
     """Realtime at a speed no machine keeps up with (a 0.1 ms tick): the world runs
     late every step, the agents skip steps and cut rounds. The world must still hear
