@@ -245,7 +245,7 @@ class AgentNode:
 
     def start(self, fix: dict) -> None:
         """Note this process's first fix: a restart (the world says so), or a late start."""
-        self.new_life = bool(fix.get("restarted", False))
+        self.new_life = fix["restarted"]
         if self.new_life:
             log.info("agent %d joins the run at step %d as a restarted process",
                      self.agent_id, fix["step"])
@@ -263,7 +263,7 @@ class AgentNode:
         fix = self.fixes.pop(newest)
         skipped = [self.fixes[step] for step in sorted(self.fixes)]
         self.fixes.clear()
-        fixless = frozenset(fix.get("no_fix", frozenset())) & set(self.in_neighbours)
+        fixless = fix["no_fix"].intersection(self.in_neighbours)
         self.no_fix = (newest, fixless)
         for src in fixless:
             if self.heard_step.get(src, -1) >= newest - 1:

@@ -26,6 +26,8 @@ from simworld.progress import CaseProgress
 from simworld.scenario import build_scenario
 
 METHODS = ("pi", "ratio")
+LOSSES = (0.0, 0.1, 0.3, 0.5)  # engine rows
+DELAYS = (0.0, 0.05)  # process rows, with 20 % loss
 
 
 def converge_time(t: np.ndarray, spread: np.ndarray, radius: float = 1.0) -> float | None:
@@ -52,8 +54,8 @@ def _row(label: str, method: str, summary: dict, series) -> dict:
 def bench_faults(quick: bool = False) -> dict:
     rows = []
     duration = 20.0 if quick else 150.0
-    announce = CaseProgress("bench faults", 4 * len(METHODS) + 2 * len(METHODS))
-    for loss in (0.0, 0.1, 0.3, 0.5):
+    announce = CaseProgress("bench faults", (len(LOSSES) + len(DELAYS)) * len(METHODS))
+    for loss in LOSSES:
         for method in METHODS:
             announce(f"engine, loss {loss:.0%}, {method}")
             config = load("fig2", [f"consensus.method={method}", f"faults.loss={loss}"],
@@ -62,7 +64,7 @@ def bench_faults(quick: bool = False) -> dict:
             rows.append(_row(f"engine, loss {loss:.0%}", method, result.summary, result.series))
     realtime = 10.0 if quick else 60.0
     with tempfile.TemporaryDirectory(prefix="flowswarm-faults-") as scratch:
-        for delay in (0.0, 0.05):
+        for delay in DELAYS:
             for method in METHODS:
                 announce(f"6 agent processes, loss 20 %, delay {delay * 1e3:.0f} ms, {method}")
                 config = load("fig2", [

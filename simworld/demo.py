@@ -53,10 +53,16 @@ def free_port(host: str = "127.0.0.1") -> int:
         return probe.getsockname()[1]
 
 
+def _host_and_port(endpoint: str) -> tuple[str, str]:
+    """``tcp/[::1]:7447`` -> ``("::1", "7447")`` (the port as written, maybe empty)."""
+    address = check_endpoint(endpoint).partition("/")[2]
+    host, _, port = address.rpartition(":") if ":" in address else (address, "", "")
+    return host.strip("[]"), port
+
+
 def endpoint_host(endpoint: str) -> str:
     """``tcp/127.0.0.1:7447`` -> ``127.0.0.1``."""
-    address = check_endpoint(endpoint).partition("/")[2]
-    return address.rsplit(":", 1)[0].strip("[]")
+    return _host_and_port(endpoint)[0]
 
 
 @dataclass
@@ -178,6 +184,14 @@ def run_demo(
     return 0
 
 
+def _exits_within(process: subprocess.Popen, seconds: float) -> bool:
+    try:
+        process.wait(seconds)
+        return True
+    except subprocess.TimeoutExpired:
+        return False
+
+
 def _wait_for_viewer(viewer: Child, mode: str, out: Path) -> None:
     """Give the viewer peer time to finish after the run, and say so if it did not.
 
@@ -185,21 +199,18 @@ def _wait_for_viewer(viewer: Child, mode: str, out: Path) -> None:
     a busy machine it can lag far behind; when it is writing the recording
     (``save``) it gets up to a minute more, since that file is what it is for.
     """
-    waits = [VIEWER_GRACE] + ([VIEWER_SAVE_GRACE] if mode == "save" else [])
-    for index, wait in enumerate(waits):
-        if index:
-            print(f"flowswarm demo: the viewer is still writing {out / 'recording.rrd'} "
-                  f"(lowest CPU priority); waiting up to {wait:.0f} s more", file=sys.stderr)
-        try:
-            viewer.process.wait(wait)
-            break
-        except subprocess.TimeoutExpired:
-            continue
+    waited = VIEWER_GRACE
+    if not _exits_within(viewer.process, VIEWER_GRACE) and mode == "save":
+        print(f"flowswarm demo: the viewer is still writing {out / 'recording.rrd'} "
+              f"(lowest CPU priority); waiting up to {VIEWER_SAVE_GRACE:.0f} s more",
+              file=sys.stderr)
+        waited += VIEWER_SAVE_GRACE
+        _exits_within(viewer.process, VIEWER_SAVE_GRACE)
     code = viewer.process.poll()
     if code is None:
         incomplete = "its recording may be incomplete; " if mode == "save" else ""
         print(f"flowswarm demo: stopped the viewer, which had not finished "
-              f"{sum(waits):g} s after the run (it runs at the lowest CPU priority; "
+              f"{waited:g} s after the run (it runs at the lowest CPU priority; "
               f"the machine was busy); {incomplete}its log is {out / 'viz.log'}",
               file=sys.stderr)
     elif code != 0:
@@ -353,10 +364,8 @@ def check_listen(listen: str | None) -> str | None:
         return None
     if not listen.startswith("tcp/"):
         raise ConfigError(f"--listen for the demo must be a tcp endpoint, got {listen!r}")
-    address = check_endpoint(listen).partition("/")[2]
-    host, sep, port_text = address.rpartition(":")
-    host = host.strip("[]")
-    if not sep or not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
+    host, port_text = _host_and_port(listen)
+    if not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
         # port 0 too: the agents must be told the world's port, so it must be fixed
         raise ConfigError(f"--listen {listen}: expected tcp/ADDRESS:PORT with a port in "
                           "[1, 65535], like tcp/0.0.0.0:7447 (leave --listen out for a "

@@ -247,18 +247,17 @@ def run_world(
                         previous_heading=None if previous is None else float(previous[1][k]),
                         restarted=bool(node.left[k]), no_fix=no_fix,
                     ), copies[k])
+                with_fix = node.live_agents()
+                with_fix[no_fix] = False
                 # wait only for agents alive, answering, and sent a fix: one that
                 # (re)joins is waited for once it has answered a step
-                expected = node.live_agents() & node.responsive
-                expected[no_fix] = False
+                expected = with_fix & node.responsive
                 previous = (position, heading)
                 observer = begin_step(params, observer, step, position, heading)
                 # the centralized filter takes the measurements the swarm can take: none
                 # from an agent that is down or whose fix was dropped, since its
                 # next fix measures from this one on (multiplying by 1.0 changes nothing)
-                measured = node.live_agents()
-                measured[no_fix] = False
-                centralized.update(observer.tau0 * measured[:, None])
+                centralized.update(observer.tau0 * with_fix[:, None])
                 snapshot = None
                 if step % every == 0 or step == steps:
                     # made before waiting, so that states arriving meanwhile find it
