@@ -2,6 +2,6 @@
 
 import sys
 
-from agent.node import main
+from agent.cli import main
 
 sys.exit(main())

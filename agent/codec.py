@@ -1,31 +1,13 @@
-"""The wire codec of flowswarm (DESIGN.md, Wire format — an interface).
+"""The wire codec of flowswarm: one typed message class per kind (``docs/wire.md``).
 
 Every payload is a msgpack map::
 
-    {"v": 1, "kind": KIND, "from": SENDER, "step": int, ...fields}
+    {"v": 2, "kind": KIND, "from": SENDER, "step": int, ...fields}
 
 with numpy arrays as ``{"dtype": "<f8" | "<c16", "shape": [...], "data": bytes}``
-(little-endian raw bytes). Kinds and their fields:
-
-==========  ==================================================================
-``fix``     ``t`` float, ``position`` [x, y], ``heading`` float, and the fix of the
-            step before, ``previous_position`` [x, y] and ``previous_heading``
-            float (nil at step 0), so a measurement never spans a skipped step;
-            ``restarted`` bool (optional, false): the agent's token went away
-            mid-run, so a process taking this fix is a new life of that agent;
-            ``no_fix`` [int] (optional, empty): the agents whose fix of this step
-            the world's injected faults dropped, so nobody waits for them
-``cmd``     ``u`` float (turn rate to hold over the next step)
-``edge``    ``round`` int, ``tau`` f8 (channels,), ``eta`` f8 (channels,),
-            ``centre`` [x, y], ``life`` int (the sender process's incarnation);
-            with ratio consensus ``tau`` is the running sum sigma and ``weight``
-            float the running sum omega (no ``eta``)
-``state``   ``estimate`` c16 (l,), ``centre`` [x, y], ``tau`` f8 (d,) or nil,
-            ``counters`` {name: int}
-``truth``   ``t`` float, ``positions`` c16 (N,), ``headings`` f8 (N,),
-            ``centres`` c16 (N,)
-``control`` ``command`` "stop", ``reason`` str
-==========  ==================================================================
+(little-endian raw bytes) and points as ``[x, y]``. The classes below say the
+fields of each kind; ``docs/wire.md`` is the same list for peers written in
+other languages.
 
 :func:`decode` validates everything: size, msgpack, version, kind, the
 sender against the key it came on, field types, array dtype and shape,
@@ -36,18 +18,20 @@ is one of :data:`REASONS`, for counting; it never yields a partial message.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import msgpack
 import numpy as np
 
-VERSION = 1
-KINDS = ("fix", "cmd", "edge", "state", "truth", "control")
+#: Protocol version: 2 added the run query, the fix's direct flow reading, the truth's
+#: centralized estimate, the method-named edge fields and liveliness tokens per life.
+VERSION = 2
+KINDS = ("fix", "cmd", "edge", "state", "truth", "control", "run")
 #: Reasons a message is rejected, for the counters.
 REASONS = (
     "oversize", "msgpack", "version", "kind", "sender", "not_neighbour", "field", "dtype",
-    "shape", "nonfinite", "stale", "future",
+    "shape", "nonfinite", "stale", "future", "key", "not_for_me",
 )
 #: Largest payload accepted (a fig3 edge message is about 85 kB).
 MAX_BYTES = 4 * 2**20
@@ -66,13 +50,24 @@ class WireError(ValueError):
 
 @dataclass(frozen=True)
 class Shapes:
-    """The array shapes a run expects: ``channels`` (tau), ``basis`` (l), ``agents`` (N)."""
+    """What a run's messages hold: ``channels`` (consensus vector), ``basis`` (l),
+    ``agents`` (N), ``filter_channels`` (d), and the consensus method's edge fields
+    (name -> True for a vector of ``channels`` values, False for a number)."""
 
     channels: int
     basis: int
     agents: int
     filter_channels: int
-    consensus: str = "pi"
+    fields: tuple[tuple[str, bool], ...] = (("tau", True), ("eta", True))
+
+    @classmethod
+    def of(cls, spec: Any) -> Shapes:
+        """The shapes of a :class:`agent.spec.RunSpec`."""
+        return cls(spec.channels, spec.basis.size, spec.agents, spec.layout.channels,
+                   tuple(spec.method.fields.items()))
+
+
+# -- packing ----------------------------------------------------------------------
 
 
 def pack_array(values: np.ndarray) -> dict:
@@ -86,44 +81,42 @@ def _point(value: complex) -> list[float]:
     return [float(value.real), float(value.imag)]
 
 
-def encode(kind: str, sender: int | str, step: int, **fields: Any) -> bytes:
-    """Pack one message; arrays become ``{dtype, shape, data}``, complex points ``[x, y]``."""
-    if kind not in KINDS:
-        raise ValueError(f"unknown message kind {kind!r}")
+def _pack(kind: str, sender: int | str, step: int, fields: dict[str, Any]) -> bytes:
     message: dict[str, Any] = {"v": VERSION, "kind": kind, "from": sender, "step": int(step)}
     for name, value in fields.items():
+        if value is None:
+            continue
         if isinstance(value, np.ndarray):
             message[name] = pack_array(value)
         elif isinstance(value, complex | np.complexfloating):
             message[name] = _point(complex(value))
         elif isinstance(value, np.generic):
             message[name] = value.item()
+        elif isinstance(value, frozenset | set):
+            message[name] = sorted(value)
         else:
             message[name] = value
     return msgpack.packb(message, use_bin_type=True)
 
 
-# -- decoding ---------------------------------------------------------------------
-
-
-def _fail(reason: str, detail: str) -> WireError:
-    return WireError(reason, detail)
+# -- checking fields ----------------------------------------------------------------
 
 
 def _int(message: dict, name: str, low: int = 0, high: int = 2**62) -> int:
     value = message.get(name)
     if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
-        raise _fail("field", f"{name} must be an integer in [{low}, {high}], got {value!r}")
+        raise WireError("field", f"{name} must be an integer in [{low}, {high}], got {value!r}"
+                        [:200])
     return value
 
 
 def _float(message: dict, name: str, bound: float = 1e12) -> float:
     value = message.get(name)
     if not isinstance(value, int | float) or isinstance(value, bool):
-        raise _fail("field", f"{name} must be a number, got {type(value).__name__}")
+        raise WireError("field", f"{name} must be a number, got {type(value).__name__}")
     value = float(value)
     if not math.isfinite(value) or abs(value) > bound:
-        raise _fail("nonfinite", f"{name} = {value!r} is not finite or exceeds {bound:g}")
+        raise WireError("nonfinite", f"{name} = {value!r} is not finite or exceeds {bound:g}")
     return value
 
 
@@ -133,11 +126,15 @@ def _complex(message: dict, name: str, bound: float = 1e12) -> complex:
     if type(value) is not list or len(value) != 2 or not (
         type(value[0]) in _NUMBER_TYPES and type(value[1]) in _NUMBER_TYPES
     ):
-        raise _fail("field", f"{name} must be [x, y], got {value!r}"[:200])
+        raise WireError("field", f"{name} must be [x, y], got {value!r}"[:200])
     point = complex(float(value[0]), float(value[1]))
     if not (math.isfinite(point.real) and math.isfinite(point.imag)) or abs(point) > bound:
-        raise _fail("nonfinite", f"{name} = {value!r} is not finite or exceeds {bound:g}")
+        raise WireError("nonfinite", f"{name} = {value!r} is not finite or exceeds {bound:g}")
     return point
+
+
+def _optional_complex(message: dict, name: str, bound: float) -> complex | None:
+    return None if message.get(name) is None else _complex(message, name, bound)
 
 
 def _array(
@@ -145,20 +142,38 @@ def _array(
 ) -> np.ndarray:
     value = message.get(name)
     if not isinstance(value, dict) or value.keys() != _ARRAY_KEYS:
-        raise _fail("field", f"{name} must be an array map {{dtype, shape, data}}")
+        raise WireError("field", f"{name} must be an array map {{dtype, shape, data}}")
     if value["dtype"] != dtype:
-        raise _fail("dtype", f"{name} dtype must be {dtype}, got {value['dtype']!r}"[:200])
+        raise WireError("dtype", f"{name} dtype must be {dtype}, got {value['dtype']!r}"[:200])
     if not isinstance(value["shape"], list) or tuple(value["shape"]) != shape:
-        raise _fail("shape", f"{name} shape must be {list(shape)}, got {value['shape']!r}"[:200])
+        raise WireError("shape", f"{name} shape must be {list(shape)}, got {value['shape']!r}"
+                        [:200])
     data = value["data"]
     expected = math.prod(shape) * _DTYPES[dtype].itemsize
     if not isinstance(data, bytes) or len(data) != expected:
-        raise _fail("shape", f"{name} must carry {expected} bytes")
+        raise WireError("shape", f"{name} must carry {expected} bytes")
     array = np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape)
     # one pass: NaN fails every comparison, inf fails the bound
     if array.size and not np.abs(array).max() <= bound:
-        raise _fail("nonfinite", f"{name} has non-finite values or values beyond {bound:g}")
+        raise WireError("nonfinite", f"{name} has non-finite values or values beyond {bound:g}")
     return array
+
+
+def _optional_array(message: dict, name: str, dtype: str, shape: tuple[int, ...],
+                    bound: float = 1e15) -> np.ndarray | None:
+    return None if message.get(name) is None else _array(message, name, dtype, shape, bound)
+
+
+def _bool(message: dict, name: str, default: bool = False) -> bool:
+    value = message.get(name, default)
+    if type(value) is not bool:
+        raise WireError("field", f"{name} must be a bool, got {type(value).__name__}")
+    return value
+
+
+def _text(message: dict, name: str, limit: int = 500) -> str:
+    value = message.get(name, "")
+    return value[:limit] if isinstance(value, str) else ""
 
 
 def _counters(message: dict, name: str) -> dict[str, int]:
@@ -168,18 +183,255 @@ def _counters(message: dict, name: str) -> dict[str, int]:
         and 0 <= v < 2**62
         for k, v in value.items()
     ):
-        raise _fail("field", f"{name} must be a map of up to 256 names to counts")
+        raise WireError("field", f"{name} must be a map of up to 256 names to counts")
     return dict(value)
+
+
+# -- the message kinds ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FixMessage:
+    """World -> agent k: the measured position and heading of ``step`` at time ``t``.
+
+    ``previous_position``/``previous_heading``: the fix of the step before (nil at
+    step 0), so a measurement never spans a skipped step. ``restarted``: the
+    agent's token went away mid-run, so a process taking this fix is a new life
+    of that agent. ``no_fix``: agents whose fix of this step the world's injected
+    faults dropped (nobody waits for them). ``flow``: the direct flow sensor's
+    reading (``estimator.measurement = "direct"`` only).
+    """
+
+    kind: ClassVar[str] = "fix"
+    step: int
+    t: float
+    position: complex
+    heading: float
+    previous_position: complex | None = None
+    previous_heading: float | None = None
+    restarted: bool = False
+    no_fix: frozenset[int] = frozenset()
+    flow: complex | None = None
+
+    def encode(self) -> bytes:
+        return _pack(self.kind, "world", self.step, {
+            "t": self.t, "position": complex(self.position), "heading": float(self.heading),
+            "previous_position": None if self.previous_position is None
+            else complex(self.previous_position),
+            "previous_heading": None if self.previous_heading is None
+            else float(self.previous_heading),
+            "restarted": self.restarted, "no_fix": self.no_fix,
+            "flow": None if self.flow is None else complex(self.flow),
+        })
+
+    @classmethod
+    def parse(cls, message: dict, shapes: Shapes) -> FixMessage:
+        previous = _optional_complex(message, "previous_position", 1e6)
+        no_fix = message.get("no_fix", [])
+        if (not isinstance(no_fix, list) or len(no_fix) > shapes.agents
+                or any(type(k) is not int or not 0 <= k < shapes.agents for k in no_fix)):
+            raise WireError("field",
+                            f"no_fix must be a list of agent ids in [0, {shapes.agents - 1}]")
+        return cls(
+            step=_int(message, "step"), t=_float(message, "t"),
+            position=_complex(message, "position", 1e6),
+            heading=_float(message, "heading", 1e9), previous_position=previous,
+            previous_heading=None if previous is None else _float(message, "previous_heading",
+                                                                  1e9),
+            restarted=_bool(message, "restarted"), no_fix=frozenset(no_fix),
+            flow=_optional_complex(message, "flow", 1e3),
+        )
+
+
+@dataclass(frozen=True)
+class CommandMessage:
+    """Agent k -> world: the turn rate ``u`` to hold over the step after ``step``."""
+
+    kind: ClassVar[str] = "cmd"
+    sender: int
+    step: int
+    u: float
+
+    def encode(self) -> bytes:
+        return _pack(self.kind, self.sender, self.step, {"u": float(self.u)})
+
+    @classmethod
+    def parse(cls, message: dict, shapes: Shapes) -> CommandMessage:
+        return cls(message["from"], _int(message, "step"), _float(message, "u", 1e6))
+
+
+@dataclass(frozen=True)
+class EdgeMessage:
+    """Agent src -> agent dst: one consensus round's values.
+
+    ``values`` holds the consensus method's fields (``tau``, ``eta`` for pi;
+    ``sigma``, ``omega`` for ratio; ``x`` for finite_time); ``centre`` is the
+    sender's estimated circle centre; ``life`` its incarnation (a new one means
+    it restarted).
+    """
+
+    kind: ClassVar[str] = "edge"
+    sender: int
+    step: int
+    round: int
+    life: int
+    centre: complex
+    values: dict[str, Any] = field(default_factory=dict)
+
+    def encode(self) -> bytes:
+        return _pack(self.kind, self.sender, self.step, {
+            "round": self.round, "life": self.life, "centre": complex(self.centre),
+            **self.values})
+
+    @classmethod
+    def parse(cls, message: dict, shapes: Shapes) -> EdgeMessage:
+        values: dict[str, Any] = {}
+        for name, vector in shapes.fields:
+            values[name] = _array(message, name, "<f8", (shapes.channels,), bound=1e18) \
+                if vector else _float(message, name, bound=1e15)
+        return cls(message["from"], _int(message, "step"), _int(message, "round", high=10_000),
+                   _int(message, "life", high=2**32), _complex(message, "centre", 1e6), values)
+
+
+@dataclass(frozen=True)
+class StateMessage:
+    """Agent k -> anyone: its estimate, centre, consensus average and counters."""
+
+    kind: ClassVar[str] = "state"
+    sender: int
+    step: int
+    estimate: np.ndarray
+    centre: complex
+    average: np.ndarray | None
+    counters: dict[str, int] = field(default_factory=dict)
+    final: bool = False
+
+    def encode(self) -> bytes:
+        return _pack(self.kind, self.sender, self.step, {
+            "estimate": np.asarray(self.estimate, dtype=complex), "centre": complex(self.centre),
+            "average": self.average, "counters": dict(self.counters), "final": self.final})
+
+    @classmethod
+    def parse(cls, message: dict, shapes: Shapes) -> StateMessage:
+        return cls(
+            message["from"], _int(message, "step"),
+            _array(message, "estimate", "<c16", (shapes.basis,)),
+            _complex(message, "centre", 1e6),
+            _optional_array(message, "average", "<f8", (shapes.filter_channels,), 1e18),
+            _counters(message, "counters"), _bool(message, "final"),
+        )
+
+
+@dataclass(frozen=True)
+class TruthMessage:
+    """World -> anyone: the true state, and the centralized filter's estimate and the
+    sum of the agents' consensus inputs at this step (so a viewer that joins late
+    shows the centralized figures from then on)."""
+
+    kind: ClassVar[str] = "truth"
+    step: int
+    t: float
+    positions: np.ndarray
+    headings: np.ndarray
+    centres: np.ndarray
+    centralized: np.ndarray | None = None
+    input_sum: np.ndarray | None = None
+
+    def encode(self) -> bytes:
+        return _pack(self.kind, "world", self.step, {
+            "t": self.t, "positions": np.asarray(self.positions, dtype=complex),
+            "headings": np.asarray(self.headings, dtype=float),
+            "centres": np.asarray(self.centres, dtype=complex),
+            "centralized": None if self.centralized is None
+            else np.asarray(self.centralized, dtype=complex),
+            "input_sum": self.input_sum})
+
+    @classmethod
+    def parse(cls, message: dict, shapes: Shapes) -> TruthMessage:
+        n = (shapes.agents,)
+        return cls(
+            _int(message, "step"), _float(message, "t"),
+            _array(message, "positions", "<c16", n, 1e6),
+            _array(message, "headings", "<f8", n, 1e9),
+            _array(message, "centres", "<c16", n, 1e6),
+            _optional_array(message, "centralized", "<c16", (shapes.basis,)),
+            _optional_array(message, "input_sum", "<f8", (shapes.filter_channels,), 1e18),
+        )
+
+
+@dataclass(frozen=True)
+class ControlMessage:
+    """World -> everyone: ``stop`` (the run is over, or aborted: ``reason`` says why)."""
+
+    kind: ClassVar[str] = "control"
+    step: int
+    command: str
+    reason: str = ""
+
+    def encode(self) -> bytes:
+        return _pack(self.kind, "world", self.step, {"command": self.command,
+                                                     "reason": self.reason})
+
+    @classmethod
+    def parse(cls, message: dict, shapes: Shapes) -> ControlMessage:
+        command = message.get("command")
+        if command not in ("stop",):
+            raise WireError("field", f"unknown control command {command!r}"[:200])
+        return cls(_int(message, "step"), command, _text(message, "reason"))
+
+
+@dataclass(frozen=True)
+class RunMessage:
+    """World -> a joining peer (the reply to ``world/run``): the run description every
+    process must agree on, and the world's flowswarm version."""
+
+    kind: ClassVar[str] = "run"
+    flowswarm: str
+    run: dict
+    step: int = 0
+
+    def encode(self) -> bytes:
+        return _pack(self.kind, "world", self.step, {"flowswarm": self.flowswarm,
+                                                     "run": self.run})
+
+    @classmethod
+    def parse(cls, message: dict, shapes: Shapes | None) -> RunMessage:
+        run = message.get("run")
+        if not isinstance(run, dict) or not all(isinstance(v, dict) for v in run.values()):
+            raise WireError("field", "run must be a map of sections")
+        return cls(_text(message, "flowswarm", 64), run, _int(message, "step"))
+
+
+MESSAGES: dict[str, type] = {cls.kind: cls for cls in (
+    FixMessage, CommandMessage, EdgeMessage, StateMessage, TruthMessage, ControlMessage,
+    RunMessage)}
+Message = (FixMessage | CommandMessage | EdgeMessage | StateMessage | TruthMessage
+           | ControlMessage | RunMessage)
+
+
+def unpack(payload: bytes) -> dict:
+    """The msgpack map of a payload, bounded in size; :class:`WireError` otherwise."""
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise WireError("field", "payload is not bytes")
+    if len(payload) > MAX_BYTES:
+        raise WireError("oversize", f"{len(payload)} bytes > {MAX_BYTES}")
+    try:
+        message = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+    except Exception as error:  # msgpack raises several unrelated types on garbage
+        raise WireError("msgpack", f"not msgpack: {type(error).__name__}") from None
+    if not isinstance(message, dict):
+        raise WireError("msgpack", "not a msgpack map")
+    return message
 
 
 def decode(
     payload: bytes,
     kind: str,
     sender: int | str,
-    shapes: Shapes,
+    shapes: Shapes | None,
     *,
     allowed_senders: frozenset[int] | None = None,
-) -> dict[str, Any]:
+) -> Message:
     """Validate and unpack one message that arrived on a key of ``kind`` from ``sender``.
 
     Parameters
@@ -190,86 +442,28 @@ def decode(
     sender : int or str
         The sender the key names (an agent id, or ``"world"``).
     shapes : Shapes
-        Array shapes of the run.
+        What the run's messages hold (``None`` only for ``run``).
     allowed_senders : frozenset of int, optional
         For edge messages: the receiver's in-neighbours.
 
     Raises
     ------
     WireError
-        With ``reason`` one of :data:`REASONS`.
+        With ``reason`` one of :data:`REASONS`; a peer on another protocol
+        version gets reason ``version`` and a message naming both versions.
     """
-    if not isinstance(payload, bytes | bytearray | memoryview):
-        raise _fail("field", "payload is not bytes")
-    if len(payload) > MAX_BYTES:
-        raise _fail("oversize", f"{len(payload)} bytes > {MAX_BYTES}")
-    try:
-        message = msgpack.unpackb(
-            bytes(payload), raw=False, strict_map_key=True
-        )
-    except Exception as error:  # msgpack raises several unrelated types on garbage
-        raise _fail("msgpack", f"not msgpack: {type(error).__name__}") from None
-    if not isinstance(message, dict):
-        raise _fail("msgpack", "not a msgpack map")
+    message = unpack(payload)
     if message.get("v") != VERSION:
-        raise _fail("version", f"protocol version {message.get('v')!r}, expected {VERSION}"[:200])
+        raise WireError("version", f"a peer speaks protocol version {message.get('v')!r}, "
+                                   f"this process speaks {VERSION}"[:200])
     if message.get("kind") != kind:
-        raise _fail("kind", f"kind {message.get('kind')!r} on a {kind} key"[:200])
+        raise WireError("kind", f"kind {message.get('kind')!r} on a {kind} key"[:200])
     claimed = message.get("from")
     if isinstance(claimed, bool) or claimed != sender:
-        raise _fail("sender", f"claims to be {message.get('from')!r} on {sender!r}'s key"[:200])
+        raise WireError("sender", f"claims to be {message.get('from')!r} on {sender!r}'s key"
+                        [:200])
     if allowed_senders is not None and sender not in allowed_senders:
-        raise _fail("not_neighbour", f"{sender!r} is not an in-neighbour")
-    out: dict[str, Any] = {"kind": kind, "from": sender, "step": _int(message, "step")}
-    if kind == "fix":
-        out["t"] = _float(message, "t")
-        out["position"] = _complex(message, "position", bound=1e6)
-        out["heading"] = _float(message, "heading", bound=1e9)
-        if message.get("previous_position") is None:
-            out["previous_position"] = out["previous_heading"] = None
-        else:
-            out["previous_position"] = _complex(message, "previous_position", bound=1e6)
-            out["previous_heading"] = _float(message, "previous_heading", bound=1e9)
-        restarted = message.get("restarted", False)
-        if type(restarted) is not bool:
-            raise _fail("field", f"restarted must be a bool, got {type(restarted).__name__}")
-        out["restarted"] = restarted
-        no_fix = message.get("no_fix", [])
-        if (not isinstance(no_fix, list) or len(no_fix) > shapes.agents
-                or any(type(k) is not int or not 0 <= k < shapes.agents for k in no_fix)):
-            raise _fail("field", f"no_fix must be a list of agent ids in [0, {shapes.agents - 1}]")
-        out["no_fix"] = frozenset(no_fix)
-    elif kind == "cmd":
-        out["u"] = _float(message, "u", bound=1e6)
-    elif kind == "edge":
-        out["round"] = _int(message, "round", high=10_000)
-        out["life"] = _int(message, "life", high=2**32) if "life" in message else 0
-        out["tau"] = _array(message, "tau", "<f8", (shapes.channels,), bound=1e18)
-        if shapes.consensus == "ratio":
-            out["weight"] = _float(message, "weight", bound=1e15)
-            out["eta"] = None
-        else:
-            out["eta"] = _array(message, "eta", "<f8", (shapes.channels,))
-        out["centre"] = _complex(message, "centre", bound=1e6)
-    elif kind == "state":
-        out["estimate"] = _array(message, "estimate", "<c16", (shapes.basis,))
-        out["centre"] = _complex(message, "centre", bound=1e6)
-        out["tau"] = (
-            None if message.get("tau") is None
-            else _array(message, "tau", "<f8", (shapes.filter_channels,))
-        )
-        out["counters"] = _counters(message, "counters")
-        out["final"] = bool(message.get("final", False))
-    elif kind == "truth":
-        out["t"] = _float(message, "t")
-        out["positions"] = _array(message, "positions", "<c16", (shapes.agents,), bound=1e6)
-        out["headings"] = _array(message, "headings", "<f8", (shapes.agents,), bound=1e9)
-        out["centres"] = _array(message, "centres", "<c16", (shapes.agents,), bound=1e6)
-    elif kind == "control":
-        command = message.get("command")
-        if command not in ("stop",):
-            raise _fail("field", f"unknown control command {command!r}"[:200])
-        out["command"] = command
-        reason = message.get("reason", "")
-        out["reason"] = reason[:500] if isinstance(reason, str) else ""
-    return out
+        raise WireError("not_neighbour", f"{sender!r} is not an in-neighbour")
+    if kind not in MESSAGES:
+        raise WireError("kind", f"unknown kind {kind!r}")
+    return MESSAGES[kind].parse(message, shapes)

@@ -1,31 +1,58 @@
-"""PI dynamic average consensus (SPEC section 7).
+"""Average consensus: the methods agents use to agree on the network mean of their inputs.
 
-Each agent ``k`` tracks the network average of its input ``tau0_k`` with the
-proportional-integral estimator of Freeman, Yang and Lynch (2006), the note's
-eq. 9, over its in-neighbours ``N_k``::
+Every method is an object with the same small interface (:class:`ConsensusMethod`):
+``begin`` takes this step's input of every agent, then ``rounds`` times
+``send`` gives what goes into that round's message and ``take`` folds in the
+in-neighbours' values (an :class:`agent.exchange.Received`); ``average`` is
+the agent's estimate of the network mean afterwards. The state is a frozen
+dataclass with a leading agent axis ``A`` (all ``N`` in the engine, 1 in an
+agent process), and every function returns a new state.
 
-    dtau_k/dt = xi (tau0_k - tau_k) - K_P sum_{j in N_k} (tau_k - tau_j)
-                                    + K_I sum_{j in N_k} (eta_k - eta_j)
-    deta_k/dt = -K_I sum_{j in N_k} (tau_k - tau_j)
+What is averaged. Each agent's input ``u_k`` has the filter channels (the
+packed ``C_k``, ``y_k`` of ``docs/method.md``, section 6) and, with the
+consensus formation law, its circle centre. ``cumulative`` methods average
+the *running totals* of the filter inputs over all steps so far, so that a
+message lost in one step costs accuracy in that step only; the PI consensus
+averages each step's own input, as in the note.
 
-On a balanced graph ``d mean(tau)/dt = xi (mean(tau0) - mean(tau))`` exactly.
-One call of :func:`pi_round` is one explicit Euler sub-step of length ``h``,
-i.e. one round of messages; ``p`` rounds make one world step ``dt = p h``.
+Methods (``docs/method.md``, section 7):
 
-Every channel obeys the same dynamics, so all ``d`` channels are advanced by
-the same vectorised arithmetic. The neighbour terms are written as
-``sum_j (z_k - z_j) = deg_k z_k - sum_j z_j`` so that an agent needs only the
-sum of what it received, added in slot order (:func:`sum_in_slot_order`);
-the engine and a process then round identically.
+- :class:`PIConsensus` -- the note's eq. 9 (Freeman, Yang and Lynch 2006), one
+  Euler sub-step per round.
+- :class:`RatioConsensus` -- running-sum ratio consensus (Hadjicostis,
+  Dominguez-Garcia and Charalambous 2016): exact on any strongly connected
+  digraph, and what a lost message carries arrives with the next one.
+- :class:`FiniteTimeConsensus` -- ``x <- (I - L / lambda_j) x`` for each distinct
+  nonzero Laplacian eigenvalue (Kibangou 2012; Sundaram and Hadjicostis 2007):
+  the exact average after ``q`` rounds.
+- :class:`CentralizedConsensus` -- the note's centralized architecture (its
+  Fig. 1a) as a baseline of the in-process engine: one exchange through a
+  centre that hears everyone.
+
+The neighbour terms are written as ``sum_j (z_k - z_j) = deg_k z_k - sum_j z_j``
+with the sum added strictly in slot order (:func:`sum_in_slot_order`), so an
+agent process and the engine round identically.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from agent.errors import ConfigError
+from topologies.finite_time import apply_round, finite_time_schedule, outgoing
+from topologies.graph import Digraph
+from topologies.stability import check_stability, round_matrix
+from topologies.stability import spectral_radius as pi_spectral_radius
+
+if TYPE_CHECKING:  # annotations only: both modules import this one
+    from agent.exchange import Received
+    from agent.spec import RunSpec
+
+
+# -- the note's PI consensus: pure functions ------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -62,8 +89,10 @@ def sum_in_slot_order(values: np.ndarray) -> np.ndarray:
     """Sum over the in-neighbour axis ``-2`` of ``(..., D, c)``, strictly in slot order.
 
     ``((v_0 + v_1) + v_2) + ...``: the order an agent adds messages as they
-    are stored, whatever the batch shape.
+    are stored, whatever the batch shape. Zero slots give zeros.
     """
+    if values.shape[-2] == 0:
+        return np.zeros(values.shape[:-2] + values.shape[-1:])
     total = values[..., 0, :].copy()
     for slot in range(1, values.shape[-2]):
         total += values[..., slot, :]
@@ -79,7 +108,7 @@ def pi_round(
     in_degree: np.ndarray,
     gains: PIGains,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One Euler round of the PI consensus.
+    """One Euler round of the PI consensus (the note's eq. 9).
 
     ``tau' = tau + h (xi (tau0 - tau) - K_P (deg tau - S_tau) + K_I (deg eta - S_eta))``,
     ``eta' = eta - h K_I (deg tau - S_tau)``, with ``S`` the in-neighbour sums.
@@ -105,19 +134,16 @@ def pi_round(
     return tau + gains.h * rate, eta - (gains.h * gains.k_i) * disagreement_tau
 
 
-# -- loss-robust variant: ratio consensus with running sums ----------------------------
+# -- running-sum ratio consensus: pure functions -----------------------------------------
 #
-# Hadjicostis, Dominguez-Garcia and Charalambous, "Robust distributed average
-# consensus via exchange of running sums", IEEE Trans. Automatic Control 61(6),
-# 2016. Each agent keeps a value mass y_k and a weight mass z_k and, every round,
-# keeps 1 / (D_k + 1) of both and gives the same share to each of its D_k
-# out-neighbours. What it gives is not sent as such but added to running sums
-# sigma_k, omega_k (the total ever given to each out-neighbour), and those sums are
-# sent. A receiver adds the difference to the last sums it received from that
-# neighbour; a lost message's mass arrives with the next one that gets through, so
-# sum_k y_k (plus what is in flight) is conserved and y_k / z_k tends to the exact
-# average on any strongly connected digraph. A time-varying input enters as its
-# change: y_k += tau0_k(t) - tau0_k(t - dt).
+# Each agent keeps a value mass y_k and a weight mass z_k and, every round, keeps
+# 1 / (D_k + 1) of both and gives the same share to each of its D_k out-neighbours.
+# What it gives is added to running sums sigma_k, omega_k (the total ever given to
+# each out-neighbour), and those sums are sent. A receiver adds the difference to
+# the last sums it took from that neighbour; a lost message's mass arrives with the
+# next one that gets through, so sum_k y_k (plus what is in flight) is conserved and
+# y_k / z_k tends to the exact average on any strongly connected digraph. A
+# time-varying input enters as its change: y_k += u_k(t) - u_k(t - dt).
 
 
 def ratio_give(
@@ -149,3 +175,411 @@ def ratio_take(
     gained = sum_in_slot_order(incoming - received)
     gained_weight = sum_in_slot_order((incoming_weight - received_weight)[..., None])[..., 0]
     return share[..., None] * y + gained, share * z + gained_weight
+
+
+# -- the method interface ------------------------------------------------------------------
+
+
+class ConsensusMethod(Protocol):
+    """What the step driver (:func:`agent.step.run_step`) needs of a consensus method."""
+
+    #: the name in ``consensus.method``
+    name: str
+    #: rounds of messages per step
+    rounds: int
+    #: whether :meth:`average` is of the running totals of the filter inputs
+    cumulative: bool
+    #: whether a step whose rounds were cut short leaves no usable average
+    needs_every_round: bool
+    #: message fields: name -> True for a vector of ``channels`` values, False for a number
+    fields: dict[str, bool]
+
+    def initial(self, count: int, slots: int, channels: int) -> Any: ...
+    def begin(self, state: Any, target: np.ndarray, fresh: np.ndarray) -> Any: ...
+    def send(self, state: Any, rnd: int, out_degree: np.ndarray) -> tuple[Any, dict]: ...
+    def stand_in(self, state: Any, rnd: int) -> dict[str, np.ndarray]: ...
+    def take(self, state: Any, rnd: int, received: Received) -> Any: ...
+    def average(self, state: Any) -> np.ndarray: ...
+    def memory_key(self, rnd: int) -> int: ...
+    def messages_per_step(self, graph: Digraph) -> int: ...
+
+
+# -- PI ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PIState:
+    """``tau``, ``eta`` (A, c) and the input ``tau0`` held over the step (A, c)."""
+
+    tau: np.ndarray
+    eta: np.ndarray
+    tau0: np.ndarray
+
+
+@dataclass(frozen=True)
+class PIConsensus:
+    """The note's PI dynamic average consensus, one Euler sub-step ``h = dt / p`` per round.
+
+    ``tau`` tracks the network mean of this step's inputs: on a balanced graph
+    ``d mean(tau)/dt = xi (mean(tau0) - mean(tau))`` exactly. Initialised
+    ``tau = tau0``, ``eta = 0`` at an agent's first step; kept from step to step.
+    """
+
+    gains: PIGains
+    rounds: int
+    name: str = "pi"
+    cumulative: bool = False
+    needs_every_round: bool = False
+
+    @property
+    def fields(self) -> dict[str, bool]:
+        return {"tau": True, "eta": True}
+
+    def initial(self, count: int, slots: int, channels: int) -> PIState:
+        zeros = np.zeros((count, channels))
+        return PIState(zeros, zeros.copy(), zeros.copy())
+
+    def begin(self, state: PIState, target: np.ndarray, fresh: np.ndarray) -> PIState:
+        fresh = fresh[:, None]
+        return PIState(tau=np.where(fresh, target, state.tau),
+                       eta=np.where(fresh, 0.0, state.eta), tau0=target)
+
+    def send(self, state: PIState, rnd: int, out_degree: np.ndarray) -> tuple[PIState, dict]:
+        return state, {"tau": state.tau, "eta": state.eta}
+
+    def stand_in(self, state: PIState, rnd: int) -> dict[str, np.ndarray]:
+        # a neighbour never heard from adds no disagreement: count it at our own value
+        return {"tau": state.tau[:, None, :], "eta": state.eta[:, None, :]}
+
+    def take(self, state: PIState, rnd: int, received: Received) -> PIState:
+        tau, eta = pi_round(
+            state.tau, state.eta, state.tau0, sum_in_slot_order(received.values["tau"]),
+            sum_in_slot_order(received.values["eta"]), received.in_degree, self.gains,
+        )
+        return replace(state, tau=tau, eta=eta)
+
+    def average(self, state: PIState) -> np.ndarray:
+        return state.tau
+
+    def memory_key(self, rnd: int) -> int:
+        return 0
+
+    def messages_per_step(self, graph: Digraph) -> int:
+        return len(graph.edges) * self.rounds
+
+    def operator(self, graph: Digraph) -> StepOperator:
+        return StepOperator.for_pi(graph, self.gains, self.rounds)
+
+
+# -- ratio ----------------------------------------------------------------------------------
+
+
+#: Below this weight an agent has given most of its mass away and received little back
+#: (cut off, or its neighbours' sums late): y / z is then dominated by its own newest
+#: input over a small weight, a spike, and the previous estimate is kept.
+MIN_WEIGHT = 0.01
+
+
+@dataclass(frozen=True)
+class RatioState:
+    """Masses ``y`` (A, c), ``z`` (A,); running sums given (``sent``, ``sent_weight``) and
+    taken per in-neighbour slot (``received`` (A, slots, c), ``received_weight`` (A, slots));
+    the last input ``last_input`` (A, c), the estimate ``tau = y / z`` (A, c), and
+    ``new_life`` (A,): a restarted process, whose neighbours' sums so far are a baseline."""
+
+    y: np.ndarray
+    z: np.ndarray
+    sent: np.ndarray
+    sent_weight: np.ndarray
+    received: np.ndarray
+    received_weight: np.ndarray
+    last_input: np.ndarray
+    tau: np.ndarray
+    new_life: np.ndarray
+
+
+@dataclass(frozen=True)
+class RatioConsensus:
+    """Ratio consensus over running sums: exact on any strongly connected digraph.
+
+    The input of a cumulative method is the running total of the filter
+    inputs (and the current centre), so ``y`` gains each step's change of it.
+    """
+
+    rounds: int
+    name: str = "ratio"
+    cumulative: bool = True
+    needs_every_round: bool = False
+
+    @property
+    def fields(self) -> dict[str, bool]:
+        return {"sigma": True, "omega": False}
+
+    def initial(self, count: int, slots: int, channels: int) -> RatioState:
+        vectors, slotted = np.zeros((count, channels)), np.zeros((count, slots, channels))
+        return RatioState(
+            y=vectors, z=np.zeros(count), sent=vectors.copy(), sent_weight=np.zeros(count),
+            received=slotted, received_weight=np.zeros((count, slots)),
+            last_input=vectors.copy(), tau=vectors.copy(), new_life=np.zeros(count, bool),
+        )
+
+    def begin(self, state: RatioState, target: np.ndarray, fresh: np.ndarray) -> RatioState:
+        column = fresh[:, None]
+        y = np.where(column, target, state.y + (target - state.last_input))
+        z = np.where(fresh, 1.0, state.z)
+        return replace(state, y=y, z=z, last_input=target, tau=_ratio(y, z, state.tau))
+
+    def send(self, state: RatioState, rnd: int, out_degree: np.ndarray) -> tuple[RatioState, dict]:
+        sent, sent_weight = ratio_give(state.y, state.z, state.sent, state.sent_weight,
+                                       out_degree)
+        return replace(state, sent=sent, sent_weight=sent_weight), {
+            "sigma": sent, "omega": sent_weight}
+
+    def stand_in(self, state: RatioState, rnd: int) -> dict[str, np.ndarray]:
+        # a slot never heard from: what was already taken, i.e. no mass
+        return {"sigma": state.received, "omega": state.received_weight}
+
+    def take(self, state: RatioState, rnd: int, received: Received) -> RatioState:
+        incoming, incoming_weight = received.values["sigma"], received.values["omega"]
+        baseline, baseline_weight = state.received.copy(), state.received_weight.copy()
+        # a neighbour that restarted sums from zero again
+        baseline[received.restarted], baseline_weight[received.restarted] = 0.0, 0.0
+        # a restarted process: what its neighbours gave its previous life is gone with it,
+        # so their sums so far are the baseline (an original member takes them all)
+        adopt = received.first & state.new_life[:, None]
+        baseline[adopt], baseline_weight[adopt] = incoming[adopt], incoming_weight[adopt]
+        y, z = ratio_take(state.y, state.z, received.out_degree, incoming, incoming_weight,
+                          baseline, baseline_weight)
+        return replace(state, y=y, z=z, tau=_ratio(y, z, state.tau), received=incoming.copy(),
+                       received_weight=incoming_weight.copy())
+
+    def average(self, state: RatioState) -> np.ndarray:
+        return state.tau
+
+    def memory_key(self, rnd: int) -> int:
+        return 0
+
+    def messages_per_step(self, graph: Digraph) -> int:
+        return len(graph.edges) * self.rounds
+
+    def operator(self, graph: Digraph) -> StepOperator:
+        return StepOperator.for_ratio(graph, self.rounds)
+
+
+def _ratio(y: np.ndarray, z: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    """``y / z``, keeping the previous estimate of an agent whose weight has vanished."""
+    usable = z > MIN_WEIGHT
+    return np.where(usable[:, None], y / np.where(usable, z, 1.0)[:, None], previous)
+
+
+# -- finite time ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FiniteTimeState:
+    """The vector being averaged ``x`` and, inside a conjugate pair of factors, ``w = L x``."""
+
+    x: np.ndarray
+    w: np.ndarray
+
+
+@dataclass(frozen=True)
+class FiniteTimeConsensus:
+    """The exact average in ``q`` rounds: one factor ``(I - L / lambda_j)`` per round.
+
+    Every agent knows the graph, so every agent computes the same schedule
+    (:func:`topologies.finite_time.finite_time_schedule`). Each step starts
+    afresh from the running totals, ``x = u``: a message lost in one step leaves
+    that step's average inexact (the last value known from that neighbour in
+    the same round stands in), and the next step starts clean.
+    """
+
+    schedule: Any  # topologies.finite_time.FiniteTimeSchedule
+    name: str = "finite_time"
+    cumulative: bool = True
+    needs_every_round: bool = True
+
+    @property
+    def rounds(self) -> int:
+        return self.schedule.rounds
+
+    @property
+    def fields(self) -> dict[str, bool]:
+        return {"x": True}
+
+    def initial(self, count: int, slots: int, channels: int) -> FiniteTimeState:
+        return FiniteTimeState(np.zeros((count, channels)), np.zeros((count, channels)))
+
+    def begin(self, state: FiniteTimeState, target: np.ndarray,
+              fresh: np.ndarray) -> FiniteTimeState:
+        return FiniteTimeState(x=target.copy(), w=np.zeros_like(target))
+
+    def send(self, state: FiniteTimeState, rnd: int,
+             out_degree: np.ndarray) -> tuple[FiniteTimeState, dict]:
+        return state, {"x": outgoing(self.schedule.stages[rnd], state.x, state.w)}
+
+    def stand_in(self, state: FiniteTimeState, rnd: int) -> dict[str, np.ndarray]:
+        return {"x": outgoing(self.schedule.stages[rnd], state.x, state.w)[:, None, :]}
+
+    def take(self, state: FiniteTimeState, rnd: int, received: Received) -> FiniteTimeState:
+        x, w = apply_round(self.schedule.stages[rnd], state.x, state.w,
+                           sum_in_slot_order(received.values["x"]), received.in_degree)
+        return FiniteTimeState(x, w)
+
+    def average(self, state: FiniteTimeState) -> np.ndarray:
+        return state.x
+
+    def memory_key(self, rnd: int) -> int:
+        return rnd  # a round's values mean something else in every round of a step
+
+    def messages_per_step(self, graph: Digraph) -> int:
+        return len(graph.edges) * self.rounds
+
+    def operator(self, graph: Digraph) -> StepOperator:
+        return StepOperator.mean(graph.n)
+
+
+@dataclass(frozen=True)
+class CentralizedConsensus:
+    """The note's centralized architecture (its Fig. 1a): a centre hears every agent's input
+    and tells every agent the network mean, so every agent steers on the centralized
+    estimate. An engine baseline; the processes refuse it."""
+
+    agents: int
+    name: str = "centralized"
+    rounds: int = 1
+    cumulative: bool = True
+    needs_every_round: bool = True
+
+    @property
+    def fields(self) -> dict[str, bool]:
+        return {"x": True}
+
+    def initial(self, count: int, slots: int, channels: int) -> FiniteTimeState:
+        return FiniteTimeState(np.zeros((count, channels)), np.zeros((count, 0)))
+
+    def begin(self, state: FiniteTimeState, target: np.ndarray,
+              fresh: np.ndarray) -> FiniteTimeState:
+        return replace(state, x=target.copy())
+
+    def send(self, state, rnd: int, out_degree: np.ndarray) -> tuple[Any, dict]:
+        return state, {"x": state.x}
+
+    def stand_in(self, state, rnd: int) -> dict[str, np.ndarray]:
+        return {"x": state.x[:, None, :]}
+
+    def take(self, state: FiniteTimeState, rnd: int, received: Received) -> FiniteTimeState:
+        # the centre's exchange delivers the network mean in the single slot of "mean"
+        return replace(state, x=received.values["mean"][:, 0, :].copy())
+
+    def average(self, state: FiniteTimeState) -> np.ndarray:
+        return state.x
+
+    def memory_key(self, rnd: int) -> int:
+        return 0
+
+    def messages_per_step(self, graph: Digraph) -> int:
+        return 2 * self.agents  # every input up to the centre, the mean back down
+
+    def operator(self, graph: Digraph) -> StepOperator:
+        return StepOperator.mean(graph.n)
+
+
+# -- all rounds of a step as one linear map (the `operator` kernel) ---------------------------
+
+
+@dataclass(frozen=True)
+class StepOperator:
+    """All ``p`` fault-free rounds of one step as one linear map over the agent axis.
+
+    PI: with ``Z = [tau; eta]`` (stacked over agents), one round is
+    ``Z' = M Z + B tau0`` with ``M = I + h A`` (:func:`topologies.stability.round_matrix`)
+    and ``B = h xi [I; 0]``, so ``Z_p = M^p Z_0 + (sum_{q<p} M^q) B tau0 = Phi Z_0 + Gamma tau0``.
+    Ratio: ``y' = W y``, ``z' = W z`` with the column-stochastic ``W`` of one round, ``W^p``
+    per step. Finite time and centralized: the averaging projector ``1 1^T / N``.
+    The same arithmetic as the rounds up to rounding.
+    """
+
+    kind: str
+    phi: np.ndarray
+    gamma: np.ndarray | None = None
+
+    @classmethod
+    def for_pi(cls, graph: Digraph, gains: PIGains, rounds: int) -> StepOperator:
+        n = graph.n
+        step = round_matrix(graph, gains.k_p, gains.k_i, gains.xi, gains.h)
+        inject = np.zeros((2 * n, n))
+        inject[:n] = gains.h * gains.xi * np.eye(n)
+        phi, gamma = np.eye(2 * n), np.zeros((2 * n, n))
+        for _ in range(rounds):
+            gamma = step @ gamma + inject
+            phi = step @ phi
+        return cls("pi", phi, gamma)
+
+    @classmethod
+    def for_ratio(cls, graph: Digraph, rounds: int) -> StepOperator:
+        share = 1.0 / (graph.out_degree + 1.0)
+        mixing = np.diag(share)
+        for k, nbrs in enumerate(graph.in_neighbours):
+            for j in nbrs:
+                mixing[k, j] += share[j]
+        return cls("ratio", np.linalg.matrix_power(mixing, rounds))
+
+    @classmethod
+    def mean(cls, n: int) -> StepOperator:
+        return cls("mean", np.full((n, n), 1.0 / n))
+
+    def __call__(self, state: Any) -> Any:
+        if self.kind == "pi":
+            n = state.tau.shape[0]
+            result = self.phi @ np.concatenate([state.tau, state.eta]) + self.gamma @ state.tau0
+            return replace(state, tau=result[:n], eta=result[n:])
+        if self.kind == "ratio":
+            y, z = self.phi @ state.y, self.phi @ state.z
+            return replace(state, y=y, z=z, tau=_ratio(y, z, state.tau))
+        return replace(state, x=self.phi @ state.x)
+
+
+def build_method(spec: RunSpec) -> ConsensusMethod:
+    """The consensus method of a run, checked for its graph.
+
+    Raises
+    ------
+    ConfigError
+        ``consensus.rounds`` given with the finite-time method (its rounds come
+        from the graph).
+    UnstableConsensusError
+        PI gains, graph and sub-step whose iteration diverges (the message says
+        what to change).
+    TopologyError
+        A graph the finite-time schedule cannot handle.
+    """
+    section = spec.consensus
+    name, rounds = section.method, section.rounds
+    if name == "finite_time":
+        if rounds is not None:
+            raise ConfigError(
+                "consensus.rounds cannot be set with consensus.method = finite_time: its "
+                "rounds per step are the distinct nonzero Laplacian eigenvalues of the "
+                "graph, which every agent computes; remove consensus.rounds"
+            )
+        return FiniteTimeConsensus(finite_time_schedule(spec.graph))
+    if name == "centralized":
+        return CentralizedConsensus(spec.agents)
+    rounds = 10 if rounds is None else rounds
+    if name == "ratio":
+        # column-stochastic: converges on every strongly connected digraph, any rounds
+        return RatioConsensus(rounds)
+    gains = PIGains(k_p=float(section.k_p), k_i=float(section.k_i), xi=float(section.xi),
+                    h=spec.dt / rounds)
+    check_stability(spec.graph, gains.k_p, gains.k_i, gains.xi, gains.h, dt=spec.dt)
+    return PIConsensus(gains, rounds)
+
+
+def spectral_radius(spec: RunSpec) -> float | None:
+    """The PI iteration's spectral radius (neutral mode left out), ``None`` for other methods."""
+    method = spec.method
+    if not isinstance(method, PIConsensus):
+        return None
+    gains = method.gains
+    return float(pi_spectral_radius(spec.graph, gains.k_p, gains.k_i, gains.xi, gains.h))

@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+from topologies.errors import GainError, TopologyError, UnstableConsensusError
+
+__all__ = [
+    "ConfigError", "EstimateError", "FlowTooStrongError", "GainError", "ShapeError",
+    "TopologyError", "UnstableConsensusError",
+]
+
 
 class ConfigError(ValueError):
     """A run file, preset or command-line value is invalid."""
@@ -17,14 +24,6 @@ class ShapeError(ValueError):
         super().__init__(f"{what}: expected shape {expected}, got {tuple(actual)}")
         self.expected = expected
         self.actual = tuple(actual)
-
-
-class TopologyError(ValueError):
-    """A communication graph is malformed, unbalanced or not strongly connected."""
-
-
-class UnstableConsensusError(ValueError):
-    """Consensus gains, graph and sub-step give a diverging iteration."""
 
 
 class FlowTooStrongError(ValueError):

@@ -15,10 +15,25 @@ link, what happens to each message put on it:
 - partitions: the listed edges carry nothing from ``start`` to ``end`` (sim time).
 
 Links: ``edges`` (agent to agent, with per-edge overrides), ``fixes`` (world to
-agent) and ``commands`` (agent to world). All randomness comes from one seed,
-split per link, so a plan injects the same faults in every run.
+agent) and ``commands`` (agent to world).
 
-A decision is a list of delays, one per copy to send: ``[]`` drops the message.
+Every decision is a pure function of the fault seed, the link, the step and
+the round (a counter-based hash, :func:`uniforms`), so the sender and the
+receiver of a message can both evaluate it: in a lockstep run the receiver
+never waits for a message that was dropped on purpose, and the in-process
+engine drops exactly the same messages as the processes. The fault seed is
+``faults.seed`` when given, else derived from the run seed, so a seed sweep
+also sweeps the loss patterns.
+
+Meaning under each clock:
+
+- ``realtime``: a lost message is not sent; ``delay`` + ``jitter`` hold it back
+  in wall time; a reordered one is held back ``reorder_delay`` more; a duplicate
+  is sent twice.
+- ``lockstep``: loss and duplication as above; a reordered message is sent
+  after the sender's next message on that link, so it arrives one round late
+  and its round goes on without it. Wall-clock delays have no lockstep meaning
+  and are refused there (:meth:`FaultPlan.timed_faults`).
 """
 
 from __future__ import annotations
@@ -96,6 +111,8 @@ class Crash:
 
 @dataclass(frozen=True)
 class FaultPlan:
+    """Every injected fault of a run (the run file's ``[faults]``), checked."""
+
     seed: int = 0
     edges: LinkFaults = field(default_factory=LinkFaults)
     per_edge: dict[tuple[int, int], LinkFaults] = field(default_factory=dict)
@@ -114,11 +131,20 @@ class FaultPlan:
         )
 
     @property
+    def edges_active(self) -> bool:
+        """Whether any consensus message may be lost, late or duplicated."""
+        return bool(self.edges.active or self.per_edge or self.partitions)
+
+    @property
     def active(self) -> bool:
-        return bool(
-            self.edges.active or self.per_edge or self.fixes.active or self.commands.active
-            or self.partitions or self.crashes
-        )
+        return bool(self.edges_active or self.fixes.active or self.commands.active
+                    or self.crashes)
+
+    def timed_faults(self) -> list[str]:
+        """The wall-clock faults asked for (delay, jitter), which lockstep refuses."""
+        links = [self.edges, *self.per_edge.values(), self.fixes, self.commands]
+        return sorted({name for link in links for name in ("delay", "jitter")
+                       if getattr(link, name) > 0})
 
 
 _LINK_KEYS = {item.name for item in fields(LinkFaults)}
@@ -147,19 +173,27 @@ def _edge_pair(value: Any, agents: int, where: str) -> tuple[int, int]:
     return int(value[0]), int(value[1])
 
 
-def plan_from_section(section: dict, agents: int, edges: list[tuple[int, int]]) -> FaultPlan:
+def fault_seed(run_seed: int) -> int:
+    """The fault seed of a run that names none: its own stream of the run seed."""
+    return int(np.random.SeedSequence([run_seed, 0xFA_0175]).generate_state(1)[0])
+
+
+def plan_from_section(
+    section: dict, agents: int, edges: list[tuple[int, int]], run_seed: int = 0
+) -> FaultPlan:
     """Build and check a :class:`FaultPlan` from the run file's ``[faults]`` section.
 
     ``edges`` are the graph's directed edges; partitions may name
     ``"all"`` or a list of ``[src, dst]`` pairs, or ``{"split": [agents...]}``
-    to cut every edge between that set and the rest.
+    to cut every edge between that set and the rest. ``faults.seed`` defaults
+    to :func:`fault_seed` of ``run_seed``.
     """
     unknown = set(section) - _SECTION_KEYS
     if unknown:
         raise ConfigError(
             f"[faults]: unknown keys {sorted(unknown)}; accepted: {sorted(_SECTION_KEYS)}"
         )
-    seed = section.get("seed", 0)
+    seed = section.get("seed", fault_seed(run_seed))
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise ConfigError(f"faults.seed must be an integer, got {seed!r}")
     default = _link({k: v for k, v in section.items() if k in _LINK_KEYS}, "[faults]")
@@ -212,43 +246,169 @@ def plan_from_section(section: dict, agents: int, edges: list[tuple[int, int]]) 
     )
 
 
-class LinkState:
-    """The random state of one directed link; :meth:`decide` for each message."""
+# -- deterministic decisions ------------------------------------------------------------
 
-    def __init__(self, faults: LinkFaults, seed: int, link_id: tuple[int, ...]) -> None:
+#: Streams of the fault hash, one per kind of link.
+EDGE, COMMAND, FIX = 0, 1, 2
+_MASK = np.uint64(0xFFFFFFFFFFFFFFFF)
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+#: Draws per message: state switch, loss, jitter, reorder, duplicate.
+DRAWS = 5
+
+
+def _mix(z: np.ndarray) -> np.ndarray:
+    """The splitmix64 finalizer (Steele, Lea and Flood 2014), on uint64 arrays."""
+    z = z + _GOLDEN
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    return z ^ (z >> np.uint64(31))
+
+
+def uniforms(seed: int, stream: int, source: np.ndarray, destination: np.ndarray,
+             step: int, rnd: int) -> np.ndarray:
+    """``DRAWS`` uniforms in [0, 1) for each link's message ``(step, rnd)``: shape (links, DRAWS).
+
+    ``u = hash(seed, stream, src, dst, step, round, j) / 2^64`` with a chain of
+    splitmix64 mixes: a pure function of its arguments, evaluated alike by a
+    sender, a receiver and the engine.
+    """
+    with np.errstate(over="ignore"):
+        h = _mix(np.full(np.shape(source), np.uint64(seed & 0xFFFFFFFFFFFFFFFF)))
+        for part in (stream, source, destination, step, rnd):
+            h = _mix(h ^ np.asarray(part, dtype=np.int64).astype(np.uint64))
+        draws = _mix(h[..., None] ^ np.arange(DRAWS, dtype=np.uint64))
+    return (draws >> np.uint64(11)).astype(np.float64) * (1.0 / 2**53)
+
+
+@dataclass
+class Decisions:
+    """What happens to one message on each of a set of links.
+
+    ``sent``: copies that leave (0 lost, 1, or 2 duplicated); ``delay``: seconds
+    of wall time before the first copy (realtime); ``reordered``: held back
+    behind the next message; ``on_time``: arrives within its round in lockstep
+    (sent and not reordered).
+    """
+
+    sent: np.ndarray
+    delay: np.ndarray
+    reordered: np.ndarray
+
+    @property
+    def on_time(self) -> np.ndarray:
+        return (self.sent > 0) & ~self.reordered
+
+    def copies(self, index: int, reorder_delay: float, clock: str) -> list[float]:
+        """Delays (s) of the copies of link ``index`` for an :class:`agent.transport.Outbox`."""
+        count = int(self.sent[index])
+        if count == 0:
+            return []
+        delay = float(self.delay[index])
+        if self.reordered[index] and clock == "realtime":
+            delay += reorder_delay
+        return [delay] + [delay + 0.001] * (count - 1)
+
+
+class LinkSet:
+    """The faults of a set of directed links, decided per message ``(step, round)``.
+
+    Parameters
+    ----------
+    plan : FaultPlan
+    stream : int
+        :data:`EDGE`, :data:`COMMAND` or :data:`FIX`.
+    links : sequence of (src, dst)
+        For commands ``(agent, -1)``, for fixes ``(-1, agent)``.
+    rounds : int
+        Messages per step on each link (consensus rounds; 1 for fixes and commands);
+        the bursty chain advances once per message, also over messages a sender
+        skipped, so every evaluator agrees.
+    dt : float
+        Step length, for partitions given in simulated seconds.
+    """
+
+    def __init__(self, plan: FaultPlan, stream: int, links: list[tuple[int, int]],
+                 rounds: int = 1, dt: float = 1.0) -> None:
+        self.plan, self.stream, self.rounds, self.dt = plan, stream, max(1, rounds), dt
+        self.source = np.array([s for s, _ in links], dtype=np.int64)
+        self.destination = np.array([d for _, d in links], dtype=np.int64)
+        faults = [self._faults_of(link) for link in links]
         self.faults = faults
-        self.rng = np.random.default_rng(np.random.SeedSequence([seed, *link_id]))
-        self.bad = False
+        self.active = any(f.active for f in faults) or (
+            stream == EDGE and bool(plan.partitions))
+        self.loss = np.array([f.loss for f in faults])
+        self.bursty = np.array([f.bursty for f in faults], dtype=bool)
+        self.p_switch = np.array([[f.p_good_to_bad, f.p_bad_to_good] for f in faults])
+        self.loss_state = np.array([[f.loss_good, f.loss_bad] for f in faults])
+        self.delay = np.array([f.delay for f in faults])
+        self.jitter = np.array([f.jitter for f in faults])
+        self.reorder = np.array([f.reorder for f in faults])
+        self.duplicate = np.array([f.duplicate for f in faults])
+        self.bad = np.zeros(len(links), dtype=bool)
+        self.position = np.full(len(links), -1, dtype=np.int64)  # last message decided
         self.counts = {"injected_loss": 0, "injected_duplicate": 0, "injected_delay": 0,
                        "injected_reorder": 0}
 
-    def decide(self, cut: bool = False) -> list[float]:
-        """Delays (s) of the copies to send; ``[]`` when the message is lost."""
-        faults = self.faults
-        if cut:
-            self.counts["injected_loss"] += 1
-            return []
-        if not faults.active:
-            return [0.0]
-        draw = self.rng.random(5)
-        if faults.bursty:
-            switch = faults.p_bad_to_good if self.bad else faults.p_good_to_bad
-            if draw[0] < switch:
-                self.bad = not self.bad
-            loss = faults.loss_bad if self.bad else faults.loss_good
-        else:
-            loss = faults.loss
-        if draw[1] < loss:
-            self.counts["injected_loss"] += 1
-            return []
-        delay = faults.delay + faults.jitter * draw[2]
-        if delay > 0:
-            self.counts["injected_delay"] += 1
-        if draw[3] < faults.reorder:
-            delay += faults.reorder_delay
-            self.counts["injected_reorder"] += 1
-        copies = [delay]
-        if draw[4] < faults.duplicate:
-            copies.append(delay + max(faults.jitter, 0.001))
-            self.counts["injected_duplicate"] += 1
-        return copies
+    def _faults_of(self, link: tuple[int, int]) -> LinkFaults:
+        if self.stream == EDGE:
+            return self.plan.edge_faults(*link)
+        return self.plan.commands if self.stream == COMMAND else self.plan.fixes
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def decide(self, step: int, rnd: int = 0, which: np.ndarray | None = None,
+               count: bool = True) -> Decisions:
+        """The decisions for message ``(step, rnd)`` on the links ``which`` (default all).
+
+        ``count`` adds them to :attr:`counts` (the sender counts; a receiver
+        evaluating the same decisions does not).
+        """
+        index = np.arange(len(self)) if which is None else np.asarray(which, dtype=np.intp)
+        n = len(index)
+        if not self.active:
+            return Decisions(np.ones(n, np.int64), np.zeros(n), np.zeros(n, bool))
+        draws = uniforms(self.plan.seed, self.stream, self.source[index],
+                         self.destination[index], step, rnd)
+        loss = self.loss[index].copy()
+        if self.bursty[index].any():
+            loss = np.where(self.bursty[index], self._bursty_loss(index, step, rnd), loss)
+        lost = draws[:, 1] < loss
+        if self.stream == EDGE and self.plan.partitions:
+            lost |= self._cut(index, step * self.dt)
+        duplicated = ~lost & (draws[:, 4] < self.duplicate[index])
+        reordered = ~lost & (draws[:, 3] < self.reorder[index])
+        delay = np.where(lost, 0.0, self.delay[index] + self.jitter[index] * draws[:, 2])
+        decisions = Decisions(np.where(lost, 0, 1 + duplicated.astype(np.int64)), delay,
+                              reordered)
+        if count:
+            self.counts["injected_loss"] += int(lost.sum())
+            self.counts["injected_duplicate"] += int(duplicated.sum())
+            self.counts["injected_delay"] += int((delay > 0).sum())
+            self.counts["injected_reorder"] += int(reordered.sum())
+        return decisions
+
+    def _cut(self, index: np.ndarray, sim_time: float) -> np.ndarray:
+        return np.array([self.plan.cut(int(self.source[i]), int(self.destination[i]), sim_time)
+                         for i in index], dtype=bool)
+
+    def _bursty_loss(self, index: np.ndarray, step: int, rnd: int) -> np.ndarray:
+        """Gilbert-Elliott: advance each link's chain to message ``(step, rnd)``, then its loss.
+
+        The chain moves once per message number ``step * rounds + rnd``; a link
+        whose last decided message is older catches up over the ones between,
+        with the same draws every evaluator uses.
+        """
+        target = step * self.rounds + rnd
+        for i in index:
+            if not self.bursty[i]:
+                continue
+            for number in range(int(self.position[i]) + 1, target + 1):
+                s, r = divmod(number, self.rounds)
+                draw = uniforms(self.plan.seed, self.stream, self.source[i:i + 1],
+                                self.destination[i:i + 1], s, r)[0, 0]
+                if draw < self.p_switch[i, int(self.bad[i])]:
+                    self.bad[i] = not self.bad[i]
+            self.position[i] = max(self.position[i], target)
+        return self.loss_state[index, self.bad[index].astype(np.intp)]

@@ -1,4 +1,4 @@
-"""Information filter for the flow coefficients (SPEC section 6).
+"""Information filter for the flow coefficients (``docs/method.md``, section 6).
 
 The coefficients ``a`` are constant, so prediction is the identity and the
 filter in information form only accumulates (Peterson and Paley, eqs. 6-8)::
@@ -73,11 +73,13 @@ def unpack_upper(packed: np.ndarray, size: int) -> np.ndarray:
     return packed[..., position].reshape(*packed.shape[:-1], size, size)
 
 
-def measurement_channels(psi: np.ndarray, ftilde: np.ndarray, variance: float) -> np.ndarray:
+def measurement_channels(
+    psi: np.ndarray, ftilde: np.ndarray, variance: float | np.ndarray
+) -> np.ndarray:
     """Consensus input ``tau0 = [triu(C), Re y, Im y]`` of one measurement per agent.
 
-    ``C = psi psi^T / R`` and ``y = psi ftilde / R`` (SPEC sections 6 and 7),
-    formed without building the full ``l x l`` matrix.
+    ``C = psi psi^T / R`` and ``y = psi ftilde / R`` (``docs/method.md``,
+    sections 6 and 7), formed without building the full ``l x l`` matrix.
 
     Parameters
     ----------
@@ -85,12 +87,13 @@ def measurement_channels(psi: np.ndarray, ftilde: np.ndarray, variance: float) -
         Basis at the measurement point.
     ftilde : complex array (...)
         Measured flow.
-    variance : float
-        Per-axis measurement variance ``R``.
+    variance : float or float array (...)
+        Per-axis measurement variance ``R_k`` (the note's Table 1 takes one per
+        vehicle).
     """
     size = psi.shape[-1]
     rows, cols, _ = _upper_indices(size)
-    weight = 1.0 / variance
+    weight = (1.0 / np.asarray(variance, dtype=float))[..., None]
     upper = psi[..., rows] * psi[..., cols] * weight
     y = psi * (np.asarray(ftilde)[..., None] * weight)
     return np.concatenate([upper, y.real, y.imag], axis=-1)
@@ -106,9 +109,17 @@ def split_channels(tau: np.ndarray, layout: ChannelLayout) -> tuple[np.ndarray, 
     return matrix, y
 
 
-def prior(size: int, eps: float, leading: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
-    """Prior information ``I_0 = eps Id``, ``i_0 = 0`` (keeps ``I`` invertible from step one)."""
-    information = np.broadcast_to(eps * np.eye(size), (*leading, size, size)).copy()
+def prior(
+    size: int, information_value: float, leading: tuple[int, ...] = ()
+) -> tuple[np.ndarray, np.ndarray]:
+    """Prior ``I_0 = Id / sigma_a^2``, ``i_0 = 0``: every coefficient zero-mean with sd ``sigma_a``.
+
+    ``information_value`` is ``1 / sigma_a^2``. A prior sized to the flow the
+    vehicles can fly in keeps the directions the swarm does not observe near
+    zero (``docs/method.md``, section 6).
+    """
+    information = np.broadcast_to(information_value * np.eye(size),
+                                  (*leading, size, size)).copy()
     vector = np.zeros((*leading, size), dtype=complex)
     return information, vector
 
@@ -139,3 +150,31 @@ def solve(information: np.ndarray, vector: np.ndarray) -> np.ndarray:
     intermediate = np.linalg.solve(factor, rhs)
     solution = np.linalg.solve(np.swapaxes(factor, -1, -2), intermediate)
     return solution[..., 0] + 1j * solution[..., 1]
+
+
+@dataclass(frozen=True)
+class CentralizedFilter:
+    """The centralized information filter: every agent's measurement, summed.
+
+    ``I <- I + sum_k C_k``, ``i <- i + sum_k y_k``, ``ahat = I^{-1} i``: the accuracy
+    limit the decentralized estimates are judged against (it attains the
+    Cramer-Rao bound of this linear-Gaussian model). Pure: :meth:`update`
+    returns a new filter.
+    """
+
+    layout: ChannelLayout
+    information: np.ndarray
+    vector: np.ndarray
+    estimate: np.ndarray
+
+    @classmethod
+    def start(cls, layout: ChannelLayout, prior_information: float) -> CentralizedFilter:
+        information, vector = prior(layout.size, prior_information)
+        return cls(layout, information, vector, np.zeros(layout.size, dtype=complex))
+
+    def update(self, inputs: np.ndarray) -> CentralizedFilter:
+        """Add the filter channels of every agent's input (``(A, d)`` or more channels)."""
+        matrix, vector = split_channels(inputs[:, : self.layout.channels].sum(axis=0),
+                                        self.layout)
+        information, vector = accumulate(self.information, self.vector, matrix, vector)
+        return CentralizedFilter(self.layout, information, vector, solve(information, vector))

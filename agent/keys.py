@@ -1,20 +1,23 @@
-"""Every Zenoh key expression of flowswarm (DESIGN.md, Keys — an interface).
+"""Every Zenoh key expression of flowswarm (an interface: ``docs/wire.md``).
 
 ``<prefix>`` defaults to ``flowswarm/<run-id>``.
 
-=============================  =====================  ====================================
-key                            from -> to             payload (:mod:`agent.codec` kind)
-=============================  =====================  ====================================
-``<prefix>/world/fix/<k>``     world -> agent k       ``fix``: step, t, position, heading
-``<prefix>/agent/<k>/cmd``     agent k -> world       ``cmd``: step, turn rate
-``<prefix>/edge/<src>/<dst>``  agent src -> dst       ``edge``: step, round, tau, eta, centre
-``<prefix>/agent/<k>/state``   agent k -> anyone      ``state``: estimate, centre, counters
-``<prefix>/world/truth``       world -> anyone        ``truth``: positions, headings, centres
-``<prefix>/world/control``     world -> everyone      ``control``: stop
-``<prefix>/alive/<role>/<k>``  liveliness tokens      --
-=============================  =====================  ====================================
+====================================  =====================  ==============================
+key                                   from -> to             payload (:mod:`agent.codec`)
+====================================  =====================  ==============================
+``<prefix>/world/fix/<k>``            world -> agent k       ``fix``
+``<prefix>/agent/<k>/cmd``            agent k -> world       ``cmd``
+``<prefix>/edge/<src>/<dst>``         agent src -> dst       ``edge``
+``<prefix>/agent/<k>/state``          agent k -> anyone      ``state``
+``<prefix>/world/truth``              world -> anyone        ``truth``
+``<prefix>/world/control``            world -> everyone      ``control``
+``<prefix>/world/run``                queryable of the world ``run`` (the reply)
+``<prefix>/alive/<role>/<k>/<life>``  liveliness tokens      --
+====================================  =====================  ==============================
 
-No other module builds or parses key strings.
+A liveliness token names the process's incarnation (``life``, 8 hex digits),
+so two processes that claim one agent index are told apart. No other module
+builds or parses key strings.
 """
 
 from __future__ import annotations
@@ -71,8 +74,12 @@ class Keys:
     def control(self) -> str:
         return f"{self.prefix}/world/control"
 
-    def alive(self, role: str, index: int | str) -> str:
-        return f"{self.prefix}/alive/{role}/{index}"
+    @property
+    def run(self) -> str:
+        return f"{self.prefix}/world/run"
+
+    def alive(self, role: str, index: int | str, life: int) -> str:
+        return f"{self.prefix}/alive/{role}/{index}/{life:08x}"
 
     # -- patterns for subscribers -------------------------------------------------
     @property
@@ -92,7 +99,10 @@ class Keys:
         return f"{self.prefix}/edge/*/{destination}"
 
     def alive_role(self, role: str) -> str:
-        return f"{self.prefix}/alive/{role}/*"
+        return f"{self.prefix}/alive/{role}/*/*"
+
+    def alive_index_pattern(self, role: str, index: int) -> str:
+        return f"{self.prefix}/alive/{role}/{index}/*"
 
     # -- parsing ------------------------------------------------------------------
     def _tail(self, key: str) -> list[str] | None:
@@ -103,7 +113,8 @@ class Keys:
 
     def parse(self, key: str) -> tuple[str, tuple[int, ...]] | None:
         """``("edge", (src, dst))``, ``("cmd", (k,))``, ``("state", (k,))``, ``("fix", (k,))``,
-        ``("truth", ())``, ``("control", ())``, ``("alive", (k,))``; ``None`` for anything else."""
+        ``("truth", ())``, ``("control", ())``, ``("run", ())``, ``("alive", (k, life))``;
+        ``None`` for anything else."""
         parts = self._tail(key)
         if parts is None:
             return None
@@ -121,8 +132,10 @@ class Keys:
                     return "truth", ()
                 case ["world", "control"]:
                     return "control", ()
-                case ["alive", _role, k]:
-                    return "alive", (_index(k),)
+                case ["world", "run"]:
+                    return "run", ()
+                case ["alive", _role, k, life]:
+                    return "alive", (_index(k), _life(life))
         except ValueError:
             return None
         return None
@@ -137,8 +150,23 @@ class Keys:
         """Indices of the liveliness tokens among ``keys``."""
         return {i for i in map(self.alive_index, keys) if i is not None}
 
+    def alive_lives(self, keys) -> dict[int, set[int]]:
+        """``index -> lives`` of the liveliness tokens among ``keys``."""
+        lives: dict[int, set[int]] = {}
+        for key in keys:
+            parsed = self.parse(key)
+            if parsed is not None and parsed[0] == "alive":
+                lives.setdefault(parsed[1][0], set()).add(parsed[1][1])
+        return lives
+
 
 def _index(text: str) -> int:
     if not text.isdigit() or len(text) > 6:
         raise ValueError(text)
     return int(text)
+
+
+def _life(text: str) -> int:
+    if len(text) != 8:
+        raise ValueError(text)
+    return int(text, 16)

@@ -1,115 +1,53 @@
-"""One step of one agent, SPEC section 8 (the note's Table 1), split where
-messages are exchanged.
+"""One step of the agents (the note's Table 1), and the driver that runs it over an exchange.
 
-1. :func:`begin_step` -- take the fix, form ``ftilde`` (section 5) and the
-   consensus input ``tau0`` (sections 6-7), and the circle centre to send.
-2. :func:`consensus_round` -- ``p`` times, one round with the in-neighbours'
-   values (section 7).
-3. :func:`finish_step` -- ``I += N Cbar``, ``i += N ybar``, ``ahat = I^{-1} i``,
+:func:`run_step` is the whole step, the same for the in-process engine (all
+``N`` agents at once, an :class:`agent.exchange.InMemoryExchange`) and for an
+agent process (one agent, an :class:`agent.zenoh_exchange.ZenohExchange`):
+
+1. :func:`begin_step` -- take the fix, form the flow measurement ``ftilde``
+   (``docs/method.md``, section 5), the filter input ``tau0 = [C, y]`` (section 6)
+   and this step's circle centre;
+2. ``p`` rounds: the consensus method's values go out, the in-neighbours'
+   come back, the method folds them in (section 7);
+3. :func:`finish_step` -- ``I = I_0 + N Cbar`` (or ``I += N Cbar``), ``ahat = I^{-1} i``,
    ``fhat`` and its gradient at the fix, and the turn-rate command (section 3).
 
-Every array in :class:`AgentState` has a leading agent axis: the in-process
-engine advances all ``N`` agents at once, an agent process its one, with the
-same functions and hence the same floating-point operations per agent.
+Every array in :class:`AgentState` has a leading agent axis, and every
+function here returns a new state, so the engine and a process run the same
+floating-point operations per agent.
 
 The circle centre sent with the consensus messages is computed at the start
-of the step from the new fix and the previous estimate, since it must be known
-before the rounds; the steering law uses that same centre.
+of the step from the new fix and the previous estimate, since it must be
+known before the rounds; the steering law uses that same centre.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
 from agent import information, steering
-from agent.basis import CosineBasis
-from agent.consensus import PIGains, pi_round, ratio_give, ratio_take
-from agent.errors import ConfigError, EstimateError, ShapeError
-from agent.measurement import METHODS, flow_measurement, measurement_variance
+from agent.consensus import ConsensusMethod, sum_in_slot_order
+from agent.errors import EstimateError, ShapeError
+from agent.exchange import Exchange, Outgoing
+from agent.measurement import flow_measurement, measurement_variance
+from agent.spec import RunSpec
 
 
 @dataclass(frozen=True)
-class AgentParams:
-    """Everything an agent knows about the run (never the true flow).
+class Fix:
+    """What the world tells ``A`` agents at a step: measured positions and headings, and
+    the fix of the step before (``None`` at step 0) so that a measurement never spans a
+    skipped step; ``flow`` is the direct flow sensor's reading (``measurement = direct``)."""
 
-    Parameters
-    ----------
-    agents : int
-        ``N``, the swarm size (known to every agent).
-    basis : CosineBasis
-    gains : PIGains
-    rounds : int
-        ``p``, consensus rounds per step; ``gains.h`` should be ``dt / p``.
-    dt : float
-        World step.
-    sigma : float
-        Per-axis GPS noise standard deviation assumed by the filter.
-    omega0, formation_gain : float
-        Turn rate of the circle (radius ``1/|omega0|``) and ``K``.
-    law : {"laplacian", "all_to_all", "consensus"}
-    clip : float
-        Largest ``|fhat|`` the steering law may use (< 1).
-    measurement : {"exact", "paper"}
-    eps : float
-        Prior information ``I_0 = eps Id``.
-    consensus : {"pi", "ratio"}
-        The note's PI average consensus, or the loss-robust ratio consensus with
-        running sums (:mod:`agent.consensus`).
-    """
-
-    agents: int
-    basis: CosineBasis
-    gains: PIGains
-    rounds: int = 10
-    dt: float = 0.1
-    sigma: float = 0.01
-    omega0: float = 1.0
-    formation_gain: float = 0.5
-    law: str = "laplacian"
-    clip: float = 0.9
-    measurement: str = "exact"
-    eps: float = 1e-3
-    consensus: str = "pi"
-
-    def __post_init__(self) -> None:
-        if self.consensus not in ("pi", "ratio"):
-            raise ConfigError(f"consensus method must be 'pi' or 'ratio', got {self.consensus!r}")
-        if self.agents < 1:
-            raise ConfigError(f"agents must be >= 1, got {self.agents}")
-        if self.rounds < 1:
-            raise ConfigError(f"consensus rounds must be >= 1, got {self.rounds}")
-        if not self.dt > 0:
-            raise ConfigError(f"dt must be > 0, got {self.dt}")
-        if not self.sigma > 0:
-            raise ConfigError(
-                f"sigma must be > 0 (the filter weights measurements by 1/R), got {self.sigma}"
-            )
-        if self.omega0 == 0 or not np.isfinite(self.omega0):
-            raise ConfigError(f"omega0 must be finite and non-zero, got {self.omega0}")
-        if not self.formation_gain > 0:
-            raise ConfigError(f"formation gain K must be > 0, got {self.formation_gain}")
-        if not 0 < self.clip < 1:
-            raise ConfigError(f"clip must be in (0, 1), got {self.clip}")
-        if self.measurement not in METHODS:
-            raise ConfigError(f"measurement must be one of {METHODS}, got {self.measurement!r}")
-        if not self.eps > 0:
-            raise ConfigError(f"prior eps must be > 0, got {self.eps}")
-        steering.check_law(self.law)
-
-    @property
-    def layout(self) -> information.ChannelLayout:
-        return information.ChannelLayout(self.basis.size)
-
-    @property
-    def channels(self) -> int:
-        """Length of ``tau``: the filter's ``d`` plus two for the centre (consensus law)."""
-        return self.layout.channels + (2 if self.law == "consensus" else 0)
-
-    @property
-    def variance(self) -> float:
-        return measurement_variance(self.sigma, self.dt)
+    position: np.ndarray
+    heading: np.ndarray
+    previous_position: np.ndarray | None = None
+    previous_heading: np.ndarray | None = None
+    flow: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -122,109 +60,93 @@ class AgentState:
         Step of the last fix, -1 before the first.
     position, heading : arrays (A,)
         Last measured position and reported heading.
+    variance, flow_variance : float arrays (A,)
+        Each vehicle's measurement variances ``R_k`` (position difference; direct sensor).
     information, vector, estimate : arrays (A, l, l), (A, l), (A, l)
         ``I_k``, ``i_k`` and ``ahat_k``.
-    tau, eta, tau0 : float arrays (A, channels)
-        Consensus states and held input.
+    tau0, total : float arrays (A, d)
+        This step's filter input and the running total over all steps.
     centre : complex array (A,)
         Estimated circle centre sent this step.
     started : bool array (A,)
-        Whether the consensus state has been initialised (``tau = tau0``).
-    solve_failures : int array (A,)
-        Steps where ``I`` could not be factorised and the previous estimate was kept.
-    y, z, sent, sent_weight, received, received_weight : arrays
-        Ratio consensus only (empty otherwise): value and weight masses (A, c), (A,),
-        where ``y`` holds the running total of the inputs ``tau0``;
-        running sums given to each out-neighbour (A, c), (A,); the last running sums
-        taken from each in-neighbour slot (A, slots, c), (A, slots); ``tau0_total``,
-        this agent's inputs summed over all steps (A, c).
+        Whether the consensus state has been initialised.
+    solve_failures, held : int arrays (A,)
+        Steps where ``I`` could not be factorised, or the rounds were cut short of
+        an exact average, and the previous estimate was kept.
+    consensus : the method's state (:mod:`agent.consensus`)
     """
 
     step: np.ndarray
     position: np.ndarray
     heading: np.ndarray
+    variance: np.ndarray
+    flow_variance: np.ndarray
     information: np.ndarray
     vector: np.ndarray
     estimate: np.ndarray
-    tau: np.ndarray
-    eta: np.ndarray
     tau0: np.ndarray
+    total: np.ndarray
     centre: np.ndarray
     started: np.ndarray
     solve_failures: np.ndarray
-    y: np.ndarray
-    z: np.ndarray
-    sent: np.ndarray
-    sent_weight: np.ndarray
-    received: np.ndarray
-    received_weight: np.ndarray
-    tau0_total: np.ndarray
+    held: np.ndarray
+    consensus: Any
 
     @property
     def count(self) -> int:
         return self.step.shape[0]
 
-    @property
-    def consensus_target(self) -> np.ndarray:
-        """What the agents' ``tau`` average: the current inputs (PI) or their totals (ratio)."""
-        return self.tau0_total if self.tau0_total.shape[1] else self.tau0
 
+def initial_state(spec: RunSpec, agents: np.ndarray, slots: int) -> AgentState:
+    """A fresh state for the agents ``agents`` (indices): prior information, no fix yet.
 
-def initial_state(params: AgentParams, count: int, slots: int = 0) -> AgentState:
-    """A fresh state for ``count`` agents: prior information, no fix yet.
-
-    ``slots`` is the number of in-neighbour slots (ratio consensus only).
+    ``slots`` is the number of in-neighbour slots the exchange gives.
     """
-    size = params.basis.size
-    information_matrix, vector = information.prior(size, params.eps, (count,))
-    zeros = np.zeros((count, params.channels))
-    ratio = params.consensus == "ratio"
-    width = params.channels if ratio else 0
+    agents = np.asarray(agents, dtype=np.intp)
+    count, size, channels = len(agents), spec.basis.size, spec.layout.channels
+    information_matrix, vector = information.prior(size, spec.prior_information, (count,))
     return AgentState(
         step=np.full(count, -1, dtype=np.int64),
         position=np.zeros(count, dtype=complex),
         heading=np.zeros(count),
+        variance=measurement_variance(spec.sigma[agents], spec.dt),
+        flow_variance=spec.flow_sigma[agents] ** 2,
         information=information_matrix,
         vector=vector,
         estimate=np.zeros((count, size), dtype=complex),
-        tau=zeros,
-        eta=zeros.copy(),
-        tau0=zeros.copy(),
+        tau0=np.zeros((count, channels)),
+        total=np.zeros((count, channels)),
         centre=np.zeros(count, dtype=complex),
         started=np.zeros(count, dtype=bool),
         solve_failures=np.zeros(count, dtype=np.int64),
-        y=np.zeros((count, width)),
-        z=np.zeros(count if ratio else 0),
-        sent=np.zeros((count, width)),
-        sent_weight=np.zeros(count if ratio else 0),
-        received=np.zeros((count, slots if ratio else 0, width)),
-        received_weight=np.zeros((count, slots if ratio else 0)),
-        tau0_total=np.zeros((count, width)),
+        held=np.zeros(count, dtype=np.int64),
+        consensus=spec.method.initial(count, slots, spec.channels),
     )
 
 
 def estimated_flow(
-    params: AgentParams, estimate: np.ndarray, position: np.ndarray
+    spec: RunSpec, estimate: np.ndarray, position: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``fhat = psi^T ahat`` and its partial derivatives at ``position``, clipped."""
-    psi, dpsi_dx, dpsi_dy = params.basis.evaluate_with_gradient(position)
+    psi, dpsi_dx, dpsi_dy = spec.basis.evaluate_with_gradient(position)
     flow = (psi * estimate).sum(axis=-1)
     flow_x = (dpsi_dx * estimate).sum(axis=-1)
     flow_y = (dpsi_dy * estimate).sum(axis=-1)
-    return steering.clip_flow(flow, flow_x, flow_y, params.clip)
+    return steering.clip_flow(flow, flow_x, flow_y, float(spec.estimator.clip))
 
 
 def interval_information(
-    params: AgentParams,
+    spec: RunSpec,
     previous_position: np.ndarray,
     position: np.ndarray,
     previous_heading: np.ndarray,
     heading: np.ndarray,
+    variance: float,
 ) -> np.ndarray:
     """The filter channels of several one-step measurement intervals, summed.
 
     For fixes ``(r_{j-1}, theta_{j-1})``, ``(r_j, theta_j)`` of intervals
-    ``j = 1..m`` (one step ``dt`` each), SPEC sections 5-7 give
+    ``j = 1..m`` (one step ``dt`` each),
 
         tau0 = sum_j [triu(psi_j psi_j^T / R), Re(psi_j ftilde_j / R), Im(psi_j ftilde_j / R)]
 
@@ -234,15 +156,10 @@ def interval_information(
     skipped into the next step it does run (:func:`begin_step`'s ``extra``)
     instead of losing them.
 
-    Parameters
-    ----------
-    previous_position, position : complex arrays (m,)
-    previous_heading, heading : float arrays (m,)
-
     Returns
     -------
     float array (d,)
-        ``d = params.layout.channels``; zeros when ``m = 0``.
+        ``d = spec.layout.channels``; zeros when ``m = 0``.
     """
     arrays = [np.asarray(previous_position, dtype=complex), np.asarray(position, dtype=complex),
               np.asarray(previous_heading, dtype=float), np.asarray(heading, dtype=float)]
@@ -252,148 +169,145 @@ def interval_information(
         if value.ndim != 1 or value.shape != count:
             raise ShapeError(f"interval {name}", count, value.shape)
     if count[0] == 0:
-        return np.zeros(params.layout.channels)
-    ftilde, where = flow_measurement(*arrays[:2], *arrays[2:], params.dt, params.measurement)
-    channels = information.measurement_channels(
-        params.basis.evaluate(where), ftilde, params.variance
-    )
+        return np.zeros(spec.layout.channels)
+    ftilde, where = flow_measurement(*arrays[:2], *arrays[2:], spec.dt, _difference(spec))
+    channels = information.measurement_channels(spec.basis.evaluate(where), ftilde, variance)
     return channels.sum(axis=0)
 
 
+def _difference(spec: RunSpec) -> str:
+    """The position-difference method (``direct`` runs fold skipped fixes the exact way)."""
+    method = spec.estimator.measurement
+    return "exact" if method == "direct" else method
+
+
+def _measure(spec: RunSpec, state: AgentState, step: int, fix: Fix) -> np.ndarray:
+    """This step's filter input ``tau0 = [triu(C), Re y, Im y]`` of every agent (A, d)."""
+    if spec.estimator.measurement == "direct":
+        psi = spec.basis.evaluate(fix.position)
+        return information.measurement_channels(psi, fix.flow, state.flow_variance)
+    previous, previous_heading, last = state.position, state.heading, state.step
+    if fix.previous_position is not None:
+        # the agent missed the fix before this one: measure over [step - 1, step]
+        # all the same, with the world's copy of that fix
+        use = (last != step - 1) & np.isfinite(fix.previous_position)
+        previous = np.where(use, fix.previous_position, previous)
+        previous_heading = np.where(use, fix.previous_heading, previous_heading)
+        last = np.where(use, step - 1, last)
+    has_previous = (last >= 0) & (last < step)
+    elapsed = np.where(has_previous, step - last, 1) * spec.dt
+    ftilde, where = flow_measurement(previous, fix.position, previous_heading, fix.heading,
+                                     elapsed, _difference(spec))
+    tau0 = information.measurement_channels(spec.basis.evaluate(where), ftilde, state.variance)
+    # across a gap of several steps the noise is spread over a longer time:
+    # R = 2 sigma^2 / elapsed^2, so the weight 1/R grows as (elapsed / dt)^2
+    weight_scale = (elapsed / spec.dt) ** 2
+    return tau0 * np.where(has_previous, weight_scale, 0.0)[:, None]
+
+
 def begin_step(
-    params: AgentParams,
-    state: AgentState,
-    step: int,
-    position: np.ndarray,
-    heading: np.ndarray,
-    extra: np.ndarray | None = None,
+    spec: RunSpec, state: AgentState, step: int, fix: Fix, extra: np.ndarray | None = None
 ) -> AgentState:
-    """Table 1, items 1-3: take the fix of ``step``, form ``tau0`` and the centre.
+    """Table 1, items 1-3: take the fix of ``step``, form ``tau0``, the centre and the
+    consensus method's input.
 
     An agent without a previous fix (the first step, or after a restart)
-    contributes zero information this step. The consensus state is initialised
-    ``tau = tau0``, ``eta = 0`` the first time. ``extra`` (A, d), when given, is
+    contributes no information this step. ``extra`` (A, d), when given, is
     information of other intervals added to this step's (the steps a realtime
     agent skipped, from :func:`interval_information`).
     """
-    position = np.asarray(position, dtype=complex)
-    heading = np.asarray(heading, dtype=float)
+    position = np.asarray(fix.position, dtype=complex)
+    heading = np.asarray(fix.heading, dtype=float)
     for name, value in (("fix position", position), ("fix heading", heading)):
         if value.shape != (state.count,):
             raise ShapeError(name, (state.count,), value.shape)
-    if extra is not None and extra.shape != (state.count, params.layout.channels):
-        raise ShapeError("extra information", (state.count, params.layout.channels),
-                         extra.shape)
-    has_previous = (state.step >= 0) & (state.step < step)
-    elapsed = np.where(has_previous, step - state.step, 1) * params.dt
-    ftilde, where = flow_measurement(
-        state.position, position, state.heading, heading, elapsed, params.measurement
-    )
-    psi = params.basis.evaluate(where)
-    # across a gap of several steps the noise is spread over a longer time:
-    # R = 2 sigma^2 / elapsed^2, so the weight 1/R grows as (elapsed / dt)^2
-    weight_scale = (elapsed / params.dt) ** 2
-    tau0_filter = information.measurement_channels(psi, ftilde, params.variance)
-    tau0_filter = tau0_filter * np.where(has_previous, weight_scale, 0.0)[:, None]
+    channels = spec.layout.channels
+    if extra is not None and extra.shape != (state.count, channels):
+        raise ShapeError("extra information", (state.count, channels), extra.shape)
+    tau0 = _measure(spec, state, step, replace(fix, position=position, heading=heading))
     if extra is not None:
-        tau0_filter = tau0_filter + extra
+        tau0 = tau0 + extra
+    fresh = ~state.started
+    total = np.where(fresh[:, None], tau0, state.total + tau0)
 
-    previous_flow = estimated_flow(params, state.estimate, position)[0]
+    previous_flow = estimated_flow(spec, state.estimate, position)[0]
     _, course_unit = steering.course(heading, previous_flow)
-    centre = steering.circle_centre(position, course_unit, params.omega0)
-    if params.law == "consensus":
-        tau0 = np.concatenate([tau0_filter, centre.real[:, None], centre.imag[:, None]], axis=1)
-    else:
-        tau0 = tau0_filter
-    fresh = ~state.started[:, None]
-    consensus = {"tau": np.where(fresh, tau0, state.tau), "eta": np.where(fresh, 0.0, state.eta)}
-    if params.consensus == "ratio":
-        # the agents agree on the running total of everyone's inputs: each input
-        # enters the conserved mass once, and I_k is rebuilt from the total
-        y = np.where(fresh, tau0, state.y + tau0)
-        z = np.where(fresh[:, 0], 1.0, state.z)
-        total = np.where(fresh, tau0, state.tau0_total + tau0)
-        consensus.update(y=y, z=z, tau=_ratio_estimate(y, z, state.tau), tau0_total=total)
+    centre = steering.circle_centre(position, course_unit, spec.omega0)
+    target = total if spec.method.cumulative else tau0
+    if spec.formation.law == "consensus":
+        target = np.concatenate([target, centre.real[:, None], centre.imag[:, None]], axis=1)
     return replace(
         state,
         step=np.full(state.count, step, dtype=np.int64),
         position=position,
         heading=heading,
         tau0=tau0,
+        total=total,
         centre=centre,
         started=np.ones(state.count, dtype=bool),
-        **consensus,
+        consensus=spec.method.begin(state.consensus, target, fresh),
     )
 
 
-def consensus_round(
-    params: AgentParams,
+@dataclass(frozen=True)
+class StepResult:
+    """The agents after a step, their commands, and how many rounds ran."""
+
+    state: AgentState
+    command: np.ndarray
+    rounds: int
+    missing: int
+
+
+def run_step(
+    spec: RunSpec,
     state: AgentState,
-    neighbour_tau_sum: np.ndarray,
-    neighbour_eta_sum: np.ndarray,
-    in_degree: np.ndarray,
-) -> AgentState:
-    """Table 1, item 4: one PI round given the sums of the in-neighbours' ``tau``, ``eta``."""
-    expected = (state.count, params.channels)
-    for name, value in (("tau sum", neighbour_tau_sum), ("eta sum", neighbour_eta_sum)):
-        if value.shape != expected:
-            raise ShapeError(f"neighbour {name}", expected, value.shape)
-    tau, eta = pi_round(
-        state.tau, state.eta, state.tau0, neighbour_tau_sum, neighbour_eta_sum, in_degree,
-        params.gains,
-    )
-    return replace(state, tau=tau, eta=eta)
+    step: int,
+    fix: Fix,
+    exchange: Exchange,
+    extra: np.ndarray | None = None,
+) -> StepResult:
+    """The whole of Table 1 for the agents of ``state``: measure, ``p`` rounds, steer.
 
-
-def ratio_give_round(params: AgentParams, state: AgentState, out_degree: np.ndarray) -> AgentState:
-    """Ratio consensus, first half of a round: the running sums to send this round."""
-    sent, sent_weight = ratio_give(state.y, state.z, state.sent, state.sent_weight, out_degree)
-    return replace(state, sent=sent, sent_weight=sent_weight)
-
-
-def ratio_take_round(
-    params: AgentParams,
-    state: AgentState,
-    incoming: np.ndarray,
-    incoming_weight: np.ndarray,
-    out_degree: np.ndarray,
-) -> AgentState:
-    """Ratio consensus, second half: take the in-neighbours' newest running sums.
-
-    ``tau = y / z`` is the agent's estimate of the average input afterwards.
+    The exchange may end the rounds early (``None``: a realtime agent out of
+    time); a method that needs every round (finite time) then keeps its
+    previous estimate for this step.
     """
-    if incoming.shape != state.received.shape:
-        raise ShapeError("incoming running sums", state.received.shape, incoming.shape)
-    y, z = ratio_take(
-        state.y, state.z, out_degree, incoming, incoming_weight, state.received,
-        state.received_weight,
-    )
-    return replace(
-        state, y=y, z=z, tau=_ratio_estimate(y, z, state.tau), received=incoming.copy(),
-        received_weight=incoming_weight.copy(),
-    )
-
-
-#: Below this weight an agent has given most of its mass away and received little
-#: back (cut off, or its neighbours' sums late): y / z is then dominated by its own
-#: newest input over a small weight, a spike, and the previous estimate is kept.
-#: (Synchronous rounds on a regular graph keep z = 1.)
-_MIN_WEIGHT = 0.01
-
-
-def _ratio_estimate(y: np.ndarray, z: np.ndarray, previous: np.ndarray) -> np.ndarray:
-    """``y / z``, keeping the previous estimate of an agent whose weight has vanished."""
-    usable = z > _MIN_WEIGHT
-    return np.where(usable[:, None], y / np.where(usable, z, 1.0)[:, None], previous)
+    method: ConsensusMethod = spec.method
+    state = begin_step(spec, state, step, fix, extra)
+    consensus, centre_sum, done, missing = state.consensus, None, 0, 0
+    for rnd in range(method.rounds):
+        consensus, values = method.send(consensus, rnd, exchange.out_degree)
+        received = exchange.exchange(step, rnd, Outgoing(
+            values, method.stand_in(consensus, rnd), state.centre, method.memory_key(rnd)))
+        if received is None:
+            break
+        if rnd == 0:
+            centre_sum = sum_in_slot_order(received.values["centre"][..., None])[..., 0]
+        consensus = method.take(consensus, rnd, received)
+        done, missing = done + 1, missing + received.missing
+    if centre_sum is None:
+        centre_sum = np.zeros(state.count, dtype=complex)
+    complete = done == method.rounds or not method.needs_every_round
+    state, command = finish_step(spec, replace(state, consensus=consensus), centre_sum,
+                                 exchange.in_degree, complete)
+    return StepResult(state, command, done, missing)
 
 
 def finish_step(
-    params: AgentParams,
+    spec: RunSpec,
     state: AgentState,
     neighbour_centre_sum: np.ndarray,
     in_degree: np.ndarray,
+    complete: bool = True,
 ) -> tuple[AgentState, np.ndarray]:
     """Table 1, items 5-7: filter update, flow estimate and turn-rate command.
+
+    A cumulative method's average is of the running totals, so
+    ``I_k = I_0 + N Cbar_k`` (an input not yet mixed in shifts only the newest
+    information, and an error is never integrated); the PI consensus tracks
+    each step's inputs, so ``I_k += N Cbar_k``. An incomplete step (its rounds
+    cut short of what the method needs) keeps the previous estimate.
 
     Returns
     -------
@@ -401,47 +315,45 @@ def finish_step(
     command : float array (A,)
         Turn rate ``u_k`` to hold over the next step.
     """
-    layout = params.layout
-    mean_information, mean_vector = information.split_channels(
-        state.tau[:, : layout.channels], layout
-    )
-    agents = float(params.agents)
-    if params.consensus == "ratio":
-        # tau estimates the network mean of the inputs summed over all steps so far:
-        # I_k = I_0 + N Cbar_k, so an input not yet mixed in only shifts the newest
-        # information, and an error is never integrated
-        base_matrix, base_vector = information.prior(params.basis.size, params.eps,
-                                                     (state.count,))
+    method, layout = spec.method, spec.layout
+    average = method.average(state.consensus)
+    if complete:
+        mean_information, mean_vector = information.split_channels(
+            average[:, : layout.channels], layout)
+        if method.cumulative:
+            base_matrix, base_vector = information.prior(
+                spec.basis.size, spec.prior_information, (state.count,))
+        else:
+            base_matrix, base_vector = state.information, state.vector
+        agents = float(spec.agents)
+        information_matrix, vector = information.accumulate(
+            base_matrix, base_vector, agents * mean_information, agents * mean_vector)
+        estimate, failures = _solve_or_keep(information_matrix, vector, state.estimate)
+        state = replace(state, information=information_matrix, vector=vector,
+                        estimate=estimate, solve_failures=state.solve_failures + failures)
     else:
-        base_matrix, base_vector = state.information, state.vector
-    information_matrix, vector = information.accumulate(
-        base_matrix, base_vector, agents * mean_information, agents * mean_vector
-    )
-    estimate, failures = _solve_or_keep(information_matrix, vector, state.estimate)
+        state = replace(state, held=state.held + 1)
+    return state, _command(spec, state, average, neighbour_centre_sum, in_degree)
 
-    flow, flow_x, flow_y = estimated_flow(params, estimate, state.position)
+
+def _command(spec: RunSpec, state: AgentState, average: np.ndarray,
+             neighbour_centre_sum: np.ndarray, in_degree: np.ndarray) -> np.ndarray:
+    """The formation law's turn rate on the estimated flow (``docs/method.md``, section 3)."""
+    flow, flow_x, flow_y = estimated_flow(spec, state.estimate, state.position)
     speed, course_unit = steering.course(state.heading, flow)
     degree = np.asarray(in_degree, dtype=float)
-    if params.law == "laplacian":
+    law = spec.formation.law
+    if law == "laplacian":
         offset = steering.laplacian_offset(state.centre, neighbour_centre_sum, degree)
-    elif params.law == "all_to_all":
+    elif law == "all_to_all":
         # on the complete graph (L c)_k = N (c_k - mean c)
         offset = steering.laplacian_offset(state.centre, neighbour_centre_sum, degree) / (
-            degree + 1.0
-        )
+            degree + 1.0)
     else:
-        mean_centre = state.tau[:, -2] + 1j * state.tau[:, -1]
-        offset = state.centre - mean_centre
-    nu = steering.course_rate(speed, course_unit, offset, params.omega0, params.formation_gain)
-    command = steering.turn_rate(speed, course_unit, nu, flow, flow_x, flow_y)
-    new_state = replace(
-        state,
-        information=information_matrix,
-        vector=vector,
-        estimate=estimate,
-        solve_failures=state.solve_failures + failures,
-    )
-    return new_state, command
+        offset = state.centre - (average[:, -2] + 1j * average[:, -1])
+    nu = steering.course_rate(speed, course_unit, offset, spec.omega0,
+                              float(spec.formation.gain))
+    return steering.turn_rate(speed, course_unit, nu, flow, flow_x, flow_y)
 
 
 def _solve_or_keep(
@@ -459,3 +371,18 @@ def _solve_or_keep(
             except EstimateError:
                 failures[k] = 1
         return estimate, failures
+
+
+def keep_where(active: np.ndarray, new: Any, old: Any) -> Any:
+    """``new`` for the agents in ``active``, ``old`` for the others, field by field.
+
+    For the engine's agents that sat a step out (their fix was lost): every
+    array with a leading agent axis is merged, nested states too.
+    """
+    if dataclasses.is_dataclass(new):
+        return replace(new, **{f.name: keep_where(active, getattr(new, f.name),
+                                                  getattr(old, f.name))
+                               for f in dataclasses.fields(new)})
+    if isinstance(new, np.ndarray) and new.ndim >= 1 and new.shape[0] == active.shape[0]:
+        return np.where(active.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+    return new

@@ -1,10 +1,13 @@
 """Zenoh sessions and inboxes: the one place that configures Zenoh.
 
-Every flowswarm process is a Zenoh *peer*. Discovery is by explicit
-endpoints; multicast scouting is off unless asked for. Gossip scouting is on,
-so peers that each listen on some endpoint and connect to one common
-endpoint learn each other's locators and form a full mesh (in peer mode a
-peer does not forward for others: every pair must be connected).
+Every flowswarm process is a Zenoh *peer* by default. Discovery is by
+explicit endpoints; multicast scouting is off unless asked for. Gossip
+scouting is on, so peers that each listen on some endpoint and connect to one
+common endpoint learn each other's locators and form a full mesh (in peer
+mode a peer does not forward for others: every pair must be connected).
+A ``mode`` given in a Zenoh configuration file (``--zenoh-config``) is
+honoured: ``client`` sessions reach each other through a router
+(``flowswarm router``).
 
 Zenoh callbacks run on Zenoh's own threads and must never block: they only
 append raw samples to an :class:`Inbox`, a bounded ring that the process's
@@ -22,7 +25,9 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from agent.auth import Credentials, apply_credentials, credentials_from_section
+import zenoh
+
+from agent.auth import Credentials, apply_credentials
 from agent.errors import ConfigError
 
 
@@ -47,6 +52,7 @@ class Endpoints:
     config_file: Path | None = None
     multicast: bool = False
     credentials: Credentials | None = None
+    mode: str | None = None
 
     def __post_init__(self) -> None:
         for endpoint in (*self.listen, *self.connect):
@@ -84,6 +90,7 @@ def add_endpoint_options(parser: argparse.ArgumentParser) -> None:
 
 
 def endpoints_from_args(args: argparse.Namespace) -> Endpoints:
+    """The endpoints of a process from its parsed ``--listen/--connect/...`` options."""
     return Endpoints(
         listen=tuple(args.listen),
         connect=tuple(args.connect),
@@ -92,7 +99,7 @@ def endpoints_from_args(args: argparse.Namespace) -> Endpoints:
     )
 
 
-def for_run(endpoints: Endpoints, config: dict) -> Endpoints:
+def for_run(endpoints: Endpoints, spec) -> Endpoints:
     """The endpoints with the run's ``[zenoh]`` defaults and ``[auth]`` credentials.
 
     Command-line endpoints win over the run file's; credentials always come
@@ -101,16 +108,27 @@ def for_run(endpoints: Endpoints, config: dict) -> Endpoints:
     if not endpoints.listen and not endpoints.connect:
         endpoints = replace(
             endpoints,
-            listen=tuple(config["zenoh"]["listen"]),
-            connect=tuple(config["zenoh"]["connect"]),
+            listen=tuple(spec.zenoh.listen),
+            connect=tuple(spec.zenoh.connect),
         )
-    return replace(endpoints, credentials=credentials_from_section(config.get("auth")))
+    return replace(endpoints, credentials=spec.credentials)
+
+
+def configured_mode(endpoints: Endpoints) -> str:
+    """``peer``, ``client`` or ``router``: the ``mode`` asked for, else the config file's."""
+    if endpoints.mode is not None:
+        return endpoints.mode
+    if endpoints.config_file is None:
+        return "peer"
+    try:
+        mode = json.loads(zenoh.Config.from_file(str(endpoints.config_file)).get_json("mode"))
+    except Exception:  # the file's errors are reported by zenoh_config
+        return "peer"
+    return mode if mode in ("peer", "client", "router") else "peer"
 
 
 def zenoh_config(endpoints: Endpoints):
     """A ``zenoh.Config`` for a peer with these endpoints."""
-    import zenoh
-
     if endpoints.config_file is not None:
         if not endpoints.config_file.exists():
             raise ConfigError(f"Zenoh config file {endpoints.config_file} does not exist")
@@ -120,9 +138,14 @@ def zenoh_config(endpoints: Endpoints):
             raise ConfigError(f"Zenoh config file {endpoints.config_file}: {error}") from None
     else:
         config = zenoh.Config()
+    mode = configured_mode(endpoints)
     try:
-        config.insert_json5("mode", json.dumps("peer"))
-        if endpoints.listen or endpoints.config_file is None:
+        config.insert_json5("mode", json.dumps(mode))
+        # the admin space tells this process where it really listens (port 0 picks one)
+        config.insert_json5("adminspace/enabled", "true")
+        if mode == "client":
+            pass  # a client listens nowhere: it reaches everyone through its router
+        elif endpoints.listen or endpoints.config_file is None:
             # without a listener nobody can reach us; port 0 picks a free one
             config.insert_json5(
                 "listen/endpoints", json.dumps(list(endpoints.listen) or ["tcp/127.0.0.1:0"])
@@ -132,7 +155,8 @@ def zenoh_config(endpoints: Endpoints):
         config.insert_json5(
             "scouting/multicast/enabled", json.dumps(bool(endpoints.multicast))
         )
-        config.insert_json5("scouting/gossip/enabled", "true")
+        if mode == "peer":
+            config.insert_json5("scouting/gossip/enabled", "true")
     except Exception as error:
         raise ConfigError(f"invalid Zenoh endpoint configuration: {error}") from None
     apply_credentials(config, endpoints.credentials)
@@ -147,18 +171,26 @@ def publisher_options(clock: str) -> dict:
     lockstep run then waits for. ``realtime`` keeps dropping: a late value is
     useless there, and a blocked sender would fall further behind.
     """
-    import zenoh
-
     congestion = (
         zenoh.CongestionControl.BLOCK if clock == "lockstep" else zenoh.CongestionControl.DROP
     )
     return {"express": True, "congestion_control": congestion}
 
 
+def listening_on(session, mode: str = "peer") -> list[str]:
+    """The endpoints this session really listens on (from Zenoh's admin space)."""
+    try:
+        replies = session.get(f"@/{session.zid()}/{mode}", timeout=1.0)
+        for reply in replies:
+            if reply.ok is not None:
+                return list(json.loads(reply.ok.payload.to_bytes()).get("locators", []))
+    except Exception:  # an answer is a courtesy: never fail a run for it
+        return []
+    return []
+
+
 def open_session(endpoints: Endpoints):
     """``zenoh.open`` with a clear error when an endpoint cannot be used."""
-    import zenoh
-
     zenoh.init_log_from_env_or("error")
     try:
         return zenoh.open(zenoh_config(endpoints))
@@ -198,8 +230,6 @@ class Inbox:
     def liveliness_callback(self, sample) -> None:
         """A liveliness subscriber callback: track which tokens exist, wake the loop."""
         try:
-            import zenoh
-
             key, gone = str(sample.key_expr), sample.kind == zenoh.SampleKind.DELETE
         except Exception:
             return
@@ -247,6 +277,15 @@ class Inbox:
             if not self._items:
                 self._ready.wait(timeout)
             return self._items.popleft() if self._items else None
+
+    def take(self, timeout: float) -> list[tuple[str, bytes]]:
+        """Everything waiting, after waiting up to ``timeout`` s for the first item."""
+        with self._ready:
+            if not self._items:
+                self._ready.wait(timeout)
+            items = list(self._items)
+            self._items.clear()
+            return items
 
     def drain(self) -> list[tuple[str, bytes]]:
         with self._ready:

@@ -108,24 +108,23 @@ def step_vehicles(
 
 
 def measure_positions(
-    r: np.ndarray | complex, sigma: float, rng: np.random.Generator
+    r: np.ndarray | complex, sigma: float | np.ndarray, rng: np.random.Generator
 ) -> np.ndarray:
-    """GPS fix ``r + g`` with ``g ~ CN(0, 2 sigma^2)`` (SPEC section 2).
+    """GPS fix ``r + g`` with ``g ~ CN(0, 2 sigma^2)`` (``docs/method.md``, section 2).
 
-    That is independent ``N(0, sigma^2)`` noise on ``x`` and on ``y``. Draw
-    order (fixed): one ``rng.standard_normal((2,) + r.shape)`` call, row 0 for
-    ``x`` and row 1 for ``y``. The draw happens even when ``sigma = 0`` so the
-    generator's stream does not depend on ``sigma``.
+    That is independent ``N(0, sigma^2)`` noise on ``x`` and on ``y``; ``sigma``
+    is one number or one per vehicle. Draw order (fixed): one
+    ``rng.standard_normal((2,) + r.shape)`` call, row 0 for ``x`` and row 1 for
+    ``y``. The draw happens even when ``sigma = 0`` so the generator's stream
+    does not depend on ``sigma``.
     """
-    if not (
-        isinstance(sigma, int | float | np.integer | np.floating)
-        and np.isfinite(sigma)
-        and sigma >= 0
-    ):
-        raise ConfigError(f"GPS sigma must be a non-negative finite number, got {sigma!r}")
+    values = np.asarray(sigma, dtype=float) if isinstance(
+        sigma, int | float | np.integer | np.floating | np.ndarray) else None
+    if values is None or not np.all(np.isfinite(values)) or not np.all(values >= 0):
+        raise ConfigError(f"GPS sigma must be non-negative finite numbers, got {sigma!r}")
     r = np.asarray(r, dtype=complex)
     z = rng.standard_normal((2, *r.shape))
-    return r + sigma * (z[0] + 1j * z[1])
+    return r + values * (z[0] + 1j * z[1])
 
 
 def initial_conditions(
@@ -133,12 +132,20 @@ def initial_conditions(
     rng: np.random.Generator,
     center: complex,
     spread: float = 1.0,
+    shape: str = "disc",
+    bounds: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Random start: positions uniform in a disc, headings uniform (SPEC section 9).
+    """Random start: positions about ``center``, headings uniform (``docs/method.md``, section 9).
 
-    Draw order (fixed): one ``w = rng.random((3, n))`` call;
-    ``r = center + spread sqrt(w_0) e^{2 pi i w_1}`` (the square root makes the
-    density uniform over the disc's area) and ``theta = 2 pi w_2`` in ``[0, 2 pi)``.
+    ``shape = "gaussian"``: independent ``N(0, spread^2)`` per axis, clipped into
+    the domain ``[0, X] x [0, Y]`` given by ``bounds``, so that the paths into
+    formation cross the domain and sample the flow. ``shape = "disc"``: uniform
+    over a disc of radius ``spread``.
+
+    Draw order (fixed): one ``w = rng.random((3, n))`` call (disc), or one
+    ``rng.standard_normal((2, n))`` and one ``rng.random(n)`` call (gaussian).
+    Disc: ``r = center + spread sqrt(w_0) e^{2 pi i w_1}`` (the square root makes
+    the density uniform over the area) and ``theta = 2 pi w_2``.
 
     Returns
     -------
@@ -153,6 +160,16 @@ def initial_conditions(
         and spread >= 0
     ):
         raise ConfigError(f"spread must be a non-negative finite number, got {spread!r}")
-    w = rng.random((3, n))
-    r = complex(center) + spread * np.sqrt(w[0]) * np.exp(2j * np.pi * w[1])
-    return r, 2 * np.pi * w[2]
+    if shape == "disc":
+        w = rng.random((3, n))
+        r = complex(center) + spread * np.sqrt(w[0]) * np.exp(2j * np.pi * w[1])
+        return r, 2 * np.pi * w[2]
+    if shape != "gaussian":
+        raise ConfigError(f"start shape must be 'gaussian' or 'disc', got {shape!r}")
+    offsets = rng.standard_normal((2, n))
+    theta = 2 * np.pi * rng.random(n)
+    x = center.real + spread * offsets[0]
+    y = center.imag + spread * offsets[1]
+    if bounds is not None:
+        x, y = np.clip(x, 0.0, bounds[0]), np.clip(y, 0.0, bounds[1])
+    return x + 1j * y, theta

@@ -1,7 +1,14 @@
-"""Ground-truth metrics of a run (SPEC section 10).
+"""Ground-truth metrics of a run (``docs/metrics.md`` explains each in a line).
 
 - ``coef_rmse_k = sqrt(mean_j |ahat_kj - a_j|^2)`` (only where the truth is in the span)
-- ``flow_rmse_k``: RMS of ``|fhat_k - f|`` over a uniform grid of the domain
+- ``coef_rmse_observable_k``: the same in the subspace the swarm observes (eigenvectors
+  of the centralized information matrix whose eigenvalue exceeds the prior's
+  :data:`OBSERVABLE_FACTOR` times)
+- ``flow_rmse_path_k``: RMS of ``|fhat_k(r) - f(r)|`` at the positions the swarm
+  occupied over the last orbit: the headline flow figure
+- ``flow_rmse_k``: RMS of ``|fhat_k - f|`` over a uniform grid of the whole domain;
+  beside it ``flow_rmse_zero``, the RMS of ``|f|`` (the error of estimating "no flow")
+- ``flow_estimate_max``: the largest ``|fhat|`` of any agent on the grid
 - ``center_spread = max_k |c_k - mean(c)|`` from true positions and courses
 - ``radius_error = max_k | |r_k - mean(c)| - 1/|omega0| |``
 - ``consensus_disagreement = max_k |N tau_k - sum_j tau0_j| / |sum_j tau0_j|``
@@ -24,13 +31,32 @@ from simworld.flowfields import Flowfield
 SERIES = (
     "coef_rmse",
     "coef_rmse_centralized",
+    "coef_rmse_observable",
+    "coef_rmse_observable_centralized",
+    "flow_rmse_path",
+    "flow_rmse_path_centralized",
     "flow_rmse",
     "flow_rmse_centralized",
+    "flow_rmse_zero",
+    "flow_estimate_max",
     "center_spread",
     "radius_error",
     "consensus_disagreement",
     "estimate_gap",
 )
+#: Metrics that need the true coefficients (a flow in the span of the basis).
+COEFFICIENT_SERIES = ("coef_rmse", "coef_rmse_centralized", "coef_rmse_observable",
+                      "coef_rmse_observable_centralized", "estimate_gap")
+#: A direction of coefficient space counts as observed where the centralized information
+#: exceeds the prior's this many times (its posterior sd is below 1/sqrt(10) of the prior's).
+OBSERVABLE_FACTOR = 10.0
+
+
+def combine(coefficients: np.ndarray, basis_rows: np.ndarray) -> np.ndarray:
+    """``coefficients @ basis_rows.T`` for complex coefficients and a real basis, as two
+    real products (numpy has no fast complex-by-real matrix product)."""
+    transposed = basis_rows.T
+    return coefficients.real @ transposed + 1j * (coefficients.imag @ transposed)
 
 
 def rms(values: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -56,10 +82,15 @@ class FlowGrid:
 
     def estimate(self, coefficients: np.ndarray) -> np.ndarray:
         """``fhat`` on the grid for coefficient sets ``(..., l)`` -> ``(..., points)``."""
-        return coefficients @ self.psi.T
+        return combine(coefficients, self.psi)
 
     def flow_rmse(self, coefficients: np.ndarray) -> np.ndarray:
         return rms(self.estimate(coefficients) - self.truth)
+
+    @property
+    def zero_rmse(self) -> float:
+        """RMS of ``|f|`` on the grid: the error of the estimate "no flow"."""
+        return float(rms(self.truth))
 
     def percent_error(self, coefficients: np.ndarray) -> np.ndarray:
         """``100 |fhat - f| / |f|`` on the grid, shaped ``(y, x)``; NaN where ``f = 0``."""
@@ -91,21 +122,60 @@ def consensus_disagreement(tau: np.ndarray, tau0: np.ndarray, agents: int) -> fl
     return float(np.max(np.linalg.norm(agents * tau - total, axis=1)) / scale)
 
 
+def observable_directions(information: np.ndarray, prior_information: float) -> np.ndarray:
+    """Orthonormal directions ``(l, m)`` of coefficient space the swarm has observed.
+
+    The eigenvectors of the (real, symmetric) centralized information matrix
+    whose eigenvalue exceeds :data:`OBSERVABLE_FACTOR` times the prior's.
+    """
+    values, vectors = np.linalg.eigh(information)
+    return vectors[:, values > OBSERVABLE_FACTOR * prior_information]
+
+
+def path_flow_error(psi_path: np.ndarray, true_path: np.ndarray,
+                    coefficients: np.ndarray) -> np.ndarray:
+    """RMS of ``|fhat(r) - f(r)|`` over path points, for coefficient sets ``(..., l)``."""
+    if psi_path.shape[0] == 0:
+        return np.full(coefficients.shape[:-1], np.nan)
+    return rms(combine(coefficients, psi_path) - true_path)
+
+
 def estimation_metrics(
     estimates: np.ndarray,
     centralized: np.ndarray,
     truth: np.ndarray | None,
     grid: FlowGrid,
+    path: tuple[np.ndarray, np.ndarray] | None = None,
+    observable: np.ndarray | None = None,
 ) -> dict[str, np.ndarray | float | None]:
-    """Coefficient and flow errors of every agent and of the centralized filter."""
-    flow_rmse = grid.flow_rmse(np.concatenate([estimates, centralized[None]], axis=0))
+    """Coefficient and flow errors of every agent and of the centralized filter.
+
+    Parameters
+    ----------
+    estimates, centralized : complex arrays (A, l), (l,)
+    truth : complex array (l,) or None
+        The true coefficients (``None`` when the flow is not in the span).
+    grid : FlowGrid
+    path : (psi, f) at the recent path points, arrays (P, l) and (P,), optional
+    observable : float array (l, m), optional
+        From :func:`observable_directions`.
+    """
+    both = np.concatenate([estimates, centralized[None]], axis=0)
+    on_grid = grid.estimate(both)
+    flow_rmse = rms(on_grid - grid.truth)
     result: dict[str, np.ndarray | float | None] = {
         "flow_rmse": flow_rmse[:-1],
         "flow_rmse_centralized": float(flow_rmse[-1]),
-        "coef_rmse": None,
-        "coef_rmse_centralized": None,
-        "estimate_gap": None,
+        "flow_rmse_zero": grid.zero_rmse,
+        "flow_estimate_max": float(np.max(np.abs(on_grid[:-1]))),
+        "flow_rmse_path": None,
+        "flow_rmse_path_centralized": None,
+        **{name: None for name in COEFFICIENT_SERIES},
     }
+    if path is not None:
+        on_path = path_flow_error(path[0], path[1], both)
+        result["flow_rmse_path"] = on_path[:-1]
+        result["flow_rmse_path_centralized"] = float(on_path[-1])
     if truth is not None:
         centralized_error = float(rms(centralized - truth))
         result["coef_rmse"] = rms(estimates - truth)
@@ -114,4 +184,9 @@ def estimation_metrics(
         result["estimate_gap"] = (
             float(np.max(gap) / centralized_error) if centralized_error else 0.0
         )
+        if observable is not None and observable.shape[1]:
+            projected = (both - truth) @ observable
+            errors = rms(projected)
+            result["coef_rmse_observable"] = errors[:-1]
+            result["coef_rmse_observable_centralized"] = float(errors[-1])
     return result

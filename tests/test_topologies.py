@@ -9,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from agent.errors import ConfigError, TopologyError, UnstableConsensusError
+from topologies.errors import GainError, TopologyError, UnstableConsensusError
 from topologies import (
     Digraph,
     build,
@@ -414,7 +414,7 @@ def test_zero_integral_gain_leaves_eta_out():
     ],
 )
 def test_bad_gains_raise_config_error(kwargs, fragment):
-    with pytest.raises(ConfigError, match=fragment):
+    with pytest.raises(GainError, match=fragment):
         check_stability(ring(12), **kwargs)
 
 

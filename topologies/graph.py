@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.errors import TopologyError
+from topologies.errors import TopologyError
 
 FILE_FORMAT = "flowswarm-topology"
 FILE_VERSION = 1
@@ -274,6 +274,21 @@ def _check_n(n: object, what: str, minimum: int = 1) -> int:
     if not _is_int(n) or n < minimum:
         raise TopologyError(f"{what}: number of agents n must be an int >= {minimum}, got {n!r}")
     return int(n)
+
+
+def paper_offsets(n: int) -> tuple[int, ...]:
+    """The note's ring offsets ``(-2, -1, 1, 2)`` for ``n`` agents, kept distinct mod ``n``.
+
+    With ``n < 5`` two of them name the same neighbour (or the agent itself),
+    so the ring keeps one offset per neighbour: ``n = 4`` gives ``(-1, 1, 2)``,
+    ``n = 3`` ``(-1, 1)``, ``n = 2`` ``(1,)``, ``n = 1`` none.
+    """
+    kept: dict[int, int] = {}
+    for offset in sorted(_PAPER_OFFSETS, key=lambda o: (abs(o), -o)):
+        residue = offset % n if n else 0
+        if residue and residue not in kept:
+            kept[residue] = offset
+    return tuple(sorted(kept.values()))
 
 
 def ring(n: int, offsets: Sequence[int] = _PAPER_OFFSETS) -> Digraph:
@@ -586,8 +601,10 @@ def build(spec: Mapping[str, Any] | str, n: int, base_dir: str | Path | None = N
         raise TopologyError(f"topology kind {kind!r} needs key(s) {missing}")
     n = _check_n(n, f"topology {kind!r}")
 
+    if kind == "ring" and n == 1 and "offsets" not in spec:
+        return Digraph(((),), name="ring(n=1)").validate()  # one agent: no one to hear
     if kind == "ring":
-        offsets = spec.get("offsets", _PAPER_OFFSETS)
+        offsets = spec.get("offsets", paper_offsets(n))
         if isinstance(offsets, str) or not isinstance(offsets, Sequence):
             raise TopologyError(f"topology 'ring': offsets must be a list of ints, got {offsets!r}")
         graph = ring(n, tuple(offsets))

@@ -48,7 +48,7 @@ from numbers import Real
 
 import numpy as np
 
-from agent.errors import ConfigError, TopologyError, UnstableConsensusError
+from topologies.errors import GainError, TopologyError, UnstableConsensusError
 from topologies.graph import Digraph
 
 _SUGGESTED_FACTORS = tuple(2**i for i in range(1, 11))  # K_P = K_I * 2, 4, ..., 1024
@@ -57,14 +57,14 @@ _INVARIANCE_TOL = 1e-9
 
 def _check_value(name: str, value: object, positive: bool) -> float:
     if isinstance(value, bool) or not isinstance(value, Real | np.floating | np.integer):
-        raise ConfigError(f"consensus {name} must be a real number, got {value!r}")
+        raise GainError(f"consensus {name} must be a real number, got {value!r}")
     v = float(value)
     if not math.isfinite(v):
-        raise ConfigError(f"consensus {name} must be finite, got {v}")
+        raise GainError(f"consensus {name} must be finite, got {v}")
     if positive and v <= 0:
-        raise ConfigError(f"consensus {name} must be > 0, got {v}")
+        raise GainError(f"consensus {name} must be > 0, got {v}")
     if not positive and v < 0:
-        raise ConfigError(f"consensus {name} must be >= 0, got {v}")
+        raise GainError(f"consensus {name} must be >= 0, got {v}")
     return v
 
 
@@ -87,7 +87,7 @@ def continuous_matrix(graph: Digraph, k_p: float, k_i: float, xi: float) -> np.n
 
     Raises
     ------
-    ConfigError
+    GainError
         If a gain is not finite, ``K_P < 0``, ``K_I < 0`` or ``xi <= 0``.
     """
     k_p, k_i, xi = _check_gains(k_p, k_i, xi)
@@ -106,7 +106,7 @@ def round_matrix(graph: Digraph, k_p: float, k_i: float, xi: float, h: float) ->
 
     Raises
     ------
-    ConfigError
+    GainError
         If a gain is bad (see :func:`continuous_matrix`) or ``h`` is not finite and > 0.
     """
     h = _check_value("sub-step h", h, positive=True)
@@ -148,7 +148,7 @@ def max_real_part(graph: Digraph, k_p: float, k_i: float, xi: float) -> float:
     ------
     TopologyError
         If the graph fails :meth:`Digraph.validate` (e.g. not balanced).
-    ConfigError
+    GainError
         For bad gains.
     """
     return float(_reduced_eigenvalues(graph, k_p, k_i, xi).real.max())
@@ -163,7 +163,7 @@ def spectral_radius(graph: Digraph, k_p: float, k_i: float, xi: float, h: float)
     ------
     TopologyError
         If the graph fails :meth:`Digraph.validate` (e.g. not balanced).
-    ConfigError
+    GainError
         For bad gains or ``h``.
     """
     h = _check_value("sub-step h", h, positive=True)
@@ -286,7 +286,7 @@ def check_stability(
         ``rho``, and says what to change: a larger ``K_P`` (first stable
         ``K_P = K_I * 2^j``) or a symmetric graph when the continuous-time system is
         unstable, otherwise the largest stable ``h`` (and ``p`` if ``dt`` is given).
-    ConfigError
+    GainError
         For bad gains, ``h``, ``margin`` or ``dt``.
     TopologyError
         If the graph is not balanced or not strongly connected.
@@ -295,7 +295,7 @@ def check_stability(
     h = _check_value("sub-step h", h, positive=True)
     margin = _check_value("margin", margin, positive=False)
     if margin >= 1.0:
-        raise ConfigError(f"consensus margin must be < 1, got {margin}")
+        raise GainError(f"consensus margin must be < 1, got {margin}")
     if dt is not None:
         dt = _check_value("world step dt", dt, positive=True)
     rho = spectral_radius(graph, k_p, k_i, xi, h)

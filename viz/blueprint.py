@@ -71,10 +71,7 @@ def dashboard(
     )
 
 
-def for_scenario(scenario, focus_agent: int) -> rrb.Blueprint:
-    """:func:`dashboard` for a built :class:`simworld.scenario.Scenario`."""
-    domain = scenario.config["domain"]
-    return dashboard(
-        float(domain["width"]), float(domain["height"]), focus_agent,
-        bool(scenario.flow.in_span),
-    )
+def for_run(spec, flow, focus_agent: int) -> rrb.Blueprint:
+    """:func:`dashboard` for a run description and its true flow."""
+    return dashboard(float(spec.domain.width), float(spec.domain.height), focus_agent,
+                     bool(flow.in_span))

@@ -49,9 +49,10 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
+from agent.spec import RunSpec
 from agent.steering import circle_centre, course
+from simworld.flowfields import Flowfield
 from simworld.metrics import FlowGrid
-from simworld.scenario import Scenario
 
 DOMAIN = "swarm/domain"
 TRUE_FLOW = "flow/true"
@@ -222,7 +223,9 @@ class SwarmLogger:
     ----------
     recording : rerun.RecordingStream
         Where to log (its sink is set up by :func:`viz.sinks.open_recording`).
-    scenario : Scenario
+    spec : RunSpec
+    flow : Flowfield
+        The run's true flow.
         The run; gives the domain, the true flow, the basis and the graph.
     focus_agent : int
         The agent whose estimate and error map are shown.
@@ -241,7 +244,8 @@ class SwarmLogger:
     def __init__(
         self,
         recording: rr.RecordingStream,
-        scenario: Scenario,
+        spec: RunSpec,
+        flow: Flowfield,
         focus_agent: int,
         *,
         trail_seconds: float = 10.0,
@@ -250,23 +254,22 @@ class SwarmLogger:
         batch: int = 256,
         arrow_grid: int = 11,
     ) -> None:
-        params = scenario.params
-        if not 0 <= focus_agent < params.agents:
-            raise ValueError(f"focus agent must be in [0, {params.agents - 1}], got {focus_agent}")
+        if not 0 <= focus_agent < spec.agents:
+            raise ValueError(f"focus agent must be in [0, {spec.agents - 1}], got {focus_agent}")
         self.recording = recording
-        self.scenario = scenario
+        self.spec, self.flow = spec, flow
         self.focus = focus_agent
-        self.agents = params.agents
-        self.height = float(scenario.config["domain"]["height"])
-        self.width = float(scenario.config["domain"]["width"])
-        self.radius = 1.0 / abs(params.omega0)
+        self.agents = spec.agents
+        self.height = float(spec.domain.height)
+        self.width = float(spec.domain.width)
+        self.radius = 1.0 / abs(spec.omega0)
         self.trail: deque[tuple[float, np.ndarray]] = deque(maxlen=max(2, trail_points))
         self.trail_seconds = float(trail_seconds)
         self.map_every = float(map_every)
         self.batch = max(1, int(batch))
-        self.arrows = FlowGrid.build(params.basis, scenario.flow, arrow_grid)
-        self.grid = FlowGrid.build(params.basis, scenario.flow, scenario.config["output"]["grid"])
-        self.edges = _undirected_edges(scenario.graph.in_neighbours)
+        self.arrows = FlowGrid.build(spec.basis, flow, arrow_grid)
+        self.grid = FlowGrid.build(spec.basis, flow, int(spec.output.grid))
+        self.edges = _undirected_edges(spec.graph.in_neighbours)
         self.colours = agent_colours(self.agents)
         self._columns: dict[str, _Columns] = {}
         self._pending = 0
@@ -386,14 +389,14 @@ class SwarmLogger:
 
     def _log_swarm(self, frame: Frame, t: float, step: int) -> None:
         """The true state: agents, headings, velocities, trails, centres, graph."""
-        flow = self.scenario.flow
+        flow = self.flow
         positions = np.asarray(frame.positions, dtype=complex).copy()
         headings = np.asarray(frame.headings, dtype=float)
         local_flow = flow.velocity(positions)
         centres = frame.centres
         if centres is None:
             _, unit = course(headings, local_flow)
-            centres = circle_centre(positions, unit, self.scenario.params.omega0)
+            centres = circle_centre(positions, unit, self.spec.omega0)
         points = self.xy(positions)
         self._row(AGENTS, rr.Points2D, t, step, positions=points)
         self._row(HEADINGS, rr.Arrows2D, t, step, origins=points,

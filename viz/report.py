@@ -26,7 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from agent.errors import ConfigError
+from agent.spec import load_spec
 from agent.steering import circle_centre, course
+from simworld.truth import build_flow
 
 #: Seconds of trajectory drawn solid in Fig. 2a (the rest is faded).
 SETTLE = 20.0
@@ -51,12 +53,9 @@ def _figure(width: float, height: float):
 
 
 class RunData:
-    """A run directory read back: series, summary and the rebuilt scenario."""
+    """A run directory read back: series, summary, run description and true flow."""
 
     def __init__(self, run_dir: Path) -> None:
-        from agent.runconfig import load
-        from simworld.scenario import build_scenario
-
         run_dir = Path(run_dir)
         missing = [name for name in ("summary.json", "timeseries.npz", "run.toml")
                    if not (run_dir / name).is_file()]
@@ -68,11 +67,11 @@ class RunData:
         self.summary = json.loads((run_dir / "summary.json").read_text())
         with np.load(run_dir / "timeseries.npz") as data:
             self.series = {name: data[name] for name in data.files}
-        self.scenario = build_scenario(load(run_dir / "run.toml"))
-        config = self.scenario.config
-        self.width = float(config["domain"]["width"])
-        self.height = float(config["domain"]["height"])
-        self.name = str(self.summary.get("scenario", config["run"]["scenario"]))
+        self.spec = load_spec(run_dir / "run.toml")
+        self.flow = build_flow(self.spec)
+        self.width = float(self.spec.domain.width)
+        self.height = float(self.spec.domain.height)
+        self.name = str(self.summary.get("scenario", self.spec.scenario))
         self.t = self.series["t"]
         self.agents = self.series["positions"].shape[1]
 
@@ -84,8 +83,8 @@ class RunData:
         x = np.linspace(0.0, self.width, samples)
         y = np.linspace(0.0, self.height, samples)
         points = (x[None, :] + 1j * y[:, None]).reshape(-1)
-        psi = self.scenario.params.basis.evaluate(points)
-        return points, psi, self.scenario.flow.velocity(points)
+        psi = self.spec.basis.evaluate(points)
+        return points, psi, self.flow.velocity(points)
 
 
 def _colours(agents: int):
@@ -117,9 +116,9 @@ def figure_2a(run: RunData, path: Path) -> Path:
     colours = _colours(run.agents)
     points, _, truth = run.grid(17)
     final = positions[-1]
-    velocity = np.exp(1j * headings[-1]) + run.scenario.flow.velocity(final)
-    omega0 = run.scenario.params.omega0
-    _, unit = course(headings[-1], run.scenario.flow.velocity(final))
+    velocity = np.exp(1j * headings[-1]) + run.flow.velocity(final)
+    omega0 = run.spec.omega0
+    _, unit = course(headings[-1], run.flow.velocity(final))
     centre = circle_centre(final, unit, omega0).mean()
     circle = centre + np.exp(1j * np.linspace(0.0, 2.0 * np.pi, 200)) / abs(omega0)
     span = 2.2 / abs(omega0)
@@ -163,7 +162,7 @@ def figure_2b(run: RunData, focus: int, path: Path) -> Path:
     t = run.t
     figure = _figure(10.0, 7.0)
     top, bottom = figure.subplots(2, 1, sharex=True)
-    basis = run.scenario.params.basis
+    basis = run.spec.basis
     first = basis.first_index
     for j in range(truth.size):
         m, n = divmod(j, basis.nbar)
@@ -221,7 +220,7 @@ def _paths(ax, run: RunData, upto: int, colour: str) -> None:
     """The paths flown up to series index ``upto``: lines, or dots where sampled coarsely."""
     positions = run.series["positions"][: upto + 1]
     sampled = float(np.median(np.diff(run.t))) if len(run.t) > 1 else 0.0
-    if sampled * abs(run.scenario.params.omega0) > 0.3:  # under ~20 samples per lap
+    if sampled * abs(run.spec.omega0) > 0.3:  # under ~20 samples per lap
         ax.plot(positions.real.ravel(), positions.imag.ravel(), ".", color=colour, ms=0.8,
                 alpha=0.35)
     else:
@@ -245,7 +244,7 @@ def figure_3(run: RunData, focus: int, path: Path, samples: int = 101) -> Path:
     map_t = series["map_t"]
     figure = _figure(5.0 * (1 + len(map_t)) + 1.0, 5.6)
     axes = figure.subplots(1, 1 + len(map_t))
-    clip = float(run.scenario.config["estimator"]["clip"])
+    clip = float(run.spec.estimator.clip)
     points, psi, truth = run.grid(15)
     end = run.index_at(map_t[-1])
     estimate = _clipped(psi @ series["estimates"][end, focus], clip)

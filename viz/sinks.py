@@ -24,10 +24,8 @@ setting under ``$XDG_CONFIG_HOME`` that every child process inherits.
 from __future__ import annotations
 
 import atexit
-import ctypes
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -40,13 +38,13 @@ from pathlib import Path
 import rerun as rr
 
 from agent.errors import ConfigError
-
-MODES = ("save", "serve", "connect", "spawn", "off")
-DEFAULT_GRPC_PORT = 9876
-DEFAULT_WEB_PORT = 9090
-DEFAULT_URL = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
-_PR_SET_PDEATHSIG = 1
-_URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+from simworld.processes import die_with_parent, free_port, log_tail
+from viz.modes import (
+    DEFAULT_URL,
+    has_display,
+    parse_mode,
+    serve_ports,
+)
 
 
 def rerun_binary() -> str:
@@ -69,66 +67,6 @@ def rerun_binary() -> str:
             "(it ships the rerun_cli binary) or set RERUN_CLI_PATH"
         )
     return found
-
-
-def has_display() -> bool:
-    """Whether a native window can open here."""
-    if sys.platform in ("darwin", "win32"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-def default_mode(run_dir: Path | str) -> tuple[str, str | None]:
-    """``("spawn", None)`` where a display exists, else ``("save", RUN_DIR/recording.rrd)``."""
-    if has_display():
-        return "spawn", None
-    return "save", str(Path(run_dir) / "recording.rrd")
-
-
-def parse_mode(values: list[str] | tuple[str, ...] | None) -> tuple[str, str | None]:
-    """``--rerun MODE [TARGET]`` -> ``(mode, target)``, checked."""
-    if not values:
-        raise ConfigError(f"--rerun needs a mode: one of {', '.join(MODES)}")
-    mode, *rest = values
-    if mode not in MODES:
-        raise ConfigError(f"--rerun mode {mode!r} is not one of {', '.join(MODES)}")
-    if len(rest) > 1:
-        raise ConfigError(f"--rerun {mode} takes at most one target, got {rest}")
-    target = rest[0] if rest else None
-    if mode == "save" and target is None:
-        raise ConfigError("--rerun save needs a file: --rerun save FILE.rrd")
-    if mode == "off" and target is not None:
-        raise ConfigError("--rerun off takes no target")
-    if mode == "connect" and target is not None and not target.startswith(_URL_SCHEMES):
-        raise ConfigError(
-            f"--rerun connect URL must start with {' or '.join(_URL_SCHEMES)}, got {target!r} "
-            f"(e.g. {DEFAULT_URL})"
-        )
-    if mode == "serve" and target is not None:
-        _serve_ports(target)
-    if mode == "spawn" and target is not None:
-        _port(target, "spawn")
-    return mode, target
-
-
-def _port(text: str, what: str) -> int:
-    if not text.isdigit() or not 0 <= int(text) <= 65535:
-        raise ConfigError(f"--rerun {what}: {text!r} is not a port number (0-65535)")
-    return int(text)
-
-
-def _serve_ports(target: str | None) -> tuple[int, int]:
-    if target is None:
-        return DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT
-    grpc, _, web = target.partition(":")
-    return _port(grpc, "serve"), _port(web, "serve") if web else DEFAULT_WEB_PORT
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def port_in_use(port: int) -> bool:
@@ -225,13 +163,6 @@ def _refuse_busy(*ports: int) -> None:
             )
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
-
-
 def _start_binary(args: list[str], detach: bool) -> tuple[subprocess.Popen, Path]:
     """Start the rerun binary; unless ``detach``, it dies with us even if we are killed."""
     handle, name = tempfile.mkstemp(prefix="flowswarm-rerun-", suffix=".log")
@@ -240,18 +171,15 @@ def _start_binary(args: list[str], detach: bool) -> tuple[subprocess.Popen, Path
             [rerun_binary(), *args], stdin=subprocess.DEVNULL, stdout=log,
             stderr=subprocess.STDOUT, start_new_session=True,
             preexec_fn=None if detach or not sys.platform.startswith("linux")
-            else _die_with_parent,
+            else die_with_parent,
         )
     if not detach:
         atexit.register(stop_process, process)
     return process, Path(name)
 
 
-def _log_tail(path: Path) -> str:
-    try:
-        return path.read_text(errors="replace").strip().splitlines()[-1][:300]
-    except (OSError, IndexError):
-        return ""
+def _last_line(path: Path) -> str:
+    return log_tail(path, 1)[:300]
 
 
 def open_recording(
@@ -311,7 +239,7 @@ def open_recording(
         recording.connect_grpc(url, default_blueprint=blueprint)
         return RerunSink(recording, mode, url, grpc_url=url)
     if mode == "serve":
-        grpc_port, web_port = _serve_ports(target)
+        grpc_port, web_port = serve_ports(target)
         grpc_port = grpc_port or free_port()
         web_port = web_port or free_port()
         _refuse_busy(grpc_port, web_port)
@@ -331,7 +259,7 @@ def open_recording(
         if web_port is not None:
             wait_for_port(web_port, timeout, process)
     except ConfigError as error:
-        tail = _log_tail(log_path)
+        tail = _last_line(log_path)
         stop_process(process)
         log_path.unlink(missing_ok=True)
         raise ConfigError(f"rerun {mode}: {error}" + (f" ({tail})" if tail else "")) from None

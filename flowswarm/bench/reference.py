@@ -12,9 +12,9 @@ supported: the Laplacian formation law and the ``exact`` measurement.
 from __future__ import annotations
 
 import numpy as np
+from simworld.scenario import Scenario
 
 from agent.errors import ConfigError
-from simworld.scenario import Scenario
 from simworld.truth import Truth
 
 

@@ -27,12 +27,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from agent import codec
 from agent.plan import plan_swarm
 from agent.runconfig import load
-from agent.transport import Endpoints, Inbox, open_session
 from simworld.demo import free_port, run_demo
+
+from agent import codec
+from agent.transport import Endpoints, Inbox, open_session
 from simworld.progress import CaseProgress
 
 

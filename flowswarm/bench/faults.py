@@ -18,12 +18,12 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-
 from agent.runconfig import load
 from simworld.demo import run_demo
+from simworld.scenario import build_scenario
+
 from simworld.engine import run
 from simworld.progress import CaseProgress
-from simworld.scenario import build_scenario
 
 METHODS = ("pi", "ratio")
 LOSSES = (0.0, 0.1, 0.3, 0.5)  # engine rows

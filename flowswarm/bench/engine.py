@@ -14,9 +14,10 @@ import time
 import tracemalloc
 
 from agent.runconfig import load
-from simworld.engine import run
 from simworld.reference import run_reference
 from simworld.scenario import build_scenario
+
+from simworld.engine import run
 
 
 def _best_time(function, repeat: int) -> float:

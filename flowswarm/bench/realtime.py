@@ -23,6 +23,7 @@ from agent.plan import plan_swarm
 from agent.runconfig import load
 from simworld.bench_runtime import message_cost
 from simworld.demo import run_demo
+
 from simworld.progress import CaseProgress
 
 #: The fig2 issue's bounds on the final state.

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from agent.runconfig import load
 from simworld.demo import run_demo
+
 from simworld.progress import CaseProgress
 
 

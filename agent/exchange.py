@@ -1,0 +1,249 @@
+"""One round of messages with the in-neighbours, as the step driver sees it.
+
+:func:`agent.step.run_step` hands each round's outgoing values to an
+:class:`Exchange` and gets back a :class:`Received`: for every in-neighbour
+slot, the value to use. Two exchanges implement it: :class:`InMemoryExchange`
+for the in-process engine (all agents at once, with the run's injected
+faults) and :class:`agent.zenoh_exchange.ZenohExchange` for an agent process.
+
+What to use when a message is missing is decided once, here, by
+:class:`NeighbourMemory`: the newest value known from that neighbour for the
+same kind of round (its message of an earlier round or step), and before
+anything was heard from it, the method's stand-in (:meth:`ConsensusMethod.stand_in`).
+Both exchanges feed the memory the same way, so the engine and the processes
+use the same values for the same losses.
+
+Arrays have a leading agent axis ``A`` and a slot axis: slot ``s`` of agent
+``k`` is its ``s``-th in-neighbour in sorted order. The engine pads agents
+with fewer in-neighbours with zero slots (``valid`` false), which add nothing
+to a sum in slot order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from agent.faults import EDGE, FaultPlan, LinkSet
+from topologies.graph import Digraph
+
+#: Memory key of the circle centres, which ride on every round's message.
+CENTRE = -1
+
+
+def stamp_of(step: int, rnd: int) -> int:
+    """One ordered number per message of a link: ``(step, round)`` -> ``step * 2^20 + round``."""
+    return step * 1_048_576 + rnd
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """What one round sends, and what stands in for a neighbour never heard from.
+
+    ``values`` and ``stand_in`` map message fields to arrays ``(A, c)`` / ``(A,)``
+    and ``(A, 1 or slots, c)`` / ``(A, 1 or slots)``; ``centre`` (A,) complex is
+    sent with every round; ``key`` is the method's memory key of this round.
+    """
+
+    values: dict[str, np.ndarray]
+    stand_in: dict[str, np.ndarray]
+    centre: np.ndarray
+    key: int
+
+
+@dataclass(frozen=True)
+class Received:
+    """The in-neighbours' values of one round, as the method and steering use them.
+
+    Attributes
+    ----------
+    values : dict
+        Field -> ``(A, slots, c)`` or ``(A, slots)``: this round's value where it
+        arrived, else the newest known, else the stand-in; zeros in padding slots.
+        ``"centre"`` -> ``(A, slots)`` complex.
+    arrived : bool array (A, slots)
+        This round's message came.
+    first : bool array (A, slots)
+        The first value heard from that neighbour (in this agent's life, or since
+        the neighbour restarted).
+    restarted : bool array (A, slots)
+        The neighbour started again since the last round (a new incarnation).
+    in_degree, out_degree : float arrays (A,)
+    missing : int
+        Valid slots whose message of this round did not arrive.
+    """
+
+    values: dict[str, np.ndarray]
+    arrived: np.ndarray
+    first: np.ndarray
+    restarted: np.ndarray
+    in_degree: np.ndarray
+    out_degree: np.ndarray
+    missing: int = 0
+
+
+class Exchange(Protocol):
+    """One round of messages: send ``outgoing``, return what the in-neighbours sent.
+
+    ``None`` means the round could not be held in time (a realtime agent out
+    of its share of the tick); the driver then stops the step's rounds there.
+    """
+
+    in_degree: np.ndarray
+    out_degree: np.ndarray
+
+    def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received | None: ...
+
+
+@dataclass
+class NeighbourMemory:
+    """The newest value known from every in-neighbour slot, per memory key.
+
+    Parameters
+    ----------
+    valid : bool array (A, slots)
+        Real slots (``False`` for the engine's padding).
+    """
+
+    valid: np.ndarray
+    _known: dict[tuple[int, str], np.ndarray] = field(default_factory=dict)
+    _stamp: dict[int, np.ndarray] = field(default_factory=dict)
+    _heard: np.ndarray = field(init=False)
+    _reported: np.ndarray = field(init=False)
+    _restarted: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self._heard = np.zeros(self.valid.shape, dtype=bool)
+        self._reported = np.zeros(self.valid.shape, dtype=bool)
+        self._restarted = np.zeros(self.valid.shape, dtype=bool)
+
+    def offer(self, key: int, values: dict[str, np.ndarray], mask: np.ndarray,
+              stamp: int | np.ndarray) -> None:
+        """Keep ``values`` (``(A, slots, ...)``) where ``mask`` and newer than what is known."""
+        known_stamp = self._stamp.get(key)
+        if known_stamp is None:
+            known_stamp = self._stamp[key] = np.full(self.valid.shape, -1, dtype=np.int64)
+        newer = mask & self.valid & (np.asarray(stamp) > known_stamp)
+        if not newer.any():
+            return
+        for name, value in values.items():
+            stored = self._known.get((key, name))
+            if stored is None:
+                stored = self._known[(key, name)] = np.zeros_like(value)
+            stored[newer] = value[newer]
+        known_stamp[newer] = np.broadcast_to(stamp, known_stamp.shape)[newer]
+        self._heard |= newer
+
+    def forget(self, slots: np.ndarray) -> None:
+        """A neighbour restarted (bool ``(A, slots)``): its old values mean nothing now."""
+        for stamp in self._stamp.values():
+            stamp[slots] = -1
+        self._heard &= ~slots
+        self._reported &= ~slots
+        self._restarted |= slots
+
+    def received(self, outgoing: Outgoing, step: int, rnd: int, in_degree: np.ndarray,
+                 out_degree: np.ndarray) -> Received:
+        """The values of round ``(step, rnd)``: newest known, else the stand-in; the flags."""
+        now = stamp_of(step, rnd)
+        stamp = self._stamp.get(outgoing.key)
+        values = {}
+        for name, stand_in in {**outgoing.stand_in,
+                               "centre": outgoing.centre[:, None]}.items():
+            key = CENTRE if name == "centre" else outgoing.key
+            known = self._known.get((key, name))
+            key_stamp = self._stamp.get(key)
+            present = np.zeros(self.valid.shape, bool) if key_stamp is None else key_stamp >= 0
+            filler = np.broadcast_to(stand_in, self.valid.shape + stand_in.shape[2:])
+            chosen = filler if known is None else np.where(
+                _expand(present, filler), known, filler)
+            values[name] = np.where(_expand(self.valid, chosen), chosen, 0)
+        arrived = np.zeros(self.valid.shape, bool) if stamp is None else stamp == now
+        first = self._heard & ~self._reported
+        self._reported |= self._heard
+        restarted, self._restarted = self._restarted, np.zeros(self.valid.shape, bool)
+        return Received(values=values, arrived=arrived & self.valid, first=first,
+                        restarted=restarted, in_degree=in_degree, out_degree=out_degree,
+                        missing=int((self.valid & ~arrived).sum()))
+
+
+def _expand(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
+    return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
+
+
+class InMemoryExchange:
+    """All agents' messages in memory over the graph, with the run's injected faults.
+
+    Every directed edge's message of ``(step, round)`` is decided by the same
+    :class:`agent.faults.LinkSet` the sending process uses (loss, duplication,
+    reordering, partitions), so the engine loses exactly the messages the
+    processes lose. Without faults every message arrives and the memory is
+    skipped.
+
+    Parameters
+    ----------
+    graph : Digraph
+    plan : FaultPlan
+    rounds : int
+        Rounds per step (the fault streams count messages by it).
+    dt : float
+        World step, for partitions given in simulated seconds.
+    """
+
+    def __init__(self, graph: Digraph, plan: FaultPlan, rounds: int, dt: float) -> None:
+        n = graph.n
+        width = max([len(nbrs) for nbrs in graph.in_neighbours] + [0])
+        self.index = np.full((n, width), n, dtype=np.intp)
+        for k, nbrs in enumerate(graph.in_neighbours):
+            self.index[k, : len(nbrs)] = nbrs
+        self.valid = self.index < n
+        self.in_degree = graph.in_degree.astype(float)
+        self.out_degree = graph.out_degree.astype(float)
+        # the edge of every (agent, slot), for the fault decisions
+        self.slot_edges = [(int(self.index[k, s]), k) for k in range(n) for s in range(width)
+                           if self.valid[k, s]]
+        self.links = LinkSet(plan, EDGE, self.slot_edges, rounds=rounds, dt=dt)
+        self.lossy = self.links.active
+        self.memory = NeighbourMemory(self.valid)
+        self.sending = np.ones(n, dtype=bool)  # agents that take part in this step
+        self.delivered = 0
+
+    def gather(self, values: np.ndarray) -> np.ndarray:
+        """Each agent's in-neighbour values in slot order (zeros in padding slots)."""
+        padded = np.concatenate([values, np.zeros_like(values[:1])], axis=0)
+        return padded[self.index]
+
+    def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received:
+        values = {name: self.gather(value) for name, value in outgoing.values.items()}
+        centres = self.gather(outgoing.centre)
+        if not self.lossy and self.sending.all():
+            self.delivered += len(self.slot_edges)
+            return self._all_arrived(values, centres)
+        mask = np.zeros(self.valid.shape, dtype=bool)
+        mask[self.valid] = self.links.decide(step, rnd).on_time
+        mask &= self.gather(self.sending)
+        self.delivered += int(mask.sum())
+        stamp = stamp_of(step, rnd)
+        self.memory.offer(outgoing.key, values, mask, stamp)
+        self.memory.offer(CENTRE, {"centre": centres}, mask, stamp)
+        return self.memory.received(outgoing, step, rnd, self.in_degree, self.out_degree)
+
+    def _all_arrived(self, values: dict, centres: np.ndarray) -> Received:
+        values["centre"] = centres
+        none = np.zeros(self.valid.shape, dtype=bool)
+        return Received(values=values, arrived=self.valid, first=none, restarted=none,
+                        in_degree=self.in_degree, out_degree=self.out_degree)
+
+
+class CentralExchange(InMemoryExchange):
+    """The centralized architecture's exchange: centres over the graph as usual, and
+    the method's vector up to a centre that returns the network mean (``"mean"``)."""
+
+    def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received:
+        received = super().exchange(step, rnd, outgoing)
+        vector = outgoing.values["x"]
+        mean = np.broadcast_to(vector.mean(axis=0), vector.shape)[:, None, :]
+        received.values["mean"] = mean
+        return received

@@ -1,0 +1,234 @@
+"""How an agent process joins a run: session, agreement with the world, its index, its routes.
+
+1. Open the session and declare every subscriber and publisher of the agent.
+2. Ask the world for its run description (the queryable ``world/run``) and
+   compare it with this process's own; a difference is refused before step 0,
+   naming the first differing keys, and so is a world on another protocol
+   version.
+3. Check that no other process holds this agent index (liveliness tokens
+   carry the process's life), then wait until every edge and the command have
+   a subscriber, so that no message of a lockstep run is lost, and announce
+   this agent with its token. A second process that claims the index is
+   refused; if two claim it at once, the one with the larger life steps back.
+
+A link that gossip failed to open (seen with authentication, when two peers
+dial each other at once) is not retried by Zenoh, so after a while the
+session is opened again.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+from agent import codec
+from agent.codec import RunMessage
+from agent.errors import ConfigError
+from agent.keys import Keys, default_prefix
+from agent.peer import Peer
+from agent.spec import RunSpec, differences
+from agent.transport import Endpoints, open_session, publisher_options
+
+log = logging.getLogger("flowswarm.agent")
+
+
+class RunMismatchError(ConfigError):
+    """This process's run description, version or agent index disagrees with the run's."""
+
+
+def new_life() -> int:
+    """A random incarnation number for this process (32 bits)."""
+    return int.from_bytes(os.urandom(4), "little")
+
+
+def fetch_run(session, keys: Keys, deadline: float, interrupted: threading.Event
+              ) -> RunMessage | None:
+    """The world's run description, asking until ``deadline``; ``None`` if no world answered.
+
+    Raises
+    ------
+    RunMismatchError
+        The world speaks another protocol version (both are named).
+    """
+    while time.monotonic() < deadline and not interrupted.is_set():
+        for reply in session.get(keys.run, timeout=2.0):
+            if reply.ok is None:
+                continue
+            try:
+                message = codec.decode(reply.ok.payload.to_bytes(), "run", "world", None)
+            except codec.WireError as error:
+                if error.reason == "version":
+                    raise RunMismatchError(f"the world {error}; run both from the same "
+                                           "flowswarm version") from None
+                log.warning("ignored a malformed run description: %s", error)
+                continue
+            return message
+        time.sleep(0.2)
+    return None
+
+
+def check_agreement(spec: RunSpec, world: RunMessage, who: str) -> None:
+    """Refuse a run description that differs from the world's, naming the first keys."""
+    found = differences(spec.shared_dict(), world.run)
+    if found:
+        pairs = "; ".join(item.replace(" | ", " here, ", 1) + " in the world's run"
+                          for item in found)
+        raise RunMismatchError(
+            f"{who} is refused: its run description differs from the world's: {pairs}. "
+            "Start every process from the same run file (run.toml of the world's run "
+            "directory), or pass --run-from-world"
+        )
+
+
+@dataclass
+class JoinedSession:
+    """An agent's open session with everything declared, closed on exit."""
+
+    session: object
+    peer: Peer
+    life: int
+    edge_publishers: dict
+    command_publisher: object
+    state_publisher: object
+    subscribers: list
+    world_timeout: float
+    token: object = None
+    world_gone_since: float | None = field(default=None)
+
+    def world_lost(self) -> bool:
+        """Whether the world's liveliness token has been gone for ``world_timeout``."""
+        prefix = f"{self.peer.keys.prefix}/alive/world/"
+        present = any(key.startswith(prefix) for key in self.peer.inbox.alive())
+        now = time.monotonic()
+        if present:
+            self.world_gone_since = None
+            return False
+        if self.world_gone_since is None:
+            self.world_gone_since = now
+        return now - self.world_gone_since >= self.world_timeout
+
+    def close(self) -> None:
+        for item in (self.token, *self.subscribers):
+            try:
+                if item is not None:
+                    item.undeclare()
+            except Exception:  # closing must finish even if Zenoh is already gone
+                pass
+        self.session.close()
+
+    def __enter__(self) -> JoinedSession:
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        time.sleep(0.2)  # let the final state leave before the session closes
+        self.close()
+
+
+def _declare(session, spec: RunSpec, agent_id: int, life: int) -> JoinedSession:
+    keys = Keys(default_prefix(spec.runtime.run_id))
+    peer = Peer(keys, codec.Shapes.of(spec), f"agent {agent_id}", log)
+    inbox = peer.inbox
+    subscribers = [
+        # fixes are stamped on arrival: a realtime step's deadline counts from then
+        session.declare_subscriber(keys.fix(agent_id), inbox.stamping_callback),
+        session.declare_subscriber(keys.control, inbox.callback),
+        # one subscriber for all in-edges: one callback thread, not one per neighbour;
+        # a sender that is not an in-neighbour is rejected (and counted) on receipt
+        session.declare_subscriber(keys.edges_to(agent_id), inbox.callback),
+        # neighbours that die are not waited for; a world that dies ends the run
+        session.liveliness().declare_subscriber(keys.alive_role("agent"),
+                                                inbox.liveliness_callback, history=True),
+        session.liveliness().declare_subscriber(keys.alive_role("world"),
+                                                inbox.liveliness_callback, history=True),
+    ]
+    options = publisher_options(spec.runtime.clock)
+    edges = {dst: session.declare_publisher(keys.edge(agent_id, dst), **options)
+             for dst in spec.graph.out_neighbours[agent_id]}
+    command = session.declare_publisher(keys.command(agent_id), **options)
+    # the world's metrics need every state: never drop one
+    state = session.declare_publisher(keys.state(agent_id), **publisher_options("lockstep"))
+    return JoinedSession(session, peer, life, edges, command, state, subscribers,
+                         float(spec.runtime.world_timeout))
+
+
+def _claimed_by_others(session, keys: Keys, agent_id: int, life: int) -> set[int]:
+    """Lives of other processes holding a token for ``agent_id``."""
+    found = []
+    for reply in session.liveliness().get(keys.alive_index_pattern("agent", agent_id),
+                                          timeout=2.0):
+        if reply.ok is not None:
+            found.append(str(reply.ok.key_expr))
+    return keys.alive_lives(found).get(agent_id, set()) - {life}
+
+
+def _routes_up(joined: JoinedSession, deadline: float, interrupted: threading.Event) -> list:
+    """Publishers still without a subscriber at ``deadline`` (empty when all are matched)."""
+    waiting = [*joined.edge_publishers.values(), joined.command_publisher]
+    while waiting and time.monotonic() < deadline and not interrupted.is_set():
+        waiting = [p for p in waiting if not p.matching_status.matching]
+        time.sleep(0.01)
+    return waiting
+
+
+def join(spec: RunSpec, agent_id: int, endpoints: Endpoints,
+         interrupted: threading.Event) -> JoinedSession | None:
+    """Join the run as agent ``agent_id``; ``None`` if it could not in ``join_timeout``.
+
+    Raises
+    ------
+    RunMismatchError
+        The run description or protocol version differs from the world's, or
+        another process holds this agent index.
+    """
+    keys = Keys(default_prefix(spec.runtime.run_id))
+    who = f"agent {agent_id}"
+    timeout = float(spec.runtime.join_timeout)
+    deadline = time.monotonic() + timeout
+    retry_after = min(5.0, timeout / 2)
+    life = new_life()
+    agreed = False
+    while True:
+        joined = _declare(open_session(endpoints), spec, agent_id, life)
+        try:
+            if not agreed:
+                world = fetch_run(joined.session, keys, deadline, interrupted)
+                if world is None:
+                    log.error("%s: no world answered on %s within %.0f s (a world of another "
+                              "flowswarm version may not answer: check both)", who, keys.run,
+                              timeout)
+                    joined.close()
+                    return None
+                check_agreement(spec, world, who)
+                agreed = True
+            if _claimed_by_others(joined.session, keys, agent_id, life):
+                raise RunMismatchError(f"{who} is refused: another process already runs agent "
+                                       f"{agent_id} in run {spec.runtime.run_id!r}")
+            waiting = _routes_up(joined, min(deadline, time.monotonic() + retry_after),
+                                 interrupted)
+            if not waiting:
+                return _announce(joined, keys, agent_id, life, who)
+        except BaseException:
+            joined.close()
+            raise
+        joined.close()
+        names = ", ".join(str(p.key_expr) for p in waiting)
+        if time.monotonic() >= deadline or interrupted.is_set():
+            log.error("%s: no subscriber for %s after %.0f s", who, names, timeout)
+            return None
+        log.warning("%s: no route yet to %s; opening the session again", who, names)
+
+
+def _announce(joined: JoinedSession, keys: Keys, agent_id: int, life: int,
+              who: str) -> JoinedSession:
+    joined.token = joined.session.liveliness().declare_token(keys.alive("agent", agent_id,
+                                                                        life))
+    time.sleep(0.3)  # another process claiming the index at the same moment shows up now
+    rivals = _claimed_by_others(joined.session, keys, agent_id, life)
+    if rivals and life > min(rivals):
+        joined.close()
+        raise RunMismatchError(f"{who} is refused: another process claimed agent {agent_id} "
+                               "at the same time, and it goes on")
+    return joined

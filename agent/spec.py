@@ -1,0 +1,720 @@
+"""The run description: one typed, validated object that every process builds once.
+
+A run file (TOML) has the sections below; :data:`SECTIONS` is the schema, the
+one place that lists every key with its type, default and meaning. The
+command-line help, ``flowswarm keys`` and the README's list of sections are
+generated from it (or checked against it by a test).
+
+A run file may start from a preset (``run.scenario = "fig2"``); its own values
+override the preset's, and ``--set section.key=value`` items override both.
+Unknown sections and keys, wrong types and values out of range are refused
+with a message that names the key and what is accepted. Then the parts that
+depend on several sections are checked together: the graph (balanced,
+strongly connected), the formation law against the graph, the stability of
+the PI consensus (``docs/method.md``, section 7), the finite-time schedule,
+the fault plan against the clock.
+
+What is checked here is everything an agent needs. The true flow is the
+world's business: :func:`simworld.world_model.build_world` builds it from the
+``[flow]`` section and refuses ``|f| >= 1``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.auth import credentials_from_section
+from agent.basis import CosineBasis
+from agent.consensus import build_method
+from agent.errors import ConfigError
+from agent.faults import plan_from_section
+from agent.information import ChannelLayout
+from topologies.graph import build as build_graph
+
+# -- the schema ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Key:
+    """One key of a section: accepted types, default, meaning and range.
+
+    ``types`` are Python types of the TOML value (``float`` also accepts an
+    ``int``); ``choices`` lists the accepted strings; ``low``/``high`` bound a
+    number (``low_open`` makes the lower bound strict).
+    """
+
+    name: str
+    types: tuple[type, ...]
+    default: Any
+    help: str
+    choices: tuple[str, ...] = ()
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+
+    def type_name(self) -> str:
+        names = {int: "integer", float: "number", str: "string", list: "list", bool: "boolean",
+                 type(None): "nothing"}
+        return " or ".join(dict.fromkeys(names[t] for t in self.types))
+
+    def check(self, value: Any, where: str) -> Any:
+        """The value, converted (``int`` to ``float`` where a number is wanted), or an error."""
+        accepted = self.types
+        if isinstance(value, bool) and bool not in accepted:
+            raise ConfigError(f"{where} must be a {self.type_name()}, got {value!r}")
+        if isinstance(value, int) and not isinstance(value, bool) and int not in accepted \
+                and float in accepted:
+            value = float(value)
+        if not isinstance(value, accepted):
+            raise ConfigError(f"{where} must be a {self.type_name()}, got {value!r}")
+        if self.choices and value not in self.choices:
+            raise ConfigError(
+                f"{where} must be one of {', '.join(map(repr, self.choices))}, got {value!r}"
+            )
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            self._check_range(value, where)
+        return value
+
+    def _check_range(self, value: float, where: str) -> None:
+        if not math.isfinite(value):
+            raise ConfigError(f"{where} must be finite, got {value!r}")
+        if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
+            relation = ">" if self.low_open else ">="
+            raise ConfigError(f"{where} must be {relation} {self.low:g}, got {value!r}")
+        if self.high is not None and value > self.high:
+            raise ConfigError(f"{where} must be <= {self.high:g}, got {value!r}")
+
+
+NUMBER = (float,)
+INTEGER = (int,)
+TEXT = (str,)
+
+#: Preset names a run may start from (``run.scenario``); ``custom`` starts from the defaults.
+SCENARIOS = ("fig2", "fig3", "custom")
+CONSENSUS_METHODS = ("pi", "ratio", "finite_time", "centralized")
+MEASUREMENTS = ("exact", "paper", "direct")
+LAWS = ("laplacian", "all_to_all", "consensus")
+STARTS = ("gaussian", "disc")
+
+#: Every section and key of a run file, in the order ``run.toml`` is written.
+SECTIONS: dict[str, tuple[Key, ...]] = {
+    "run": (
+        Key("scenario", TEXT, "custom", "preset this run starts from", choices=SCENARIOS),
+        Key("agents", INTEGER, 12, "number of agents N", low=1, high=10_000),
+        Key("duration", NUMBER, 150.0, "simulated seconds", low=0, low_open=True),
+        Key("dt", NUMBER, 0.1, "world step (s)", low=0, low_open=True, high=10.0),
+        Key("seed", INTEGER, 0, "run seed; every random stream derives from it", low=0),
+    ),
+    "domain": (
+        Key("width", NUMBER, 10.0, "domain [0, X] x [0, Y]: X", low=0, low_open=True),
+        Key("height", NUMBER, 10.0, "domain [0, X] x [0, Y]: Y", low=0, low_open=True),
+    ),
+    "basis": (
+        Key("mbar", INTEGER, 2, "cosine modes along y", low=1, high=100),
+        Key("nbar", INTEGER, 5, "cosine modes along x", low=1, high=100),
+        Key("first_index", INTEGER, 0, "first mode index (0 keeps the uniform mode)",
+            low=0, high=1),
+    ),
+    # [flow] and [topology] take a `kind` and that kind's own keys
+    "flow": (
+        Key("kind", TEXT, "basis", "true flow: basis, fourier, uniform, double_gyre, rankine, "
+            "lamb_oseen, with their own keys (docs/configuration.md)"),
+    ),
+    "topology": (
+        Key("kind", TEXT, "ring", "communication graph: ring, directed_ring, complete, "
+            "random_balanced, file, with their own keys (docs/configuration.md)"),
+    ),
+    "consensus": (
+        Key("method", TEXT, "pi", "pi (the note's), ratio (loss-robust running sums), "
+            "finite_time (exact average in q rounds), centralized (engine baseline)",
+            choices=CONSENSUS_METHODS),
+        Key("k_p", NUMBER, 5.0, "PI proportional gain K_P", low=0),
+        Key("k_i", NUMBER, 5.0, "PI integral gain K_I", low=0),
+        Key("xi", NUMBER, 1.0, "PI input gain xi", low=0, low_open=True),
+        Key("rounds", (int, type(None)), None,
+            "rounds of messages per step p (pi, ratio: default 10; finite_time: from the graph)",
+            low=1, high=10_000),
+    ),
+    "estimator": (
+        Key("measurement", TEXT, "exact", "exact (heading integral), paper (eq. 11), "
+            "direct (a noisy flow sensor, eq. 4)", choices=MEASUREMENTS),
+        Key("prior_sd", NUMBER, 0.1, "prior standard deviation of every coefficient",
+            low=0, low_open=True),
+        Key("clip", NUMBER, 0.9, "largest |fhat| the steering law uses (< 1)",
+            low=0, low_open=True, high=0.999),
+    ),
+    "formation": (
+        Key("omega0", NUMBER, 1.0, "turn rate of the circle; radius 1/|omega0|"),
+        Key("gain", NUMBER, 0.5, "formation gain K", low=0, low_open=True),
+        Key("law", TEXT, "laplacian", "laplacian (symmetric graphs), all_to_all (complete "
+            "graph), consensus (mean centre by consensus)", choices=LAWS),
+    ),
+    "world": (
+        Key("sigma", (float, list), 0.01, "GPS noise per axis (m): one number, or one per agent"),
+        Key("flow_sigma", (float, type(None)), None,
+            "noise per axis of the direct flow sensor (default sqrt(2) sigma / dt)", low=0),
+        Key("start", TEXT, "gaussian", "gaussian (sd start_spread per axis, kept in the "
+            "domain) or disc (uniform, radius start_spread)", choices=STARTS),
+        Key("start_spread", NUMBER, 2.0, "spread of the start about the domain's centre",
+            low=0),
+    ),
+    "output": (
+        Key("metrics_every", INTEGER, 1, "steps between recorded metrics", low=1),
+        Key("grid", INTEGER, 21, "grid points per axis of the flow-error metrics", low=2,
+            high=1000),
+    ),
+    "engine": (
+        Key("kernel", TEXT, "messages", "messages (round by round, equal to the processes "
+            "bit for bit) or operator (all rounds as one linear map; faster)",
+            choices=("messages", "operator")),
+    ),
+    "runtime": (
+        Key("run_id", TEXT, "run", "key prefix flowswarm/<run_id>"),
+        Key("clock", TEXT, "lockstep", "lockstep or realtime", choices=("lockstep", "realtime")),
+        Key("rate", NUMBER, 10.0, "realtime: world steps per second at speed 1",
+            low=0, low_open=True, high=1e6),
+        Key("speed", NUMBER, 1.0, "realtime: speed-up of the world's clock",
+            low=0, low_open=True, high=1e6),
+        Key("join_timeout", NUMBER, 60.0, "s the world waits for every agent",
+            low=0, low_open=True, high=1e6),
+        Key("step_timeout", NUMBER, 10.0, "lockstep: s the world waits for a command",
+            low=0, low_open=True, high=1e6),
+        Key("round_timeout", NUMBER, 5.0, "s an agent waits for a round's messages",
+            low=0, low_open=True, high=1e6),
+        Key("world_timeout", NUMBER, 15.0, "s an agent goes on without hearing the world",
+            low=0, low_open=True, high=1e6),
+        Key("truth_every", INTEGER, 2, "steps between the world's truth messages", low=1),
+    ),
+    "zenoh": (
+        Key("listen", (list,), [], "Zenoh endpoints to listen on"),
+        Key("connect", (list,), [], "Zenoh endpoints to connect to"),
+    ),
+    # [faults] and [auth] are tables checked by agent.faults and agent.auth
+    "faults": (),
+    "auth": (),
+}
+
+#: Sections whose keys depend on their ``kind`` (checked by the graph and flow builders).
+KIND_SECTIONS = ("flow", "topology")
+#: Sections checked as a whole by their own module.
+TABLE_SECTIONS = ("faults", "auth")
+#: Sections that only say how one process reaches the others: they may differ between
+#: processes of one run, and are left out when peers compare their runs.
+LOCAL_SECTIONS = ("zenoh", "auth")
+
+#: Keys that were renamed or removed, with what to write instead.
+RETIRED = {
+    ("estimator", "eps"): "estimator.eps (prior information eps Id) is replaced by "
+    "estimator.prior_sd, the prior standard deviation of a coefficient: prior_sd = 1/sqrt(eps); "
+    "the old default eps = 1e-3 (sd 31.6) let unobserved modes run wild, use prior_sd = 0.1",
+}
+
+#: The note's two experiments; values not named take the defaults above.
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "fig2": {
+        "run": {"scenario": "fig2"},
+        "basis": {"mbar": 2, "nbar": 5},
+        "flow": {"kind": "basis", "max_speed": 0.5},
+    },
+    "fig3": {
+        "run": {"scenario": "fig3"},
+        "basis": {"mbar": 10, "nbar": 10},
+        "flow": {"kind": "fourier", "modes": 8, "max_speed": 0.5},
+        "output": {"metrics_every": 10},
+    },
+}
+
+
+def defaults() -> dict[str, dict[str, Any]]:
+    """Every section with its default values (a fresh nested dict)."""
+    out: dict[str, dict[str, Any]] = {}
+    for section, keys in SECTIONS.items():
+        out[section] = {key.name: copy.deepcopy(key.default) for key in keys}
+    out["flow"].update(max_speed=0.5)
+    return out
+
+
+def _key(section: str, name: str) -> Key | None:
+    return next((k for k in SECTIONS[section] if k.name == name), None)
+
+
+# -- building a run description --------------------------------------------------------
+
+
+def _merge(base: dict, override: Mapping, where: str) -> dict:
+    """``override`` on top of ``base``, section by section; unknown sections refused."""
+    merged = copy.deepcopy(base)
+    for section, values in override.items():
+        if section not in SECTIONS:
+            raise ConfigError(
+                f"{where}: unknown section [{section}]; accepted: {', '.join(SECTIONS)}"
+            )
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"{where}: [{section}] must be a table, got {values!r}")
+        for name in values:
+            if (section, name) in RETIRED:
+                raise ConfigError(f"{where}: {RETIRED[(section, name)]}")
+        if section in KIND_SECTIONS and "kind" in values and values["kind"] != \
+                merged[section].get("kind"):
+            merged[section] = {}  # a new kind brings its own keys; the old kind's do not apply
+        merged[section].update(copy.deepcopy(dict(values)))
+    return merged
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``"section.key=value"`` -> ``(section, key, value)``; the value is read as TOML.
+
+    A value that is not valid TOML is taken as a string, so ``law=consensus``
+    works without quotes.
+    """
+    name, sep, raw = text.partition("=")
+    section, dot, key = name.strip().partition(".")
+    if not sep or not dot or not section or not key:
+        raise ConfigError(f"--set expects section.key=value, got {text!r}")
+    try:
+        value = tomllib.loads(f"value = {raw.strip()}")["value"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return section, key, value
+
+
+def _read_run_file(path: Path) -> dict:
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"run file {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"run file {path} cannot be read: {error}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"run file {path} is not valid TOML: {error}") from None
+
+
+def _preset_of(data: Mapping, where: str) -> str:
+    run = data.get("run", {})
+    scenario = run.get("scenario", "custom") if isinstance(run, Mapping) else "custom"
+    if scenario not in SCENARIOS:
+        raise ConfigError(
+            f"{where}: run.scenario {scenario!r} is not a preset; expected one of "
+            f"{', '.join(SCENARIOS)}"
+        )
+    return scenario
+
+
+def _layered(scenario: str | Path) -> tuple[dict, str, Path | None]:
+    """Defaults, preset and run file merged: ``(values, where, run file's directory)``."""
+    name = str(scenario)
+    if name in PRESETS:
+        return _merge(defaults(), PRESETS[name], f"preset {name}"), f"preset {name}", None
+    path = Path(name)
+    if path.suffix != ".toml" and not path.exists():
+        raise ConfigError(
+            f"unknown scenario {name!r}: expected one of {', '.join(PRESETS)} "
+            "or the path of a .toml run file"
+        )
+    data = _read_run_file(path)
+    preset = _preset_of(data, name)
+    base = _merge(defaults(), PRESETS[preset], name) if preset in PRESETS else defaults()
+    return _merge(base, data, name), name, path.parent
+
+
+def load_spec(
+    scenario: str | Path = "fig2",
+    overrides: Sequence[str] = (),
+    **options: Any,
+) -> RunSpec:
+    """Build the run description from a preset or a run file, then overrides.
+
+    Parameters
+    ----------
+    scenario : str or Path
+        ``"fig2"``, ``"fig3"`` or the path of a TOML run file.
+    overrides : sequence of str
+        ``section.key=value`` items, applied in order.
+    **options
+        Shortcuts for ``run`` keys (``agents``, ``duration``, ``seed``, ``dt``);
+        ``None`` leaves the value alone. Any other keyword is refused.
+
+    Raises
+    ------
+    ConfigError, TopologyError, UnstableConsensusError
+        All ``ValueError``: unknown preset, unreadable file, unknown section or
+        key, wrong type, value out of range, or parts that do not fit together.
+    """
+    unknown = set(options) - {"agents", "duration", "seed", "dt"}
+    if unknown:
+        raise TypeError(f"load_spec() got unknown keyword(s) {sorted(unknown)}")
+    values, where, base_dir = _layered(scenario)
+    for text in overrides:
+        section, key, value = parse_override(text)
+        values = _merge(values, {section: {key: value}}, f"--set {text}")
+    for key, value in options.items():
+        if value is not None:
+            values["run"][key] = value
+    return RunSpec.from_dict(values, where=where, base_dir=base_dir)
+
+
+def spec_from_dict(values: Mapping, where: str = "run description") -> RunSpec:
+    """A run description from a nested dict (for example a peer's, or ``summary.json``'s)."""
+    preset = _preset_of(values, where)
+    base = _merge(defaults(), PRESETS[preset], where) if preset in PRESETS else defaults()
+    return RunSpec.from_dict(_merge(base, values, where), where=where)
+
+
+def _check_section(section: str, values: Mapping, where: str) -> dict[str, Any]:
+    keys = {key.name: key for key in SECTIONS[section]}
+    if section in KIND_SECTIONS:
+        kind = values.get("kind")
+        if not isinstance(kind, str):
+            raise ConfigError(f"{where}: [{section}] needs a string 'kind', got {kind!r}")
+        return dict(values)
+    checked = {}
+    for name, value in values.items():
+        if name not in keys:
+            raise ConfigError(
+                f"{where}: unknown key {section}.{name}; accepted: "
+                + ", ".join(f"{section}.{k}" for k in keys)
+            )
+        checked[name] = keys[name].check(value, f"{where}: {section}.{name}")
+    return checked
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """A checked run description: ``spec.consensus.k_p``, ``spec.graph``, ``spec.steps``.
+
+    Build it with :func:`load_spec` (preset or run file, then overrides) or
+    :meth:`from_dict`; it is immutable. The section attributes are read-only
+    mappings of the schema's keys; the derived objects (graph, basis,
+    consensus method, fault plan) are built once and cached.
+    """
+
+    values: Mapping[str, Mapping[str, Any]]
+    base_dir: Path | None = field(default=None, compare=False)
+
+    @classmethod
+    def from_dict(cls, values: Mapping, where: str = "run description",
+                  base_dir: Path | None = None) -> RunSpec:
+        """Check a complete nested dict (every section present) and the parts together."""
+        checked = {}
+        for section in SECTIONS:
+            raw = values.get(section, {})
+            if section in TABLE_SECTIONS:
+                checked[section] = copy.deepcopy(dict(raw))
+            else:
+                checked[section] = _check_section(section, raw, where)
+        spec = cls(values=checked, base_dir=base_dir)
+        spec._check_together(where)
+        return spec
+
+    def __getattr__(self, name: str) -> Section:
+        if name in SECTIONS:
+            return Section(name, self.values[name])
+        raise AttributeError(name)
+
+    # -- derived values -------------------------------------------------------------
+    @property
+    def agents(self) -> int:
+        return int(self.values["run"]["agents"])
+
+    @property
+    def dt(self) -> float:
+        return float(self.values["run"]["dt"])
+
+    @property
+    def seed(self) -> int:
+        return int(self.values["run"]["seed"])
+
+    @property
+    def scenario(self) -> str:
+        return str(self.values["run"]["scenario"])
+
+    @property
+    def steps(self) -> int:
+        """World steps after step 0: ``round(duration / dt)``."""
+        return int(round(self.values["run"]["duration"] / self.dt))
+
+    @property
+    def rounds(self) -> int:
+        """Rounds of messages per step, ``p``, as the consensus method runs them."""
+        return self.method.rounds
+
+    @property
+    def substep(self) -> float:
+        """The PI consensus' Euler sub-step ``h = dt / p``."""
+        return self.dt / self.method.rounds if self.method.rounds else self.dt
+
+    @property
+    def tick(self) -> float:
+        """Wall seconds between realtime world steps: ``1 / (rate * speed)``."""
+        runtime = self.values["runtime"]
+        return 1.0 / (float(runtime["rate"]) * float(runtime["speed"]))
+
+    @property
+    def omega0(self) -> float:
+        return float(self.values["formation"]["omega0"])
+
+    @property
+    def focus_agent(self) -> int:
+        """The agent the figures follow: 5 as in the note, or the last of a smaller swarm."""
+        return min(5, self.agents - 1)
+
+    @property
+    def domain_centre(self) -> complex:
+        domain = self.values["domain"]
+        return complex(domain["width"] / 2.0, domain["height"] / 2.0)
+
+    @cached_property
+    def basis(self):
+        """The estimation basis (:class:`agent.basis.CosineBasis`)."""
+        basis, domain = self.values["basis"], self.values["domain"]
+        return CosineBasis(mbar=basis["mbar"], nbar=basis["nbar"], width=domain["width"],
+                           height=domain["height"], first_index=basis["first_index"])
+
+    @cached_property
+    def layout(self):
+        """How ``C`` and ``y`` are packed into one consensus vector."""
+        return ChannelLayout(self.basis.size)
+
+    @property
+    def channels(self) -> int:
+        """Length of a consensus vector: the filter's ``d``, plus the centre (consensus law)."""
+        extra = 2 if self.values["formation"]["law"] == "consensus" else 0
+        return self.layout.channels + extra
+
+    @cached_property
+    def graph(self):
+        """The communication graph (:class:`topologies.graph.Digraph`), validated."""
+        return build_graph(self.values["topology"], self.agents, base_dir=self.base_dir)
+
+    @cached_property
+    def method(self):
+        """The consensus method (:mod:`agent.consensus`), built and checked for this graph."""
+        return build_method(self)
+
+    @cached_property
+    def faults(self):
+        """The injected faults (:class:`agent.faults.FaultPlan`), seeded from the run seed."""
+        return plan_from_section(self.values["faults"], self.agents, self.graph.edges,
+                                 run_seed=self.seed)
+
+    @cached_property
+    def credentials(self):
+        """Zenoh user/password authentication (:mod:`agent.auth`), or ``None``."""
+        return credentials_from_section(self.values["auth"], self.base_dir)
+
+    @cached_property
+    def sigma(self) -> np.ndarray:
+        """GPS noise per axis of every agent, shape ``(N,)``."""
+        value = self.values["world"]["sigma"]
+        return np.broadcast_to(np.asarray(value, dtype=float), (self.agents,)).copy()
+
+    @cached_property
+    def flow_sigma(self) -> np.ndarray:
+        """Noise per axis of the direct flow sensor of every agent, shape ``(N,)``."""
+        value = self.values["world"]["flow_sigma"]
+        if value is None:
+            return np.sqrt(2.0) * self.sigma / self.dt
+        return np.full(self.agents, float(value))
+
+    @property
+    def prior_information(self) -> float:
+        """``1 / sigma_a^2``: the prior information of every coefficient."""
+        return 1.0 / float(self.values["estimator"]["prior_sd"]) ** 2
+
+    # -- checks across sections -------------------------------------------------------
+    def _check_together(self, where: str) -> None:
+        run = self.values["run"]
+        if run["duration"] / run["dt"] > 10_000_000:
+            raise ConfigError(f"{where}: run.duration / run.dt is over 10 million steps")
+        if self.values["formation"]["omega0"] == 0:
+            raise ConfigError(f"{where}: formation.omega0 must be non-zero")
+        self._check_sigma(where)
+        for name in ("listen", "connect"):
+            if not all(isinstance(e, str) for e in self.values["zenoh"][name]):
+                raise ConfigError(f"{where}: zenoh.{name} must be a list of endpoint strings")
+        self._check_graph_and_law()
+        self.method  # noqa: B018 - builds and checks the method (stability, schedule)
+        self.faults  # noqa: B018
+        self.credentials  # noqa: B018
+        self._check_kernel(where)
+        self._check_faults_against_clock(where)
+
+    def _check_sigma(self, where: str) -> None:
+        sigma = self.values["world"]["sigma"]
+        if isinstance(sigma, list):
+            if len(sigma) != self.agents or not all(
+                isinstance(s, int | float) and not isinstance(s, bool) for s in sigma
+            ):
+                raise ConfigError(
+                    f"{where}: world.sigma must be one number or a list of {self.agents} "
+                    f"numbers (one per agent), got {sigma!r}"
+                )
+        values = np.atleast_1d(np.asarray(sigma, dtype=float))
+        if not np.all(np.isfinite(values)) or not np.all(values > 0):
+            raise ConfigError(
+                f"{where}: world.sigma must be > 0 (the filter weighs a measurement by 1/R)"
+            )
+
+    def _check_graph_and_law(self) -> None:
+        graph, law = self.graph, self.values["formation"]["law"]
+        if law == "all_to_all" and any(len(n) != graph.n - 1 for n in graph.in_neighbours):
+            raise ConfigError(
+                "formation.law = all_to_all needs every centre at every agent: use "
+                "topology.kind = complete, or law = laplacian / consensus"
+            )
+        if law == "laplacian" and not graph.is_symmetric():
+            raise ConfigError(
+                f"formation.law = laplacian needs a symmetric graph (its Lyapunov argument "
+                f"does), and {graph.name} is directed: use law = consensus, or a symmetric "
+                "topology such as ring offsets [-2, -1, 1, 2]"
+            )
+
+    def _check_kernel(self, where: str) -> None:
+        if self.values["engine"]["kernel"] == "operator" and self.faults.edges_active:
+            raise ConfigError(
+                f"{where}: engine.kernel = operator needs every message delivered; with "
+                "injected edge faults use engine.kernel = messages"
+            )
+
+    def _check_faults_against_clock(self, where: str) -> None:
+        timed = self.faults.timed_faults()
+        if timed and self.values["runtime"]["clock"] == "lockstep":
+            raise ConfigError(
+                f"{where}: faults {', '.join(timed)} are wall-clock delays, which a lockstep "
+                "run has no meaning for (it waits for every message it is owed); use "
+                "--clock realtime (runtime.clock = \"realtime\"), or drop them"
+            )
+
+    # -- comparing and writing ----------------------------------------------------------
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """The complete description as a nested dict (a copy)."""
+        return copy.deepcopy({k: dict(v) for k, v in self.values.items()})
+
+    def shared_dict(self) -> dict[str, dict[str, Any]]:
+        """What every process of one run must agree on: all but how it reaches the others."""
+        return {k: v for k, v in self.to_dict().items() if k not in LOCAL_SECTIONS}
+
+    def replace(self, overrides: Sequence[str] = (), **options: Any) -> RunSpec:
+        """A new description with ``section.key=value`` overrides and ``run`` shortcuts."""
+        values = self.to_dict()
+        for text in overrides:
+            section, key, value = parse_override(text)
+            values = _merge(values, {section: {key: value}}, f"--set {text}")
+        for key, value in options.items():
+            if value is not None:
+                values["run"][key] = value
+        return RunSpec.from_dict(values, base_dir=self.base_dir)
+
+
+@dataclass(frozen=True)
+class Section(Mapping):
+    """One section of a :class:`RunSpec`: ``spec.consensus.k_p`` or ``spec.consensus["k_p"]``."""
+
+    name: str
+    data: Mapping[str, Any]
+
+    def __getattr__(self, key: str) -> Any:
+        try:
+            return self.data[key]
+        except KeyError:
+            raise AttributeError(f"[{self.name}] has no key {key!r}") from None
+
+    def __getitem__(self, key: str) -> Any:
+        return self.data[key]
+
+    def __iter__(self):
+        return iter(self.data)
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+
+def differences(ours: Mapping, theirs: Mapping, limit: int = 3) -> list[str]:
+    """The first differing keys of two nested descriptions, ``"consensus.k_p: 5.0 here, 30.0
+    there"``-style fragments (``here``/``there`` filled in by the caller's words)."""
+    found: list[str] = []
+    for section in sorted(set(ours) | set(theirs)):
+        a, b = ours.get(section, {}), theirs.get(section, {})
+        for key in sorted(set(a) | set(b)):
+            if a.get(key, "<unset>") != b.get(key, "<unset>"):
+                found.append(f"{section}.{key}: {a.get(key, '<unset>')!r} | "
+                             f"{b.get(key, '<unset>')!r}")
+                if len(found) >= limit:
+                    return found
+    return found
+
+
+def dump(spec: RunSpec) -> str:
+    """The run description as TOML, every value explicit, readable by :func:`load_spec`.
+
+    A key whose value is "from elsewhere" (``consensus.rounds`` of the
+    finite-time method, ``world.flow_sigma`` by default) is written as a
+    comment, since TOML has no null.
+    """
+    lines = ["# flowswarm run description; run it with --scenario THIS_FILE", ""]
+    for section, values in spec.to_dict().items():
+        lines.append(f"[{section}]")
+        for key, value in values.items():
+            if value is None:
+                lines.append(f"# {key}: {_unset_note(spec, section, key)}")
+            else:
+                lines.append(f"{key} = {_toml_value(value)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _unset_note(spec: RunSpec, section: str, key: str) -> str:
+    if (section, key) == ("consensus", "rounds"):
+        return f"from the method: {spec.rounds} per step"
+    described = _key(section, key)
+    return "default" if described is None else described.help
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    raise ConfigError(f"cannot write {value!r} to TOML")
+
+
+def schema_table() -> list[tuple[str, str, str, str]]:
+    """``(section.key, type, default, meaning)`` rows of every key, for help and docs."""
+    rows = []
+    for section, keys in SECTIONS.items():
+        for key in keys:
+            default = "from the method" if key.default is None and key.name == "rounds" \
+                else ("-" if key.default is None else _toml_value(key.default))
+            choices = f" ({' | '.join(key.choices)})" if key.choices and key.name != "scenario" \
+                else ""
+            rows.append((f"{section}.{key.name}", key.type_name(), default, key.help + choices))
+        if section in TABLE_SECTIONS:
+            rows.append((f"{section}.*", "table", "{}", _TABLE_HELP[section]))
+    return rows
+
+
+_TABLE_HELP = {
+    "faults": "injected loss, duplication, reordering, delay, partitions, crashes "
+    "(docs/configuration.md)",
+    "auth": "Zenoh user/password authentication: user, password, dictionary_file",
+}
+
+__all__ = [
+    "CONSENSUS_METHODS", "PRESETS", "SECTIONS", "RunSpec", "Section", "defaults",
+    "differences", "dump", "load_spec", "parse_override", "schema_table", "spec_from_dict",
+]

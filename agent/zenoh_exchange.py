@@ -1,0 +1,209 @@
+"""An agent process's :class:`agent.exchange.Exchange`: one round of edge messages over Zenoh.
+
+Each round the agent encodes one :class:`agent.codec.EdgeMessage`, puts it on
+``edge/<k>/<dst>`` for every out-neighbour (with the injected faults of that
+link, :mod:`agent.faults`), and waits until every in-neighbour it is owed a
+message by has sent the same round, or until the round's deadline. What
+arrived goes through the core's :class:`agent.exchange.NeighbourMemory`, the
+one place that decides what stands in for a missing message.
+
+Whom to wait for: in-neighbours that hold a liveliness token, that were in
+step in the step before (one that just joined or rejoined is not waited for
+until it has caught up), whose fix of this step was not dropped (the fix's
+``no_fix``), and, in lockstep, whose message of this round the fault plan
+did not drop: the receiver evaluates the same decision as the sender.
+
+Deadlines: ``runtime.round_timeout`` per round in lockstep. In realtime the
+rounds share :data:`ROUND_SHARE` of the world's tick after the fix arrived:
+round ``r`` waits until the end of its slot, ``r + 1`` of ``p`` equal parts,
+and no round after the first starts after the share (``rounds_cut``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+
+import numpy as np
+
+from agent.codec import EdgeMessage
+from agent.exchange import CENTRE, NeighbourMemory, Outgoing, Received, stamp_of
+from agent.faults import EDGE, LinkSet
+from agent.peer import Peer
+from agent.spec import RunSpec
+
+log = logging.getLogger("flowswarm.agent")
+
+#: Realtime: the share of the world's tick after the fix that a step's rounds may take
+#: (the command is due by the next tick).
+ROUND_SHARE = 0.8
+#: How many steps ahead of this agent a neighbour's message may be.
+EDGE_WINDOW = 10
+
+
+class ZenohExchange:
+    """The rounds of agent ``agent_id`` over Zenoh publishers of its out-edges.
+
+    Parameters
+    ----------
+    spec : RunSpec
+    agent_id : int
+    peer : Peer
+        Registers itself as the peer's ``edge`` handler.
+    publishers : dict
+        Out-neighbour -> Zenoh publisher of ``edge/<agent_id>/<dst>``.
+    life : int
+        This process's incarnation, sent with every message.
+    """
+
+    def __init__(self, spec: RunSpec, agent_id: int, peer: Peer, publishers: dict,
+                 life: int) -> None:
+        graph = spec.graph
+        self.spec, self.agent_id, self.peer, self.life = spec, agent_id, peer, life
+        self.in_neighbours = graph.in_neighbours[agent_id]
+        self.out_neighbours = graph.out_neighbours[agent_id]
+        self.publishers = [publishers[dst] for dst in self.out_neighbours]
+        self.slot = {src: s for s, src in enumerate(self.in_neighbours)}
+        self.in_degree = np.array([float(len(self.in_neighbours))])
+        self.out_degree = np.array([float(len(self.out_neighbours))])
+        self.memory = NeighbourMemory(np.ones((1, len(self.in_neighbours)), dtype=bool))
+        self.memory_key = spec.method.memory_key
+        self.rounds = spec.rounds
+        self.lockstep = spec.runtime.clock == "lockstep"
+        self.send_links = LinkSet(spec.faults, EDGE, [(agent_id, d) for d in self.out_neighbours],
+                                  rounds=self.rounds, dt=spec.dt)
+        self.receive_links = LinkSet(spec.faults, EDGE,
+                                     [(s, agent_id) for s in self.in_neighbours],
+                                     rounds=self.rounds, dt=spec.dt)
+        self.reorder_delay = [f.reorder_delay for f in self.send_links.faults]
+        self.held: dict[int, tuple[object, bytes, list[float]]] = {}
+        self.buffer: dict[tuple[int, int], dict[int, EdgeMessage]] = {}
+        self.lives: dict[int, int] = {}
+        self.heard_step: dict[int, int] = {}
+        self.counters: Counter = peer.counters
+        self.step = -1
+        self.fixless: frozenset[int] = frozenset()
+        self.started = 0.0
+        self.share = ROUND_SHARE * spec.tick if not self.lockstep else float("inf")
+        self.round_timeout = float(spec.runtime.round_timeout)
+        self._live: set[int] = set()
+        self._live_generation = -1
+        peer.on("edge", self.on_edge, allowed=frozenset(self.in_neighbours))
+
+    # -- the step around the rounds ----------------------------------------------------
+    def begin(self, step: int, fixless: frozenset[int], started: float) -> None:
+        """A new step: its fixless in-neighbours (not waited for), and when its fix came."""
+        self.step, self.started = step, started
+        self.fixless = fixless.intersection(self.in_neighbours)
+        for src in self.fixless:  # a neighbour without a fix still counts as in step
+            if self.heard_step.get(src, -1) >= step - 1:
+                self.heard_step[src] = step
+        self.buffer = {key: slot for key, slot in self.buffer.items() if key[0] >= step - 1}
+
+    def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received | None:
+        now = time.monotonic()
+        if rnd > 0 and now >= self.started + self.share:
+            self.counters["rounds_cut"] += self.rounds - rnd
+            return None
+        self._send(step, rnd, outgoing)
+        slot_end = self.started + (rnd + 1) / self.rounds * self.share
+        deadline = min(now + self.round_timeout, max(slot_end, now))
+        awaited = self._awaited(step, rnd)
+        self.peer.pump(deadline, lambda: awaited <= self.buffer.get((step, rnd), {}).keys())
+        return self._received(step, rnd, outgoing)
+
+    # -- sending -------------------------------------------------------------------------
+    def _send(self, step: int, rnd: int, outgoing: Outgoing) -> None:
+        values = {name: (float(value[0]) if value.ndim == 1 else value[0])
+                  for name, value in outgoing.values.items()}
+        payload = EdgeMessage(self.agent_id, step, rnd, self.life, complex(outgoing.centre[0]),
+                              values).encode()
+        decisions = self.send_links.decide(step, rnd)
+        clock = "lockstep" if self.lockstep else "realtime"
+        outbox = self.peer.outbox
+        for index, publisher in enumerate(self.publishers):
+            copies = decisions.copies(index, self.reorder_delay[index], clock)
+            held = self.held.pop(index, None)
+            if self.lockstep and decisions.reordered[index]:
+                # one round late: it leaves after this link's next message
+                self.held[index] = (publisher, payload, copies)
+            else:
+                self.counters["sent"] += outbox.send(publisher, payload, copies)
+            if held is not None:
+                self.counters["sent"] += outbox.send(held[0], held[1], held[2])
+
+    # -- receiving -----------------------------------------------------------------------
+    def on_edge(self, message: EdgeMessage, ids: tuple[int, ...]) -> None:
+        """File one in-neighbour's message (already validated by the codec)."""
+        if ids[1] != self.agent_id:
+            self.peer.reject("not_for_me", f"edge to {ids[1]}")
+            return
+        self.counters["received"] += 1
+        src, step, rnd = message.sender, message.step, message.round
+        if step > self.spec.steps or (self.step >= 0 and step > self.step + EDGE_WINDOW):
+            # a neighbour cannot be this far ahead; bounded memory, no poisoning
+            self.peer.reject("future", f"edge for step {step} at step {self.step}")
+            return
+        if rnd >= self.rounds:
+            self.peer.reject("field", f"round {rnd} >= {self.rounds}")
+            return
+        known = self.lives.setdefault(src, message.life)
+        if known != message.life:
+            self._restarted(src, message.life)
+        self.heard_step[src] = max(self.heard_step.get(src, -1), step)
+        bucket = self.buffer.setdefault((step, rnd), {})
+        if src in bucket:
+            self.counters["duplicate"] += 1
+        bucket[src] = message
+
+    def _restarted(self, src: int, life: int) -> None:
+        log.warning("agent %d: neighbour %d restarted", self.agent_id, src)
+        self.counters["neighbour_restarted"] += 1
+        self.lives[src] = life
+        slots = np.zeros((1, len(self.in_neighbours)), dtype=bool)
+        slots[0, self.slot[src]] = True
+        self.memory.forget(slots)
+        for bucket in self.buffer.values():
+            bucket.pop(src, None)
+
+    def live_neighbours(self) -> set[int]:
+        """In-neighbours holding a liveliness token (re-parsed only when tokens change)."""
+        inbox = self.peer.inbox
+        if inbox.generation != self._live_generation:
+            alive = self.peer.keys.alive_indices(inbox.alive())
+            self._live = alive & set(self.in_neighbours)
+            self._live_generation = inbox.generation
+        return self._live
+
+    def _awaited(self, step: int, rnd: int) -> set[int]:
+        awaited = {src for src in self.live_neighbours()
+                   if (step == 0 or self.heard_step.get(src, -1) >= step - 1)
+                   and src not in self.fixless}
+        if self.lockstep and self.receive_links.active and awaited:
+            on_time = self.receive_links.decide(step, rnd, count=False).on_time
+            awaited = {src for src in awaited if on_time[self.slot[src]]}
+        return awaited
+
+    def _received(self, step: int, rnd: int, outgoing: Outgoing) -> Received:
+        now = stamp_of(step, rnd)
+        width = len(self.in_neighbours)
+        for key in sorted(k for k in self.buffer if stamp_of(*k) <= now):
+            bucket = self.buffer.pop(key)
+            if self.lockstep and key != (step, rnd):
+                # it came after its round went on without it: as in the engine, unused
+                self.counters["late"] += len(bucket)
+                continue
+            for src, message in bucket.items():
+                mask = np.zeros((1, width), dtype=bool)
+                mask[0, self.slot[src]] = True
+                values = {name: np.broadcast_to(np.asarray(value, dtype=float),
+                                                (1, width) + np.shape(value))
+                          for name, value in message.values.items()}
+                stamp = stamp_of(message.step, message.round)
+                self.memory.offer(self.memory_key(message.round), values, mask, stamp)
+                self.memory.offer(CENTRE, {"centre": np.full((1, width), message.centre)},
+                                  mask, stamp)
+        received = self.memory.received(outgoing, step, rnd, self.in_degree, self.out_degree)
+        self.counters["missing"] += received.missing
+        return received

@@ -1,0 +1,37 @@
+"""flowswarm: distributed flowfield estimation and circular-formation control.
+
+This top-level package holds the command line (:mod:`flowswarm.cli`, one
+argparse tree for every process) and the Python API for embedding, because
+both sit above the four layers (``topologies`` < ``agent`` < ``simworld`` <
+``viz``) and may use all of them, while none of those may import it::
+
+    import flowswarm
+
+    spec = flowswarm.load_spec("fig2", ["consensus.method=finite_time"], seed=3)
+    result = flowswarm.run_sim(spec)
+    print(result.summary["final"]["coef_rmse_centralized"])
+
+- :class:`RunSpec`, :func:`load_spec`, :func:`spec_from_dict`, :func:`dump` -- the run
+  description (``docs/configuration.md``);
+- :func:`run_sim` -- the whole swarm in this process, returning a
+  :class:`~simworld.recorder.RunResult` (``summary`` as in ``summary.json``,
+  ``series`` as in ``timeseries.npz``);
+- :func:`run_step`, :func:`initial_state`, :class:`Fix` -- one agent's step
+  (the note's Table 1) over any :class:`~agent.exchange.Exchange`, for a vehicle
+  of your own.
+"""
+
+from __future__ import annotations
+
+from agent import __version__
+from agent.exchange import Exchange, InMemoryExchange, Outgoing, Received
+from agent.spec import RunSpec, dump, load_spec, spec_from_dict
+from agent.step import AgentState, Fix, initial_state, run_step
+from simworld.engine import run as run_sim
+from simworld.recorder import RunResult
+
+__all__ = [
+    "AgentState", "Exchange", "Fix", "InMemoryExchange", "Outgoing", "Received", "RunResult",
+    "RunSpec", "__version__", "dump", "initial_state", "load_spec", "run_sim", "run_step",
+    "spec_from_dict",
+]

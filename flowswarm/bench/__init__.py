@@ -1,0 +1,18 @@
+"""``flowswarm bench TARGET``: speed and memory figures, printed (never asserted by tests).
+
+Each target is a module here with a ``bench(repeat, quick) -> str`` function
+whose text goes to standard output; progress goes to standard error.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+TARGETS = ("engine", "runtime", "realtime", "faults", "viz")
+
+
+def run_bench(target: str, repeat: int = 3, quick: bool = False) -> str:
+    """The printed figures of one benchmark target."""
+    if target not in TARGETS:
+        raise ValueError(f"unknown benchmark {target!r}; expected one of {', '.join(TARGETS)}")
+    return import_module(f"flowswarm.bench.{target}").bench(repeat=repeat, quick=quick)

@@ -1,0 +1,330 @@
+"""The ``flowswarm`` command: one argparse tree for every process.
+
+=====================  ================================================================
+``flowswarm sim``      the whole swarm in this process; writes a run directory
+``flowswarm demo``     world + N agents (+ a viewer) as separate processes on this machine
+``flowswarm world``    the world peer of a distributed run
+``flowswarm agent``    one agent peer (also ``python -m agent``)
+``flowswarm agents``   several agent peers of this host, supervised
+``flowswarm viz``      a viewer peer: a running swarm to Rerun
+``flowswarm router``   a Zenoh router, for client-mode fleets
+``flowswarm report``   PNG figures of a run directory
+``flowswarm keys``     every run-file key with its default and meaning
+``flowswarm bench``    speed and memory figures
+=====================  ================================================================
+
+Every process takes the same run options (:func:`agent.cli.add_run_options`).
+Invalid input of any kind exits with status 2 and a one-line reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from agent import __version__
+from agent.cli import (
+    add_agent_arguments,
+    add_log_options,
+    add_run_options,
+    run_agent_command,
+    setup_logging,
+    spec_from_args,
+)
+from agent.router import run_router
+from agent.spec import RunSpec, dump, schema_table
+from agent.transport import add_endpoint_options, endpoints_from_args, for_run
+from flowswarm.bench import run_bench
+from simworld.engine import run
+from simworld.launcher import Viewer, run_agents, run_demo
+from simworld.outputs import write_summary, write_timeseries
+from simworld.processes import check_listen, parse_ids
+from simworld.progress import ProgressLine
+from simworld.rundir import prepare_run_dir, write_atomically
+from simworld.summary_text import sim_text
+from simworld.world import run_world
+from viz.modes import MODES, default_mode, parse_mode, viewer_url
+
+EXIT_USAGE = 2
+
+
+def _add_rerun_option(parser: argparse.ArgumentParser, default: str) -> None:
+    parser.add_argument(
+        "--rerun", nargs="+", metavar=("MODE", "TARGET"),
+        help=f"stream to Rerun: {' | '.join(MODES)}; 'save FILE.rrd', 'serve [GRPC[:WEB]]' "
+        "(a web viewer on 127.0.0.1, ports 0 = free), 'connect URL', 'spawn' (native "
+        f"viewer), 'off' (default: {default})",
+    )
+
+
+def _add_clock_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--clock", choices=["lockstep", "realtime"], help="runtime.clock")
+    parser.add_argument("--speed", type=float, help="runtime.speed (realtime)")
+    parser.add_argument("--rate", type=float, help="runtime.rate, steps per second at speed 1")
+
+
+def _clock_overrides(args: argparse.Namespace) -> list[str]:
+    pairs = (("clock", "runtime.clock"), ("speed", "runtime.speed"), ("rate", "runtime.rate"),
+             ("run_id", "runtime.run_id"), ("loss", "faults.loss"), ("delay", "faults.delay"))
+    return [f"{key}={json.dumps(getattr(args, name))}" for name, key in pairs
+            if getattr(args, name, None) is not None]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="flowswarm",
+        description="Distributed flowfield estimation and circular-formation control "
+        "(Peterson & Paley) for a swarm of vehicles.")
+    parser.add_argument("--version", action="version", version=f"flowswarm {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sim = commands.add_parser("sim", help="run the whole swarm in this process")
+    add_run_options(sim)
+    sim.add_argument("--out", type=Path, required=True, help="run directory to write")
+    sim.add_argument("--quiet", action="store_true", help="no progress display")
+    _add_rerun_option(sim, "off")
+    sim.set_defaults(handler=_cmd_sim)
+
+    demo = commands.add_parser("demo", help="world + N agents as separate processes here")
+    add_run_options(demo)
+    demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="run directory")
+    _add_clock_options(demo)
+    demo.add_argument("--listen", metavar="ENDPOINT",
+                      help="endpoint the world listens on, for outside peers (default: a free "
+                      "port on 127.0.0.1); the agents listen on the same host")
+    demo.add_argument("--loss", type=float, metavar="P",
+                      help="shortcut for --set faults.loss=P (each consensus message lost "
+                      "with probability P)")
+    demo.add_argument("--delay", type=float, metavar="SECONDS",
+                      help="shortcut for --set faults.delay=SECONDS (realtime only)")
+    _add_rerun_option(demo, "spawn where a display exists, else save OUT/recording.rrd")
+    demo.add_argument("--quiet", action="store_true", help="no progress display")
+    demo.set_defaults(handler=_cmd_demo)
+
+    world = commands.add_parser("world", help="the world peer of a distributed run")
+    add_run_options(world)
+    world.add_argument("--out", type=Path, required=True, help="run directory to write")
+    _add_clock_options(world)
+    world.add_argument("--run-id", help="runtime.run_id (the key prefix is flowswarm/<run-id>)")
+    world.add_argument("--quiet", action="store_true", help="no progress display")
+    add_endpoint_options(world)
+    add_log_options(world)
+    world.set_defaults(handler=_cmd_world)
+
+    agent = commands.add_parser("agent", help="one agent peer (same as python -m agent)")
+    add_agent_arguments(agent)
+    agent.set_defaults(handler=run_agent_command)
+
+    agents = commands.add_parser("agents", help="several agent peers of this host, supervised")
+    agents.add_argument("--ids", required=True, help="agent indices, e.g. 0-5 or 0,2,4")
+    add_run_options(agents)
+    agents.add_argument("--run-id", help="runtime.run_id")
+    agents.add_argument("--run-from-world", action="store_true",
+                        help="every agent takes the run description from the world")
+    agents.add_argument("--log-dir", type=Path, default=Path("agent-logs"),
+                        help="one log per agent here (default: agent-logs)")
+    add_endpoint_options(agents)
+    agents.set_defaults(handler=_cmd_agents)
+
+    viz = commands.add_parser("viz", help="follow a distributed run and stream it to Rerun",
+                              description="A Zenoh peer that only subscribes (truth, agent "
+                              "states, control) and logs the swarm to Rerun until the world "
+                              "says stop.")
+    add_run_options(viz)
+    viz.add_argument("--run-id", help="runtime.run_id (the key prefix is flowswarm/<run-id>)")
+    _add_rerun_option(viz, "spawn with a display, else save OUT/recording.rrd")
+    viz.add_argument("--out", type=Path, default=Path("."),
+                     help="directory of the default recording.rrd (default: .)")
+    viz.add_argument("--focus-agent", type=int, help="agent whose estimate is shown (default 5)")
+    viz.add_argument("--max-fps", type=float, default=10.0,
+                     help="most frames logged per second of wall time (default 10)")
+    add_endpoint_options(viz)
+    add_log_options(viz)
+    viz.set_defaults(handler=_cmd_viz)
+
+    router = commands.add_parser("router", help="a Zenoh router for client-mode processes")
+    add_endpoint_options(router)
+    add_log_options(router)
+    router.set_defaults(handler=_cmd_router)
+
+    report = commands.add_parser("report", help="PNG figures of a run directory")
+    report.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+                        help="a directory written by flowswarm sim / world")
+    report.add_argument("--out", type=Path, help="where to write the PNGs (default: RUN_DIR)")
+    report.add_argument("--focus-agent", type=int,
+                        help="agent of Fig. 2b (default: the run's focus agent)")
+    report.set_defaults(handler=_cmd_report)
+
+    keys = commands.add_parser("keys", help="every run-file key with its default and meaning")
+    keys.set_defaults(handler=_cmd_keys)
+
+    bench = commands.add_parser("bench", help="print speed and memory figures")
+    bench.add_argument("target", choices=["engine", "runtime", "realtime", "faults", "viz"],
+                       help="what to measure")
+    bench.add_argument("--repeat", type=int, default=3,
+                       help="timed runs per case; the best is shown")
+    bench.add_argument("--quick", action="store_true",
+                       help="short runs (a smoke test of the benchmark)")
+    bench.set_defaults(handler=_cmd_bench)
+    return parser
+
+
+# -- handlers ---------------------------------------------------------------------------
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    spec = spec_from_args(args)
+    rerun = parse_mode(args.rerun) if args.rerun else ("off", None)
+    out: Path = args.out
+    note = prepare_run_dir(out, spec.runtime.run_id)
+    if note:
+        print(f"flowswarm sim: {note}", file=sys.stderr)
+    write_atomically(out / "run.toml", dump(spec))
+    progress = None
+    if not args.quiet:
+        line = ProgressLine(f"sim {spec.scenario}")
+
+        def progress(step: int, steps: int, latest: dict) -> None:
+            path = latest["flow_rmse_path"]
+            line(step, steps, {
+                "spread": latest["center_spread"],
+                "coef_rmse": _worst(latest["coef_rmse"]),
+                "central": latest["coef_rmse_centralized"],
+                "path_flow_err": _worst(path),
+            })
+
+    if rerun[0] == "off":
+        result = run(spec, progress=progress)
+    else:
+        # the Rerun SDK takes a second to import: only when a recording is asked for
+        from viz.engine_view import engine_recording
+
+        with engine_recording(spec, args.rerun, out) as observer:
+            result = run(spec, progress=progress, observer=observer)
+    write_summary(out, result.summary)
+    write_timeseries(out, result.series)
+    print(sim_text(result.summary, out))
+    return 0
+
+
+def _worst(values) -> float | None:
+    return None if values is None else float(max(values))
+
+
+def _runtime_spec(args: argparse.Namespace) -> RunSpec:
+    return spec_from_args(args, _clock_overrides(args))
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    spec = _runtime_spec(args)
+    listen = check_listen(args.listen)
+    mode, target = parse_mode(args.rerun) if args.rerun else default_mode(args.out)
+    viewer = None
+    if mode != "off":
+        where = target if mode == "save" else mode
+        if mode == "serve":
+            where = viewer_url(target) or f"see {args.out / 'viz.log'} for the URL"
+        viewer = Viewer(("--rerun", mode, *([target] if target else [])), mode == "save",
+                        f"{mode}: {where}")
+    return run_demo(spec, args.out, listen=listen, progress=not args.quiet, viewer=viewer)
+
+
+def _cmd_world(args: argparse.Namespace) -> int:
+    setup_logging(args.log, args.log_level, args.log_format)
+    spec = _runtime_spec(args)
+    return run_world(spec, for_run(endpoints_from_args(args), spec), args.out,
+                     progress=not args.quiet)
+
+
+def _cmd_agents(args: argparse.Namespace) -> int:
+    spec = _runtime_spec(args) if not args.run_from_world else None
+    agents = spec.agents if spec is not None else 10_000
+    ids = parse_ids(args.ids, agents)
+    listen = args.listen or ["tcp/127.0.0.1:0"]
+    if any(not endpoint.endswith(":0") for endpoint in listen):
+        raise ValueError("flowswarm agents: every agent listens on its own port, so --listen "
+                         "takes port 0 (a free port each), e.g. tcp/192.168.1.11:0")
+    tail = [*(["--run-from-world"] if args.run_from_world else []),
+            *[item for value in args.overrides for item in ("--set", value)],
+            *[item for name in ("agents", "duration", "seed") if getattr(args, name) is not None
+              for item in (f"--{name}", str(getattr(args, name)))],
+            *(["--run-id", args.run_id] if args.run_id else []),
+            *[item for value in listen for item in ("--listen", value)],
+            *[item for value in args.connect for item in ("--connect", value)],
+            *(["--zenoh-config", str(args.zenoh_config)] if args.zenoh_config else []),
+            *(["--multicast-scouting"] if args.multicast_scouting else [])]
+    scenario = [] if args.run_from_world else ["--scenario", args.scenario]
+    return run_agents(ids, [*scenario, *tail], args.log_dir)
+
+
+def _cmd_viz(args: argparse.Namespace) -> int:
+    # the Rerun SDK takes a second to import: only for the commands that log to it
+    from viz.node import run_viz
+
+    setup_logging(args.log, args.log_level, args.log_format)
+    overrides = [] if args.run_id is None else [f"runtime.run_id={json.dumps(args.run_id)}"]
+    spec = spec_from_args(args, overrides)
+    mode, target = parse_mode(args.rerun) if args.rerun else default_mode(args.out)
+    focus = spec.focus_agent if args.focus_agent is None else args.focus_agent
+    if not 0 <= focus < spec.agents:
+        raise ValueError(f"--focus-agent must be in [0, {spec.agents - 1}], got {focus}")
+    if not args.max_fps > 0:
+        raise ValueError("--max-fps must be > 0")
+    return run_viz(spec, for_run(endpoints_from_args(args), spec), mode, target, focus,
+                   max_fps=args.max_fps)
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    setup_logging(args.log, args.log_level, args.log_format)
+    return run_router(endpoints_from_args(args))
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from viz.report import ReportDependencyError, make_report
+
+    try:
+        written = make_report(args.run_dir, args.out, focus_agent=args.focus_agent)
+    except ReportDependencyError as error:
+        print(f"flowswarm report: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def _cmd_keys(args: argparse.Namespace) -> int:
+    rows = schema_table()
+    width = max(len(row[0]) for row in rows)
+    for key, kind, default, meaning in rows:
+        print(f"{key:<{width}}  {kind:<17} {default:<22} {meaning}")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.repeat < 1:
+        raise ValueError("--repeat must be >= 1")
+    print(run_bench(args.target, repeat=args.repeat, quick=args.quick))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``flowswarm`` console command."""
+    parser = build_parser()
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        return args.handler(args)
+    except KeyboardInterrupt:
+        print("flowswarm: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, ArithmeticError, OSError) as error:
+        # every refusal of bad input is a ValueError subclass with its reason
+        message = str(error).replace("\n", " ")
+        print(f"flowswarm {args.command}: error: {message}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""The world's outputs: recorded steps, the agents' states matched to them, and the files.
+
+The world keeps a snapshot of every recorded step (true state, centralized
+filter, the inputs the agents average, the commands). A snapshot is recorded
+once the agents' states of that step are in, or once it is old enough that
+the missing ones are not coming (the agent's newest earlier state stands in).
+The recorded steps are written as they go, every few seconds, marked
+``"complete": false``, so that a world that dies outright leaves what it had;
+the last write is complete, or says which step the run reached.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent.information import CentralizedFilter
+from agent.spec import RunSpec
+from simworld.flowfields import Flowfield
+from simworld.outputs import write_summary, write_timeseries
+from simworld.recorder import Recorder, build_summary
+from simworld.truth import Truth
+from simworld.world_state import WorldState
+
+#: Recorded steps after which a snapshot no longer waits for late agent states.
+SETTLE_STEPS = 20
+#: Wall seconds between partial writes.
+PARTIAL_EVERY = 3.0
+
+
+@dataclass
+class Snapshot:
+    """What the world knows of one recorded step."""
+
+    t: float
+    positions: np.ndarray
+    headings: np.ndarray
+    centralized: CentralizedFilter
+    targets: np.ndarray
+    commands: np.ndarray
+
+
+class Outputs:
+    """Snapshots of the recorded steps, turned into ``summary.json`` and ``timeseries.npz``."""
+
+    def __init__(self, spec: RunSpec, flow: Flowfield, out: Path) -> None:
+        self.spec, self.flow, self.out = spec, flow, out
+        self.recorder = Recorder(spec, flow)
+        self.map_steps = self.recorder.map_steps()
+        self.snapshots: dict[int, Snapshot] = {}
+        self.recorded = -1
+        self.incomplete = 0
+        n, size, channels = spec.agents, spec.basis.size, spec.layout.channels
+        self.estimates = np.zeros((n, size), dtype=complex)
+        self.averages = np.zeros((n, channels))
+        self.last_write = time.monotonic()
+
+    def snapshot(self, step: int, truth: Truth, centralized: CentralizedFilter,
+                 targets: np.ndarray, commands: np.ndarray) -> None:
+        every = int(self.spec.output.metrics_every)
+        if step % every == 0 or step == self.spec.steps:
+            self.snapshots[step] = Snapshot(
+                truth.time, truth.position.copy(), truth.heading.copy(), centralized,
+                targets[:, : self.spec.layout.channels].copy(), commands.copy())
+
+    def commands_of(self, step: int, commands: np.ndarray) -> None:
+        """The commands the world applies after ``step`` (known once it has waited)."""
+        if step in self.snapshots:
+            self.snapshots[step].commands = commands.copy()
+
+    def settle(self, state: WorldState, final: bool) -> None:
+        """Record every snapshot, in order, whose agent states are in or no longer awaited."""
+        for step in sorted(s for s in self.snapshots if s > self.recorded):
+            states = state.states.get(step, {})
+            stale = step < state.current_step - SETTLE_STEPS * int(self.spec.output.metrics_every)
+            if len(states) < self.spec.agents and not (final or stale):
+                return
+            snap = self.snapshots.pop(step)
+            for k in range(self.spec.agents):
+                message = states.get(k)
+                if message is None and final and not any(s > step for s in self.snapshots):
+                    message = state.latest_states.get(k)  # it skipped the last step
+                if message is None:
+                    self.incomplete += 1
+                    continue
+                self.estimates[k] = message.estimate
+                if message.average is not None:
+                    self.averages[k] = message.average
+            self.recorder.record(snap.t, snap.positions, snap.headings, self.estimates.copy(),
+                                 snap.centralized, snap.commands, self.averages.copy(),
+                                 snap.targets)
+            if step in self.map_steps:
+                self.recorder.record_map(snap.t, self.estimates, snap.centralized.estimate)
+            state.states.pop(step, None)
+            self.recorded = step
+
+    def write_partial_if_due(self, state: WorldState) -> None:
+        if time.monotonic() - self.last_write < PARTIAL_EVERY:
+            return
+        self.last_write = time.monotonic()
+        self.settle(state, final=False)
+        if self.recorded >= 0:
+            self._write(state, 0.0, complete=False, compress=False)
+
+    def write(self, state: WorldState, elapsed: float, complete: bool) -> int:
+        """Settle everything and write the outputs; returns the last step recorded."""
+        self.settle(state, final=True)
+        if self.recorded >= 0:
+            self._write(state, elapsed, complete=complete, compress=True)
+        return self.recorded
+
+    def _write(self, state: WorldState, elapsed: float, complete: bool, compress: bool) -> None:
+        summary = build_summary(
+            self.spec, self.recorder, elapsed, mode="distributed", complete=complete,
+            clock=self.spec.runtime.clock, solve_failures=None,
+            network=network_summary(self.spec, state, self.incomplete),
+        )
+        if not complete:
+            summary["reached_step"] = self.recorded
+        write_summary(self.out, summary)
+        series = self.recorder.series()
+        if compress:
+            write_timeseries(self.out, series)
+        else:
+            temporary = self.out / "timeseries.tmp.npz"
+            np.savez(temporary, **series)
+            os.replace(temporary, self.out / "timeseries.npz")
+
+
+def network_summary(spec: RunSpec, state: WorldState, incomplete: int) -> dict:
+    """The ``network`` block of ``summary.json``: every process's counts, summed."""
+    totals: Counter = Counter()
+    for counters in state.agent_counters.values():
+        totals.update(counters)
+    world = state.peer.counters if state.peer is not None else Counter()
+    both = totals + world
+    agent_steps = spec.agents * (spec.steps + 1)
+    ran = max(1, agent_steps - totals["skipped_steps"])
+    return {
+        "sent": int(totals["sent"] + world["sent"]),
+        "received": int(totals["received"] + world["received"]),
+        "dropped": int(totals["dropped"]),
+        "late": int(totals["late"] + world["late"]),
+        "missing": int(totals["missing"]),
+        "rejected": int(both["rejected"]),
+        "rejected_by_reason": {name.removeprefix("rejected_"): int(count)
+                               for name, count in both.items() if name.startswith("rejected_")},
+        "injected": {name.removeprefix("injected_"): int(count)
+                     for name, count in both.items() if name.startswith("injected_")},
+        "skipped_steps": int(totals["skipped_steps"]),
+        "intervals_folded": int(totals["intervals_folded"]),
+        "rounds_cut": int(totals["rounds_cut"]),
+        "estimate_held": int(totals["estimate_held"]),
+        "fixes_dropped": int(totals["fixes_dropped"]),
+        "skipped_step_fraction": round(totals["skipped_steps"] / agent_steps, 4),
+        "rounds_done_per_step": round(spec.rounds - totals["rounds_cut"] / ran, 3),
+        "agent_states_missing": incomplete,
+        "agents_reporting": len(state.agent_counters),
+    }

@@ -1,0 +1,101 @@
+"""What the world hears from the agents: commands, states, liveliness."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from agent.codec import CommandMessage, StateMessage
+from agent.peer import Peer
+from agent.spec import RunSpec
+
+log = logging.getLogger("flowswarm.world")
+
+
+class WorldState:
+    """The agents' side of the run as the world sees it.
+
+    ``commands`` are the newest turn rates (the last one is held when none
+    came); ``responsive`` marks agents the world waits for (cleared when an
+    agent's token goes away, set by its next command, so one that lost a fix
+    or rejoined is waited for again once it answers); ``left`` marks agents
+    whose token went away mid-run (a process taking their fixes now is a new
+    life, and its fixes say so).
+    """
+
+    def __init__(self, spec: RunSpec) -> None:
+        n = spec.agents
+        self.spec = spec
+        self.peer: Peer | None = None
+        self.commands = np.zeros(n)
+        self.command_step = np.full(n, -1)
+        self.responsive = np.ones(n, dtype=bool)
+        self.left = np.zeros(n, dtype=bool)
+        self.current_step = 0
+        self.running = False
+        self.agent_counters: dict[int, dict] = {}
+        self.final_states: set[int] = set()
+        self.latest_states: dict[int, StateMessage] = {}
+        self.states: dict[int, dict[int, StateMessage]] = {}
+
+    def _known(self, agent: int, kind: str) -> bool:
+        if 0 <= agent < self.spec.agents:
+            return True
+        self.peer.reject("sender", f"{kind} from agent {agent}, not in this run")
+        return False
+
+    def on_command(self, message: CommandMessage, ids: tuple[int, ...]) -> None:
+        agent, step = message.sender, message.step
+        if not self._known(agent, "cmd"):
+            return
+        self.peer.counters["received"] += 1
+        if step > self.current_step:
+            self.peer.reject("future", f"cmd of agent {agent} for step {step} at step "
+                                       f"{self.current_step}")
+        elif step <= self.command_step[agent]:
+            self.peer.reject("stale", f"command of agent {agent} for old step {step}")
+        else:
+            self.commands[agent] = message.u
+            self.command_step[agent] = step
+            self.responsive[agent] = True
+
+    def on_state(self, message: StateMessage, ids: tuple[int, ...]) -> None:
+        agent = message.sender
+        if not self._known(agent, "state"):
+            return
+        self.peer.counters["received"] += 1
+        if message.step > self.current_step:
+            self.peer.reject("future", f"state of agent {agent} for step {message.step}")
+            return
+        self.agent_counters[agent] = message.counters
+        self.latest_states[agent] = message
+        if message.final:
+            self.final_states.add(agent)
+        else:
+            self.states.setdefault(message.step, {})[agent] = message
+
+    def live_agents(self) -> np.ndarray:
+        """Which agents hold a liveliness token now (bool per agent)."""
+        live = np.zeros(self.spec.agents, dtype=bool)
+        keys, inbox = self.peer.keys, self.peer.inbox
+        indices = [i for i in keys.alive_indices(inbox.alive()) if i < len(live)]
+        live[indices] = True
+        return live
+
+    def start(self) -> None:
+        """The run begins: the joins so far are not news."""
+        self.peer.inbox.liveliness_changes()
+        self.running = True
+
+    def note_liveliness(self) -> None:
+        for key, alive in self.peer.inbox.liveliness_changes():
+            agent = self.peer.keys.alive_index(key)
+            if agent is None or not self.running or agent >= self.spec.agents:
+                continue
+            log.warning("agent %d %s", agent,
+                        "joined again" if alive else "is gone (liveliness token dropped)")
+            self.peer.counters["agent_rejoined" if alive else "agent_lost"] += 1
+            if not alive:
+                self.left[agent] = True
+                self.responsive[agent] = False
