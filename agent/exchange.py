@@ -205,7 +205,8 @@ class InMemoryExchange:
         self.slot_edges = [(int(self.index[k, s]), k) for k in range(n) for s in range(width)
                            if self.valid[k, s]]
         self.links = LinkSet(plan, EDGE, self.slot_edges, rounds=rounds, dt=dt)
-        self.lossy = self.links.active
+        # the memory is kept whenever a message may ever be missing (a lost fix too)
+        self.lossy = self.links.active or plan.fixes.active
         self.memory = NeighbourMemory(self.valid)
         self.sending = np.ones(n, dtype=bool)  # agents that take part in this step
         self.delivered = 0
@@ -218,12 +219,13 @@ class InMemoryExchange:
     def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received:
         values = {name: self.gather(value) for name, value in outgoing.values.items()}
         centres = self.gather(outgoing.centre)
-        if not self.lossy and self.sending.all():
+        if not self.lossy:
             self.delivered += len(self.slot_edges)
             return self._all_arrived(values, centres)
         mask = np.zeros(self.valid.shape, dtype=bool)
         mask[self.valid] = self.links.decide(step, rnd).on_time
-        mask &= self.gather(self.sending)
+        # an agent that sits this step out neither sends nor takes anything in
+        mask &= self.gather(self.sending) & self.sending[:, None]
         self.delivered += int(mask.sum())
         stamp = stamp_of(step, rnd)
         self.memory.offer(outgoing.key, values, mask, stamp)

@@ -82,7 +82,7 @@ class ZenohExchange:
         self.lives: dict[int, int] = {}
         self.heard_step: dict[int, int] = {}
         self.counters: Counter = peer.counters
-        self.step = -1
+        self.step = self.previous = -1
         self.fixless: frozenset[int] = frozenset()
         self.started = 0.0
         self.share = ROUND_SHARE * spec.tick if not self.lockstep else float("inf")
@@ -94,12 +94,18 @@ class ZenohExchange:
     # -- the step around the rounds ----------------------------------------------------
     def begin(self, step: int, fixless: frozenset[int], started: float) -> None:
         """A new step: its fixless in-neighbours (not waited for), and when its fix came."""
-        self.step, self.started = step, started
+        # "in step" is judged against the last step this agent ran: if it sat steps out
+        # itself (its fixes were lost) it never heard which neighbours sat them out too
+        self.previous, self.step, self.started = self.step, step, started
         self.fixless = fixless.intersection(self.in_neighbours)
         for src in self.fixless:  # a neighbour without a fix still counts as in step
-            if self.heard_step.get(src, -1) >= step - 1:
+            if self._in_step(src):
                 self.heard_step[src] = step
-        self.buffer = {key: slot for key, slot in self.buffer.items() if key[0] >= step - 1}
+        # lockstep: messages of a step this agent sat out (its fix was lost) are not taken
+        # in, as in the engine; realtime keeps the last step's, which may still help
+        oldest = step if self.lockstep else step - 1
+        for key in [key for key in self.buffer if key[0] < oldest]:
+            self.counters["unused_skipped_step"] += len(self.buffer.pop(key))
 
     def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received | None:
         now = time.monotonic()
@@ -176,13 +182,22 @@ class ZenohExchange:
             self._live_generation = inbox.generation
         return self._live
 
+    def _in_step(self, src: int) -> bool:
+        """Whether ``src`` kept up until the last step this agent ran (else it just joined
+        or rejoined, and is not waited for until it has caught up)."""
+        return self.previous < 0 or self.heard_step.get(src, -1) >= self.previous
+
     def _awaited(self, step: int, rnd: int) -> set[int]:
         awaited = {src for src in self.live_neighbours()
-                   if (step == 0 or self.heard_step.get(src, -1) >= step - 1)
-                   and src not in self.fixless}
-        if self.lockstep and self.receive_links.active and awaited:
+                   if (step == 0 or self._in_step(src)) and src not in self.fixless}
+        if self.lockstep and self.receive_links.active:
             on_time = self.receive_links.decide(step, rnd, count=False).on_time
-            awaited = {src for src in awaited if on_time[self.slot[src]]}
+            for src in self.in_neighbours:
+                if not on_time[self.slot[src]]:
+                    # dropped on purpose: not awaited, yet the sender is in step (a
+                    # neighbour silent through a partition is not one that fell behind)
+                    self.heard_step[src] = max(self.heard_step.get(src, -1), step)
+                    awaited.discard(src)
         return awaited
 
     def _received(self, step: int, rnd: int, outgoing: Outgoing) -> Received:

@@ -22,7 +22,7 @@ def free_port() -> int:
 
 def flowswarm(*args: str) -> list[str]:
     """The argv of ``flowswarm ARGS`` run with this interpreter."""
-    return [sys.executable, "-m", "simworld.cli", *args]
+    return [sys.executable, "-m", "flowswarm", *args]
 
 
 def environment() -> dict[str, str]:

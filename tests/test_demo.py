@@ -153,29 +153,29 @@ def test_the_launcher_acts_on_the_newest_truth_it_has():
     well-formed message (so a crash is carried out at the time the world has
     reached), skipping older ones and anything malformed after it."""
     from agent import codec
+    from agent.codec import TruthMessage
     from agent.transport import Endpoints, Inbox, open_session
-    from simworld.demo import _newest_truth
+    from simworld.launcher import newest_truth
 
     shapes = codec.Shapes(1, 1, 2, 1)
     inbox = Inbox(capacity=64)
 
     def truth(step: int) -> bytes:
-        return codec.encode("truth", "world", step, t=step * 0.01,
-                            positions=np.zeros(2, complex), headings=np.zeros(2),
-                            centres=np.zeros(2, complex))
+        return TruthMessage(step, step * 0.01, np.zeros(2, complex), np.zeros(2),
+                            np.zeros(2, complex)).encode()
 
     with open_session(Endpoints(listen=("tcp/127.0.0.1:0",))) as session:
         subscriber = session.declare_subscriber("flowswarm-test/truth", inbox.callback)
-        assert _newest_truth(inbox, shapes) is None  # nothing came within 0.1 s
+        assert newest_truth(inbox, shapes) is None  # nothing came within 0.1 s
         for payload in (truth(100), truth(300), truth(500), b"\xc1 not msgpack"):
             session.put("flowswarm-test/truth", payload)
         deadline = time.monotonic() + 5
         message = None
         while message is None and time.monotonic() < deadline:
             time.sleep(0.2)  # all four are waiting by then
-            message = _newest_truth(inbox, shapes)
-        assert message is not None and message["step"] == 500
-        assert message["t"] == pytest.approx(5.0)
+            message = newest_truth(inbox, shapes)
+        assert message is not None and message.step == 500
+        assert message.t == pytest.approx(5.0)
         assert inbox.drain() == []
         subscriber.undeclare()
 
@@ -218,31 +218,34 @@ def test_the_launcher_says_when_the_viewer_did_not_finish(tmp_path, monkeypatch,
     writes the recording, and the launcher says when it had to stop it anyway."""
     import sys
 
-    from simworld import demo
+    from simworld import launcher
+    from simworld.processes import Child
 
-    monkeypatch.setattr(demo, "VIEWER_GRACE", 0.5)
-    monkeypatch.setattr(demo, "VIEWER_SAVE_GRACE", 5.0)
+    monkeypatch.setattr(launcher, "VIEWER_GRACE", 0.5)
+    monkeypatch.setattr(launcher, "VIEWER_SAVE_GRACE", 5.0)
+    saving = launcher.Viewer(("--rerun", "save", "x.rrd"), True, "save: x.rrd")
+    serving = launcher.Viewer(("--rerun", "serve"), False, "serve")
 
-    def viewer(code: str) -> demo.Child:
+    def viewer(code: str) -> Child:
         argv = [sys.executable, "-c", code]
-        return demo.Child("viz", subprocess.Popen(argv), tmp_path / "viz.log", argv)
+        return Child("viz", subprocess.Popen(argv), tmp_path / "viz.log", argv)
 
     quick = viewer("pass")
-    demo._wait_for_viewer(quick, "save", tmp_path)
+    launcher._wait_for_viewer(quick, saving, tmp_path)
     assert capsys.readouterr().err == ""
 
     slow_but_in_time = viewer("import time; time.sleep(1.0)")  # needs the save grace
-    demo._wait_for_viewer(slow_but_in_time, "save", tmp_path)
+    launcher._wait_for_viewer(slow_but_in_time, saving, tmp_path)
     err = capsys.readouterr().err
     assert "still writing" in err and "stopped the viewer" not in err
 
     stuck = viewer("import time; time.sleep(30)")
     try:
-        demo._wait_for_viewer(stuck, "save", tmp_path)
+        launcher._wait_for_viewer(stuck, saving, tmp_path)
         err = capsys.readouterr().err
         assert "stopped the viewer, which had not finished 5.5 s after the run" in err
         assert "its recording may be incomplete" in err
-        demo._wait_for_viewer(stuck, "serve", tmp_path)  # no file to wait for
+        launcher._wait_for_viewer(stuck, serving, tmp_path)  # no file to wait for
         err = capsys.readouterr().err
         assert "still writing" not in err and "may be incomplete" not in err
     finally:
@@ -251,5 +254,5 @@ def test_the_launcher_says_when_the_viewer_did_not_finish(tmp_path, monkeypatch,
 
     failed = viewer("raise SystemExit(3)")
     (tmp_path / "viz.log").write_text("flowswarm viz: error: no display\n")
-    demo._wait_for_viewer(failed, "spawn", tmp_path)
+    launcher._wait_for_viewer(failed, serving, tmp_path)
     assert "the viewer exited with 3: flowswarm viz: error: no display" in capsys.readouterr().err

@@ -1,7 +1,9 @@
 """The swarm over Zenoh: real processes, real sessions on 127.0.0.1.
 
 - a lockstep run of the world and 6 agent processes reproduces ``flowswarm sim``
-  on the same run file and seed;
+  (``engine.kernel = "messages"``, the kernel that runs every round as the processes
+  do) on the same run file and seed bit for bit, for every consensus method the
+  processes run;
 - an outside peer that connects to the world's endpoint hears consensus traffic
   only on ``edge/<src>/<dst>`` keys that are edges of the topology, each payload
   decodable by the documented codec.
@@ -19,26 +21,32 @@ import pytest
 
 from agent import codec
 from agent.keys import Keys
-from agent.plan import plan_swarm
-from agent.runconfig import load
+from agent.spec import load_spec
 from agent.transport import Endpoints, Inbox, open_session
 from tests.helpers import environment, finish_alongside, flowswarm, free_port
 
+pytestmark = [pytest.mark.processes, pytest.mark.slow]
+
 AGENTS = 6
 DURATION = 4.0
+#: What a lockstep run must reproduce bit for bit.
+COMPARED = ("estimates", "positions", "headings", "commands", "estimate_centralized")
 
 
-@pytest.fixture(scope="module")
-def distributed_run(tmp_path_factory):
-    """One lockstep demo run, with an outside peer listening to every key."""
-    out = tmp_path_factory.mktemp("distributed")
+@pytest.fixture(scope="module", params=["pi", "ratio", "finite_time"])
+def distributed_run(tmp_path_factory, request):
+    """One lockstep demo run per consensus method, with an outside peer on every key."""
+    method = request.param
+    out = tmp_path_factory.mktemp(f"distributed-{method}")
     port = free_port()
     run_id = f"test-{port}"
     listen = f"tcp/127.0.0.1:{port}"
     args = flowswarm(
         "demo", "--scenario", "fig2", "--agents", str(AGENTS), "--duration", str(DURATION),
         "--seed", "3", "--out", str(out / "dist"), "--listen", listen, "--quiet",
-        "--set", f"runtime.run_id={run_id}",
+        "--set", f"runtime.run_id={run_id}", "--set", f"consensus.method={method}",
+        # the launcher's default viewer (no display: it saves a recording) once is enough
+        *([] if method == "pi" else ["--rerun", "off"]),
     )
     inbox = Inbox(capacity=1_000_000)
     keys = Keys(f"flowswarm/{run_id}")
@@ -66,11 +74,12 @@ def distributed_run(tmp_path_factory):
     assert process.returncode == 0, f"demo failed: {stderr[-2000:]}"
     sim = subprocess.run(
         flowswarm("sim", "--scenario", str(out / "dist" / "run.toml"), "--out",
-                  str(out / "sim"), "--quiet"),
+                  str(out / "sim"), "--quiet", "--set", "engine.kernel=messages"),
         env=environment(), capture_output=True, text=True, timeout=120,
     )
     assert sim.returncode == 0, sim.stderr
-    return {"out": out, "inbox": inbox, "keys": keys, "ready": ready.is_set(), "stdout": stdout}
+    return {"out": out, "inbox": inbox, "keys": keys, "ready": ready.is_set(), "stdout": stdout,
+            "method": method}
 
 
 def test_distributed_lockstep_equals_in_process_engine(distributed_run):
@@ -78,14 +87,14 @@ def test_distributed_lockstep_equals_in_process_engine(distributed_run):
     dist = np.load(out / "dist" / "timeseries.npz")
     sim = np.load(out / "sim" / "timeseries.npz")
     steps = int(round(DURATION / 0.1)) + 1
-    for name in ("estimates", "positions", "headings", "commands", "estimate_centralized"):
+    for name in COMPARED:
         a, b = dist[name], sim[name]
         assert a.shape == b.shape, name
         assert a.shape[0] == steps, name
-        scale = np.max(np.abs(b))
-        assert np.max(np.abs(a - b)) <= 1e-9 * scale, f"{name} differs"
+        assert np.array_equal(a, b), f"{name} differs by up to {np.max(np.abs(a - b)):.3g}"
     summary = json.loads((out / "dist" / "summary.json").read_text())
-    assert summary["mode"] == "distributed"
+    assert summary["mode"] == "distributed" and summary["complete"] is True
+    assert summary["consensus"] == distributed_run["method"]
     assert summary["agents"] == AGENTS
     network = summary["network"]
     # lockstep without faults loses nothing: every fix, command, edge and state sent
@@ -95,19 +104,22 @@ def test_distributed_lockstep_equals_in_process_engine(distributed_run):
     assert network["agents_reporting"] == AGENTS
     # one log per process, and the launcher's default viewer recorded the run (no display)
     logs = sorted(p.name for p in (out / "dist").glob("*.log"))
-    assert logs == sorted(["world.log", "viz.log", *[f"agent-{k}.log" for k in range(AGENTS)]])
-    assert (out / "dist" / "recording.rrd").stat().st_size > 10_000
+    viewer = ["viz.log"] if distributed_run["method"] == "pi" else []
+    assert logs == sorted(["world.log", *viewer, *[f"agent-{k}.log" for k in range(AGENTS)]])
+    if viewer:
+        assert (out / "dist" / "recording.rrd").stat().st_size > 10_000
 
 
 def test_outside_peer_sees_consensus_only_on_topology_edges(distributed_run):
+    if distributed_run["method"] != "pi":
+        # the key layout does not depend on the method, and the faster methods' runs can
+        # end before the outside peer has subscribed
+        pytest.skip("checked on the PI run")
     assert distributed_run["ready"], "the outside peer never connected"
     keys: Keys = distributed_run["keys"]
-    config = load(str(distributed_run["out"] / "dist" / "run.toml"))
-    plan = plan_swarm(config)
-    params = plan.params
-    shapes = codec.Shapes(params.channels, params.basis.size, params.agents,
-                          params.layout.channels)
-    edges = set(plan.graph.edges)
+    spec = load_spec(str(distributed_run["out"] / "dist" / "run.toml"))
+    shapes = codec.Shapes.of(spec)
+    edges = set(spec.graph.edges)
     seen_edges: set[tuple[int, int]] = set()
     kinds: set[str] = set()
     for key, payload in distributed_run["inbox"].drain():
@@ -119,7 +131,8 @@ def test_outside_peer_sees_consensus_only_on_topology_edges(distributed_run):
             assert ids in edges, f"consensus traffic on {key}, not an edge of the topology"
             message = codec.decode(payload, "edge", ids[0], shapes,
                                    allowed_senders=frozenset({ids[0]}))
-            assert 0 <= message["round"] < params.rounds
+            assert 0 <= message.round < spec.rounds
+            assert set(message.values) == set(spec.method.fields)
             seen_edges.add(ids)
         elif kind in ("cmd", "state"):
             codec.decode(payload, kind, ids[0], shapes)

@@ -1,8 +1,13 @@
 """The Rerun dashboard of a swarm run, as a blueprint in code.
 
-Left: the swarm over the true (grey) and estimated (gold) flow. Right: the
-focus agent's percent flow-error map above tabs of time series (coefficient
-and flow RMSE beside the centralized filter, formation, consensus, network).
+Left: the whole domain, the swarm over the true (grey) and estimated (gold)
+flow. Right, top: a view that follows the formation (its origin is the
+``swarm/follow`` transform, the mean circle centre) beside the focus agent's
+percent flow-error map with its colour bar. Below them two tab groups of
+error series on log10 axes, each with a short legend (worst and median agent,
+the focus agent, the centralized filter) and a per-agent tab with the legend
+off (hover a line for its agent), and a tab group of formation, consensus,
+network and events.
 """
 
 from __future__ import annotations
@@ -11,9 +16,21 @@ import rerun.blueprint as rrb
 
 from viz import entities as e
 
+#: Half-width of the follow view, in formation radii.
+FOLLOW_RADII = 2.6
+
+
+def _series(name: str, origin: str, legend: bool = True, y_range=None) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(
+        name=name, origin=f"/{origin}",
+        plot_legend=rrb.PlotLegend(corner="RightTop", visible=legend),
+        axis_y=None if y_range is None else rrb.ScalarAxis(range=y_range),
+    )
+
 
 def dashboard(
-    width: float = 10.0, height: float = 10.0, focus_agent: int = 5, in_span: bool = True
+    width: float = 10.0, height: float = 10.0, focus_agent: int = 5, in_span: bool = True,
+    radius: float = 1.0, arrow_clip: float = 0.9,
 ) -> rrb.Blueprint:
     """The one-screen dashboard.
 
@@ -25,45 +42,80 @@ def dashboard(
         Named in the titles of the focus agent's views.
     in_span : bool
         Whether the true flow is in the span of the basis (coefficient errors exist).
+    radius : float
+        The formation radius ``1/|omega0|``, for the bounds of the follow view.
+    arrow_clip : float
+        The longest estimated-flow arrow (``estimator.clip``), named in the titles.
     """
     margin = 0.03 * max(width, height)
+    flows = ["+ /swarm/**", f"- /{e.FOLLOW}", f"+ /{e.TRUE_FLOW}", f"+ /{e.ESTIMATE_FOCUS}"]
     swarm = rrb.Spatial2DView(
-        name="Swarm and flow (grey: true, gold: agent "
-        f"{focus_agent}, dark gold: swarm mean)",
+        name=f"Domain: true flow grey, agent {focus_agent}'s estimate gold "
+        f"(estimate arrows clipped at length {arrow_clip:g})",
         origin="/",
-        contents=["+ /swarm/**", f"+ /{e.TRUE_FLOW}", "+ /flow/estimate/**"],
+        contents=flows,
         visual_bounds=rrb.VisualBounds2D(
             x_range=[-margin, width + margin], y_range=[-margin, height + margin]
         ),
         background=(255, 255, 255),
     )
-    error_map = rrb.Spatial2DView(
-        name=f"Percent flow error, agent {focus_agent} (0-{e.ERROR_SCALE:.0f} %, north up)",
-        origin="/flow/error",
+    half = FOLLOW_RADII * radius
+    follow = rrb.Spatial2DView(
+        name=f"Following the formation (±{half:g}; estimates clipped at {arrow_clip:g})",
+        origin=f"/{e.FOLLOW}",
+        contents=flows,
+        visual_bounds=rrb.VisualBounds2D(x_range=[-half, half], y_range=[-half, half]),
+        background=(255, 255, 255),
     )
-    estimation = [
-        rrb.TimeSeriesView(name="Flow RMSE", origin=f"/{e.FLOW_RMSE}"),
-        rrb.TimeSeriesView(name="Estimate gap", origin="/metrics/estimate_gap"),
+    error_map = rrb.Spatial2DView(
+        name=f"Agent {focus_agent}'s percent flow error (log colour scale)",
+        origin="/",
+        contents=["+ /flow/error/**", f"+ /{e.TRAILS}", f"+ /{e.AGENTS}", f"+ /{e.DOMAIN}"],
+        visual_bounds=rrb.VisualBounds2D(x_range=[-margin, width + margin],
+                                         y_range=[-margin, height + 1.6]),
+        background=(255, 255, 255),
+    )
+    coefficient = [
+        _series("Coefficient RMSE, log10", e.LOG_COEF_RMSE),
+        _series("Coefficient RMSE per agent, log10 (hover for the agent)",
+                e.PER_AGENT_LOG_COEF_RMSE, legend=False),
+        _series("Estimate gap, log10", e.LOG_ESTIMATE_GAP, legend=False),
+    ] if in_span else []
+    path = [
+        _series("Flow error on the last orbit's path, log10", e.LOG_FLOW_RMSE_PATH),
+        _series("Path flow error per agent, log10 (hover for the agent)",
+                e.PER_AGENT_LOG_FLOW_RMSE_PATH, legend=False),
+        _series("Flow RMSE over the domain vs the no-flow estimate, log10", e.LOG_FLOW_RMSE),
     ]
     if in_span:
-        estimation.insert(0, rrb.TimeSeriesView(name="Coefficient RMSE", origin=f"/{e.COEF_RMSE}"))
-    series = rrb.Tabs(
-        *estimation,
-        rrb.TimeSeriesView(name="Consensus disagreement",
-                           origin="/metrics/consensus_disagreement"),
-        rrb.TimeSeriesView(name="Network (agents' counters)", origin="/network"),
-        rrb.TextLogView(name="Events", origin="/log"),
-    )
+        left, right = rrb.Tabs(*coefficient), rrb.Tabs(*path)
+    else:
+        left, right = rrb.Tabs(path[0], path[1]), rrb.Tabs(path[2])
     formation = rrb.TimeSeriesView(
         name="Centre spread, radius error",
         origin="/metrics",
         contents=["+ /metrics/center_spread", "+ /metrics/radius_error"],
+        plot_legend=rrb.PlotLegend(corner="RightTop", visible=True),
+    )
+    others = rrb.Tabs(
+        formation,
+        rrb.TimeSeriesView(name="Consensus disagreement",
+                           origin="/metrics/consensus_disagreement",
+                           plot_legend=rrb.PlotLegend(visible=False)),
+        rrb.TimeSeriesView(name="Network (agents' counters; hover for the agent)",
+                           origin="/network", plot_legend=rrb.PlotLegend(visible=False)),
+        rrb.TextLogView(name="Events", origin="/log"),
     )
     return rrb.Blueprint(
         rrb.Horizontal(
             swarm,
-            rrb.Vertical(error_map, series, formation, row_shares=[4, 4, 2]),
-            column_shares=[3, 2],
+            rrb.Vertical(
+                rrb.Horizontal(follow, error_map),
+                rrb.Horizontal(left, right),
+                others,
+                row_shares=[5, 4, 3],
+            ),
+            column_shares=[4, 5],
         ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
@@ -74,4 +126,5 @@ def dashboard(
 def for_run(spec, flow, focus_agent: int) -> rrb.Blueprint:
     """:func:`dashboard` for a run description and its true flow."""
     return dashboard(float(spec.domain.width), float(spec.domain.height), focus_agent,
-                     bool(flow.in_span))
+                     bool(flow.in_span), 1.0 / abs(float(spec.omega0)),
+                     float(spec.estimator.clip))

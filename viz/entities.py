@@ -1,7 +1,7 @@
 """The Rerun entities of one swarm frame, shared by the live viewer and the engine.
 
 :class:`SwarmLogger` writes the same entity tree whether the frames come from
-the in-process engine (:func:`viz.cli.engine_observer`) or from Zenoh
+the in-process engine (:func:`viz.engine_view.engine_observer`) or from Zenoh
 (:mod:`viz.node`), so both look the same in the viewer. Entity paths
 (:data:`ENTITY_PATHS`)::
 
@@ -15,11 +15,26 @@ the in-process engine (:func:`viz.cli.engine_observer`) or from Zenoh
     swarm/centre_estimates                Points2D      the centres the agents sent
     swarm/target                          LineStrips2D  circle of radius 1/|omega0| about mean(c)
     swarm/graph                           LineStrips2D  communication edges (undirected pairs)
-    flow/estimate/focus                   Arrows2D      fhat of the focus agent (gold)
-    flow/estimate/mean                    Arrows2D      fhat of the swarm-mean estimate
-    flow/error/focus                      Image         percent flow error of the focus agent
+    swarm/follow                          Transform3D   translation to mean(c): the origin of
+                                                        the view that follows the formation
+    flow/estimate/focus                   Arrows2D      fhat of the focus agent (gold), |fhat|
+                                                        clipped at ``estimator.clip``
+    flow/estimate/mean                    Arrows2D      fhat of the swarm-mean estimate, clipped
+    flow/error/focus                      DepthImage    log10 of the focus agent's percent flow
+                                                        error (viridis, fixed range 1-1000 %),
+                                                        placed on the domain (static Transform3D)
+    flow/error/scale             static   DepthImage    the colour bar of that map
+    flow/error/scale_labels      static   Points2D      its labels (1 %, 10 %, 100 %, 1000 %)
     metrics/coef_rmse                     Scalars       per agent + centralized (in-span flows)
-    metrics/flow_rmse                     Scalars       per agent + centralized
+    metrics/flow_rmse                     Scalars       per agent + centralized (whole domain)
+    metrics/flow_rmse_path                Scalars       per agent + centralized (last orbit's path)
+    metrics/log10_coef_rmse               Scalars       log10: worst, median, focus agent,
+                                                        centralized
+    metrics/log10_flow_rmse_path          Scalars       log10: worst, median, focus, centralized
+    metrics/log10_flow_rmse               Scalars       log10: worst, median, centralized, no flow
+    metrics/log10_estimate_gap            Scalars       log10 of the estimate gap
+    metrics/per_agent/log10_coef_rmse     Scalars       log10, one series per agent
+    metrics/per_agent/log10_flow_rmse_path  Scalars     log10, one series per agent
     metrics/center_spread, metrics/radius_error, metrics/consensus_disagreement,
     metrics/estimate_gap                  Scalars
     network/<counter>                     Scalars       per agent: sent, received, late, missing,
@@ -28,6 +43,12 @@ the in-process engine (:func:`viz.cli.engine_observer`) or from Zenoh
     network/total                         Scalars       sums of sent, late, missing, rejected
     log/events                            TextLog       what the viewer noticed (live runs)
 
+Rerun 0.41 has no logarithmic plot axis, so the error series the dashboard
+plots are logged as base-10 logarithms, in entities named ``log10_*`` (the
+plain values stay beside them). The summary series (worst and median agent,
+the focus agent, the centralized filter) keep the legend short for any N;
+the per-agent series are in their own views, legend off, named on hover.
+
 Every temporal row is on the ``sim_time`` (duration) and ``step`` (sequence)
 timelines. Rerun's 2D views point y down, so y is logged as ``height - y``:
 north is up on screen, exactly as in the report figures.
@@ -35,7 +56,7 @@ north is up on screen, exactly as in the report figures.
 Speed: the per-frame entities are buffered and sent as columns
 (``send_columns``), ``batch`` frames at a time; styling (colours, labels,
 radii, series names, arrow origins) is logged once as static data. The flow
-estimate arrows and the error image are refreshed every ``map_every`` seconds
+estimate arrows and the error map are refreshed every ``map_every`` seconds
 of simulated time.
 """
 
@@ -52,7 +73,7 @@ import rerun as rr
 from agent.spec import RunSpec
 from agent.steering import circle_centre, course
 from simworld.flowfields import Flowfield
-from simworld.metrics import FlowGrid
+from simworld.metrics import FlowGrid, path_flow_error
 
 DOMAIN = "swarm/domain"
 TRUE_FLOW = "flow/true"
@@ -64,12 +85,25 @@ CENTRES = "swarm/centres"
 CENTRE_ESTIMATES = "swarm/centre_estimates"
 TARGET = "swarm/target"
 GRAPH = "swarm/graph"
+FOLLOW = "swarm/follow"
 ESTIMATE_FOCUS = "flow/estimate/focus"
 ESTIMATE_MEAN = "flow/estimate/mean"
 ERROR_MAP = "flow/error/focus"
+ERROR_SCALE_BAR = "flow/error/scale"
+ERROR_SCALE_LABELS = "flow/error/scale_labels"
 EVENTS = "log/events"
 COEF_RMSE = "metrics/coef_rmse"
 FLOW_RMSE = "metrics/flow_rmse"
+FLOW_RMSE_PATH = "metrics/flow_rmse_path"
+LOG_COEF_RMSE = "metrics/log10_coef_rmse"
+LOG_FLOW_RMSE_PATH = "metrics/log10_flow_rmse_path"
+LOG_FLOW_RMSE = "metrics/log10_flow_rmse"
+LOG_ESTIMATE_GAP = "metrics/log10_estimate_gap"
+PER_AGENT_LOG_COEF_RMSE = "metrics/per_agent/log10_coef_rmse"
+PER_AGENT_LOG_FLOW_RMSE_PATH = "metrics/per_agent/log10_flow_rmse_path"
+#: The log10 entities and what each holds.
+LOG10_ENTITIES = (LOG_COEF_RMSE, LOG_FLOW_RMSE_PATH, LOG_FLOW_RMSE, LOG_ESTIMATE_GAP,
+                  PER_AGENT_LOG_COEF_RMSE, PER_AGENT_LOG_FLOW_RMSE_PATH)
 SCALAR_METRICS = ("center_spread", "radius_error", "consensus_disagreement", "estimate_gap")
 #: Agent counters shown under ``network/`` (from the agents' state messages).
 COUNTERS = (
@@ -80,10 +114,11 @@ NETWORK_TOTAL = "network/total"
 TOTAL_COUNTERS = ("sent", "late", "missing", "rejected")
 
 #: Entities every frame of every run writes (engine and live).
-FRAME_ENTITIES = (AGENTS, HEADINGS, VELOCITY, TRAILS, CENTRES, TARGET, GRAPH)
+FRAME_ENTITIES = (AGENTS, HEADINGS, VELOCITY, TRAILS, CENTRES, TARGET, GRAPH, FOLLOW)
 ENTITY_PATHS = (
     DOMAIN, TRUE_FLOW, *FRAME_ENTITIES, CENTRE_ESTIMATES, ESTIMATE_FOCUS, ESTIMATE_MEAN,
-    ERROR_MAP, COEF_RMSE, FLOW_RMSE, *(f"metrics/{name}" for name in SCALAR_METRICS),
+    ERROR_MAP, ERROR_SCALE_BAR, ERROR_SCALE_LABELS, COEF_RMSE, FLOW_RMSE, FLOW_RMSE_PATH,
+    *LOG10_ENTITIES, *(f"metrics/{name}" for name in SCALAR_METRICS),
     *(f"network/{name}" for name in COUNTERS), NETWORK_TOTAL, EVENTS,
 )
 
@@ -91,8 +126,17 @@ GREY = (150, 150, 150)
 GOLD = (230, 170, 0)
 DARK_GOLD = (170, 110, 0)
 BLACK = (20, 20, 20)
-#: Largest percent error of the colour scale of the error map (clipped above).
-ERROR_SCALE = 100.0
+WORST = (214, 39, 40)
+MEDIAN = (31, 119, 180)
+#: The error map's colour scale: log10 of the percent error from 1 % to 1000 % (clipped).
+ERROR_LOG10_RANGE = (0.0, 3.0)
+ERROR_COLORMAP = "viridis"
+#: Percent errors labelled on the colour bar.
+ERROR_TICKS = (1.0, 10.0, 100.0, 1000.0)
+#: Values below this are logged as it in the log10 series (log10 of 0 is -inf).
+LOG_FLOOR = 1e-15
+#: Names of the summary series of the log10 error entities.
+SUMMARY_SERIES = ("worst agent", "median agent")
 # a 12-colour qualitative palette (tab10 plus two)
 _PALETTE = np.array(
     [
@@ -102,14 +146,6 @@ _PALETTE = np.array(
     ],
     dtype=np.uint8,
 )
-# viridis at 9 stops, for the error map without matplotlib
-_VIRIDIS = np.array(
-    [
-        (68, 1, 84), (71, 44, 122), (59, 81, 139), (44, 113, 142), (33, 144, 141),
-        (39, 173, 129), (92, 200, 99), (170, 220, 50), (253, 231, 37),
-    ],
-    dtype=float,
-)
 
 
 def agent_colours(agents: int) -> np.ndarray:
@@ -117,14 +153,24 @@ def agent_colours(agents: int) -> np.ndarray:
     return _PALETTE[np.arange(agents) % len(_PALETTE)]
 
 
-def colourize(values: np.ndarray, top: float = ERROR_SCALE) -> np.ndarray:
-    """Map ``values`` in ``[0, top]`` to viridis RGB (uint8); NaN becomes grey."""
-    scaled = np.clip(np.nan_to_num(values, nan=0.0) / top, 0.0, 1.0) * (len(_VIRIDIS) - 1)
-    low = np.floor(scaled).astype(int).clip(0, len(_VIRIDIS) - 2)
-    frac = (scaled - low)[..., None]
-    rgb = _VIRIDIS[low] * (1.0 - frac) + _VIRIDIS[low + 1] * frac
-    rgb[np.isnan(values)] = GREY
-    return rgb.round().astype(np.uint8)
+def log10(values: Any) -> np.ndarray:
+    """``log10`` of ``values`` floored at :data:`LOG_FLOOR`; NaN stays NaN (a gap)."""
+    values = np.asarray(values, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return np.log10(np.where(np.isnan(values), np.nan, np.maximum(values, LOG_FLOOR)))
+
+
+def summary_row(per_agent: Any, focus: int | None, *extra: float | None) -> np.ndarray | None:
+    """``[worst, median, (per_agent[focus]), *extra]`` over the agents heard from."""
+    values = np.asarray(per_agent, dtype=float)
+    heard = values[np.isfinite(values)]
+    if not heard.size:
+        return None
+    row = [float(heard.max()), float(np.median(heard))]
+    if focus is not None:
+        row.append(float(values[focus]))
+    row += [np.nan if value is None else float(value) for value in extra]
+    return np.array(row)
 
 
 @dataclass
@@ -150,7 +196,9 @@ class Frame:
         The circle centres the agents computed (from their estimates).
     metrics : mapping, optional
         SPEC section 10 metrics, keyed as :data:`simworld.metrics.SERIES`;
-        ``None`` values are not logged.
+        ``None`` values are not logged. Without ``flow_rmse_path`` (the live
+        viewer), the logger computes it from the true positions it was given
+        over the last orbit and ``estimates`` / ``centralized``.
     counters : mapping of int to mapping, optional
         Each agent's message counters (live runs).
     estimate_step, estimate_t : int, float, optional
@@ -216,6 +264,36 @@ class _Columns:
         return rows
 
 
+class _PathWindow:
+    """The true positions of the last orbit, with the basis and the true flow there.
+
+    The live viewer's metrics have no path flow error (the world's recorder
+    computes it from every step); this computes the same figure from the true
+    states the logger is given (every truth message, every other step).
+    """
+
+    def __init__(self, spec: RunSpec, flow: Flowfield) -> None:
+        self.basis, self.flow = spec.basis, flow
+        self.orbit = 2.0 * np.pi / abs(spec.omega0)
+        self.samples: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
+
+    def add(self, t: float, positions: np.ndarray) -> None:
+        if self.samples and self.samples[-1][0] > t:  # time went back: start afresh
+            self.samples.clear()
+        if self.samples and self.samples[-1][0] == t:
+            return
+        self.samples.append((t, self.basis.evaluate(positions), self.flow.velocity(positions)))
+        while self.samples and self.samples[0][0] < t - self.orbit:
+            self.samples.popleft()
+
+    def error(self, coefficients: np.ndarray) -> np.ndarray | None:
+        if not self.samples:
+            return None
+        psi = np.concatenate([s[1] for s in self.samples])
+        truth = np.concatenate([s[2] for s in self.samples])
+        return path_flow_error(psi, truth, coefficients)
+
+
 class SwarmLogger:
     """Logs swarm frames of one scenario into a Rerun recording.
 
@@ -224,9 +302,9 @@ class SwarmLogger:
     recording : rerun.RecordingStream
         Where to log (its sink is set up by :func:`viz.sinks.open_recording`).
     spec : RunSpec
+        The run; gives the domain, the basis, the graph and the arrow clip.
     flow : Flowfield
         The run's true flow.
-        The run; gives the domain, the true flow, the basis and the graph.
     focus_agent : int
         The agent whose estimate and error map are shown.
     trail_seconds : float
@@ -239,6 +317,8 @@ class SwarmLogger:
         Frames buffered before they are sent (1 for live viewing).
     arrow_grid : int
         Arrows per side of the flow-arrow grids.
+    map_grid : int
+        Pixels per side of the error map (at least the run's ``output.grid``).
     """
 
     def __init__(
@@ -250,9 +330,10 @@ class SwarmLogger:
         *,
         trail_seconds: float = 10.0,
         trail_points: int = 50,
-        map_every: float = 1.0,
+        map_every: float = 0.5,
         batch: int = 256,
         arrow_grid: int = 11,
+        map_grid: int = 51,
     ) -> None:
         if not 0 <= focus_agent < spec.agents:
             raise ValueError(f"focus agent must be in [0, {spec.agents - 1}], got {focus_agent}")
@@ -263,14 +344,18 @@ class SwarmLogger:
         self.height = float(spec.domain.height)
         self.width = float(spec.domain.width)
         self.radius = 1.0 / abs(spec.omega0)
+        #: Longest estimated-flow arrow drawn (longer ones are shortened to it).
+        self.arrow_clip = float(spec.estimator.clip)
         self.trail: deque[tuple[float, np.ndarray]] = deque(maxlen=max(2, trail_points))
         self.trail_seconds = float(trail_seconds)
         self.map_every = float(map_every)
         self.batch = max(1, int(batch))
         self.arrows = FlowGrid.build(spec.basis, flow, arrow_grid)
-        self.grid = FlowGrid.build(spec.basis, flow, int(spec.output.grid))
+        self.grid = FlowGrid.build(spec.basis, flow, max(int(map_grid), int(spec.output.grid)))
         self.edges = _undirected_edges(spec.graph.in_neighbours)
         self.colours = agent_colours(self.agents)
+        self.in_span = bool(flow.in_span)
+        self.path = _PathWindow(spec, flow)
         self._columns: dict[str, _Columns] = {}
         self._pending = 0
         self._last_map = -np.inf
@@ -303,7 +388,7 @@ class SwarmLogger:
             TRUE_FLOW,
             rr.Arrows2D(
                 origins=self.xy(self.arrows.points), vectors=self.uv(self.arrows.truth),
-                colors=GREY, radii=0.015, draw_order=1.0,
+                colors=GREY, radii=0.03, draw_order=1.0,
             ),
             static=True,
         )
@@ -333,17 +418,63 @@ class SwarmLogger:
                                                     draw_order=3.0), static=True)
         origins = self.xy(self.arrows.points)
         rec.log(ESTIMATE_FOCUS, rr.Arrows2D.from_fields(origins=origins, colors=GOLD,
-                                                         radii=0.02, draw_order=2.0), static=True)
+                                                         radii=0.014, draw_order=2.0), static=True)
         rec.log(ESTIMATE_MEAN, rr.Arrows2D.from_fields(origins=origins, colors=DARK_GOLD,
                                                         radii=0.012, draw_order=2.5), static=True)
+        self._log_error_scale()
+        self._style_series()
+
+    def _log_error_scale(self) -> None:
+        """The error map's placement on the domain, its colour scale and the colour bar."""
+        rec, w, h = self.recording, self.width, self.height
+        rows, cols = self.grid.shape
+        sx, sy = w / (cols - 1), h / (rows - 1)
+        # pixel centres on the grid points: pixel (i, r) covers [i - 1/2, i + 1/2] * sx
+        rec.log(ERROR_MAP, rr.Transform3D(translation=[-0.5 * sx, -0.5 * sy, 0.0],
+                                          scale=[sx, sy, 1.0]), static=True)
+        low, high = ERROR_LOG10_RANGE
+        width = 256
+        strip = np.linspace(low, high, width, dtype=np.float32)[None, :].repeat(2, axis=0)
+        top, thick = h + 0.3, 0.35
+        rec.log(ERROR_SCALE_BAR, rr.Transform3D(translation=[0.0, top, 0.0],
+                                                scale=[w / width, thick / 2, 1.0]), static=True)
+        rec.log(ERROR_SCALE_BAR, rr.DepthImage(
+            strip, meter=1.0, colormap=ERROR_COLORMAP, depth_range=ERROR_LOG10_RANGE,
+            magnification_filter="Linear", draw_order=-5.0), static=True)
+        ticks = np.log10(ERROR_TICKS)
+        x = w * (ticks - low) / (high - low)
+        labels = [f"{p:g} %" for p in ERROR_TICKS]
+        labels[0] = f"<= {labels[0]}"
+        labels[-1] = f">= {labels[-1]}"
+        rec.log(ERROR_SCALE_LABELS, rr.Points2D(
+            np.stack([x, np.full_like(x, top + thick + 0.05)], axis=-1).astype(np.float32),
+            radii=0.06, colors=BLACK, labels=labels, show_labels=True, draw_order=20.0),
+            static=True)
+
+    def _style_series(self) -> None:
+        rec, n, focus = self.recording, self.agents, self.focus
         names = [f"agent {k}" for k in range(n)] + ["centralized"]
         colours = np.vstack([self.colours, np.array([BLACK], np.uint8)])
         widths = np.full(n + 1, 1.0, dtype=np.float32)
-        widths[self.focus] = 2.5
+        widths[focus] = 2.5
         widths[-1] = 3.0
-        for entity in (COEF_RMSE, FLOW_RMSE):
+        for entity in (COEF_RMSE, FLOW_RMSE, FLOW_RMSE_PATH):
             rec.log(entity, rr.SeriesLines(names=names, colors=colours, widths=widths),
                     static=True)
+        agents_only = dict(names=names[:-1], colors=self.colours, widths=widths[:-1])
+        for entity in (PER_AGENT_LOG_COEF_RMSE, PER_AGENT_LOG_FLOW_RMSE_PATH):
+            rec.log(entity, rr.SeriesLines(**agents_only), static=True)
+        summary = [*SUMMARY_SERIES, f"agent {focus} (focus)", "centralized"]
+        summary_colours = [WORST, MEDIAN, GOLD, BLACK]
+        summary_widths = [1.5, 1.5, 2.0, 2.5]
+        for entity in (LOG_COEF_RMSE, LOG_FLOW_RMSE_PATH):
+            rec.log(entity, rr.SeriesLines(names=summary, colors=summary_colours,
+                                           widths=summary_widths), static=True)
+        rec.log(LOG_FLOW_RMSE, rr.SeriesLines(
+            names=[*SUMMARY_SERIES, "centralized", "no-flow estimate (RMS of |f|)"],
+            colors=[WORST, MEDIAN, BLACK, GREY], widths=[1.5, 1.5, 2.5, 2.0]), static=True)
+        rec.log(LOG_ESTIMATE_GAP, rr.SeriesLines(names="estimate gap", colors=WORST,
+                                                 widths=2.0), static=True)
         for name in SCALAR_METRICS:
             rec.log(f"metrics/{name}", rr.SeriesLines(names=name, widths=2.0), static=True)
 
@@ -376,7 +507,10 @@ class SwarmLogger:
             self._row(CENTRE_ESTIMATES, rr.Points2D, et, es,
                       positions=self.xy(np.asarray(frame.agent_centres, dtype=complex)))
         if frame.metrics is not None:
-            self._log_metrics(frame.metrics, t, step, et, es)
+            metrics = frame.metrics
+            if "flow_rmse_path" not in metrics and frame.estimates is not None:
+                metrics = {**metrics, **self._path_metrics(frame)}
+            self._log_metrics(metrics, t, step, et, es)
         if frame.counters:
             self._log_counters(frame.counters, et, es)
         if frame.estimates is not None and (frame.final or et - self._last_map >= self.map_every
@@ -388,7 +522,7 @@ class SwarmLogger:
             self.send()
 
     def _log_swarm(self, frame: Frame, t: float, step: int) -> None:
-        """The true state: agents, headings, velocities, trails, centres, graph."""
+        """The true state: agents, headings, velocities, trails, centres, graph, follow."""
         flow = self.flow
         positions = np.asarray(frame.positions, dtype=complex).copy()
         headings = np.asarray(frame.headings, dtype=float)
@@ -406,10 +540,15 @@ class SwarmLogger:
         self._row(TRAILS, rr.LineStrips2D, t, step, strips=self._trail(t, points))
         centres = np.asarray(centres, dtype=complex)
         self._row(CENTRES, rr.Points2D, t, step, positions=self.xy(centres))
-        circle = centres.mean() + self.radius * np.exp(1j * np.linspace(0, 2 * np.pi, 65))
+        middle = centres.mean()
+        circle = middle + self.radius * np.exp(1j * np.linspace(0, 2 * np.pi, 65))
         self._row(TARGET, rr.LineStrips2D, t, step, strips=self.xy(circle)[None])
         if len(self.edges):
             self._row(GRAPH, rr.LineStrips2D, t, step, strips=points[self.edges])
+        follow = np.zeros((1, 3), dtype=np.float32)
+        follow[0, :2] = self.xy(middle)
+        self._row(FOLLOW, rr.Transform3D, t, step, translation=follow)
+        self.path.add(t, positions)
 
     def _trail(self, t: float, points: np.ndarray) -> np.ndarray:
         """``(N, trail_points + 1, 2)`` strips: the sampled past and the current point."""
@@ -427,9 +566,22 @@ class SwarmLogger:
         history = [history[0]] * (trail.maxlen + 1 - len(history)) + history
         return np.ascontiguousarray(np.stack(history, axis=1))
 
+    def _path_metrics(self, frame: Frame) -> dict:
+        """Path flow errors from the positions of the last orbit (the live viewer)."""
+        estimates = np.asarray(frame.estimates)
+        out: dict = {}
+        errors = self.path.error(estimates)
+        if errors is not None:
+            out["flow_rmse_path"] = errors
+            if frame.centralized is not None:
+                out["flow_rmse_path_centralized"] = float(
+                    self.path.error(np.asarray(frame.centralized)[None])[0])
+        return out
+
     def _log_metrics(self, metrics: Mapping[str, Any], t: float, step: int, et: float,
                      es: int) -> None:
-        for entity, name in ((COEF_RMSE, "coef_rmse"), (FLOW_RMSE, "flow_rmse")):
+        for entity, name in ((COEF_RMSE, "coef_rmse"), (FLOW_RMSE, "flow_rmse"),
+                             (FLOW_RMSE_PATH, "flow_rmse_path")):
             per_agent = metrics.get(name)
             if per_agent is None:
                 continue
@@ -437,6 +589,7 @@ class SwarmLogger:
             values = np.append(np.asarray(per_agent, dtype=float),
                                np.nan if central is None else float(central))
             self._row(entity, rr.Scalars, et, es, scalars=values)
+        self._log_log10(metrics, et, es)
         for name in SCALAR_METRICS:
             value = metrics.get(name)
             if value is None or not np.isfinite(value):
@@ -444,6 +597,29 @@ class SwarmLogger:
             when = (t, step) if name in ("center_spread", "radius_error") else (et, es)
             self._row(f"metrics/{name}", rr.Scalars, *when,
                       scalars=np.array([float(value)]))
+
+    def _log_log10(self, metrics: Mapping[str, Any], t: float, step: int) -> None:
+        """The error series as log10: summaries (short legends) and per agent."""
+        for name, summary, per_agent in (
+            ("coef_rmse", LOG_COEF_RMSE, PER_AGENT_LOG_COEF_RMSE),
+            ("flow_rmse_path", LOG_FLOW_RMSE_PATH, PER_AGENT_LOG_FLOW_RMSE_PATH),
+        ):
+            values = metrics.get(name)
+            if values is None:
+                continue
+            row = summary_row(values, self.focus, metrics.get(f"{name}_centralized"))
+            if row is not None:
+                self._row(summary, rr.Scalars, t, step, scalars=log10(row))
+                self._row(per_agent, rr.Scalars, t, step, scalars=log10(values))
+        values = metrics.get("flow_rmse")
+        if values is not None:
+            row = summary_row(values, None, metrics.get("flow_rmse_centralized"),
+                              metrics.get("flow_rmse_zero"))
+            if row is not None:
+                self._row(LOG_FLOW_RMSE, rr.Scalars, t, step, scalars=log10(row))
+        gap = metrics.get("estimate_gap")
+        if gap is not None and np.isfinite(gap):
+            self._row(LOG_ESTIMATE_GAP, rr.Scalars, t, step, scalars=log10([gap]))
 
     def _log_counters(self, counters: Mapping[int, Mapping[str, int]], t: float,
                       step: int) -> None:
@@ -470,14 +646,16 @@ class SwarmLogger:
         focus = estimates[self.focus]
         if np.all(np.isfinite(focus)):
             rec.log(ESTIMATE_FOCUS, rr.Arrows2D.from_fields(
-                vectors=self.uv(on_grid(self.arrows, focus))))
-            rec.log(ERROR_MAP, rr.Image(colourize(np.ascontiguousarray(
-                percent_error(self.grid, focus)[::-1])), color_model="RGB"))
+                vectors=self.uv(clip_speed(on_grid(self.arrows, focus), self.arrow_clip))))
+            rec.log(ERROR_MAP, rr.DepthImage(
+                error_image(self.grid, focus), meter=1.0, colormap=ERROR_COLORMAP,
+                depth_range=ERROR_LOG10_RANGE, magnification_filter="Linear",
+                draw_order=-5.0))
         heard = np.all(np.isfinite(estimates), axis=1)
         if heard.any():
             mean = estimates[heard].mean(axis=0)
             rec.log(ESTIMATE_MEAN, rr.Arrows2D.from_fields(
-                vectors=self.uv(on_grid(self.arrows, mean))))
+                vectors=self.uv(clip_speed(on_grid(self.arrows, mean), self.arrow_clip))))
 
     def note(self, text: str, t: float | None = None) -> None:
         """A line in the ``log/events`` text log (at ``t``, or the last frame's time)."""
@@ -508,6 +686,13 @@ def on_grid(grid: FlowGrid, coefficients: np.ndarray) -> np.ndarray:
     return np.einsum("pj,...j->...p", grid.psi, coefficients)
 
 
+def clip_speed(vectors: np.ndarray, limit: float) -> np.ndarray:
+    """Complex ``vectors`` with any longer than ``limit`` shortened to it (same direction)."""
+    speed = np.abs(vectors)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(speed > limit, vectors * (limit / speed), vectors)
+
+
 def percent_error(grid: FlowGrid, coefficients: np.ndarray) -> np.ndarray:
     """``100 |fhat - f| / |f|`` on the grid, shaped ``(y, x)``; NaN where ``f = 0``."""
     speed = np.abs(grid.truth)
@@ -515,6 +700,20 @@ def percent_error(grid: FlowGrid, coefficients: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         percent = np.where(speed > 0, 100.0 * error / speed, np.nan)
     return percent.reshape(grid.shape)
+
+
+def error_image(grid: FlowGrid, coefficients: np.ndarray) -> np.ndarray:
+    """The error map as logged: ``log10`` of the percent error, clipped to
+    :data:`ERROR_LOG10_RANGE`, north up (row 0 is the top of the domain), float32.
+
+    Where the true flow is zero (no percent error) the map shows the top of the scale.
+    """
+    low, high = ERROR_LOG10_RANGE
+    percent = percent_error(grid, coefficients)[::-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        value = np.log10(percent)
+    value = np.clip(np.nan_to_num(value, nan=high, posinf=high, neginf=low), low, high)
+    return np.ascontiguousarray(value, dtype=np.float32)
 
 
 def _undirected_edges(in_neighbours) -> np.ndarray:
