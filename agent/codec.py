@@ -31,7 +31,7 @@ KINDS = ("fix", "cmd", "edge", "state", "truth", "control", "run")
 #: Reasons a message is rejected, for the counters.
 REASONS = (
     "oversize", "msgpack", "version", "kind", "sender", "not_neighbour", "field", "dtype",
-    "shape", "nonfinite", "stale", "future", "key", "not_for_me",
+    "shape", "nonfinite", "stale", "future", "key", "not_for_me", "life",
 )
 #: Largest payload accepted (a fig3 edge message is about 85 kB).
 MAX_BYTES = 4 * 2**20
@@ -453,13 +453,13 @@ def decode(
         version gets reason ``version`` and a message naming both versions.
     """
     message = unpack(payload)
-    if message.get("v") != VERSION:
+    if type(message.get("v")) is not int or message.get("v") != VERSION:
         raise WireError("version", f"a peer speaks protocol version {message.get('v')!r}, "
                                    f"this process speaks {VERSION}"[:200])
     if message.get("kind") != kind:
         raise WireError("kind", f"kind {message.get('kind')!r} on a {kind} key"[:200])
     claimed = message.get("from")
-    if isinstance(claimed, bool) or claimed != sender:
+    if type(claimed) is not type(sender) or claimed != sender:
         raise WireError("sender", f"claims to be {message.get('from')!r} on {sender!r}'s key"
                         [:200])
     if allowed_senders is not None and sender not in allowed_senders:

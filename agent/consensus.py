@@ -346,7 +346,7 @@ class RatioConsensus:
         baseline[received.restarted], baseline_weight[received.restarted] = 0.0, 0.0
         # a restarted process: what its neighbours gave its previous life is gone with it,
         # so their sums so far are the baseline (an original member takes them all)
-        adopt = received.first & state.new_life[:, None]
+        adopt = received.first & ~received.restarted & state.new_life[:, None]
         baseline[adopt], baseline_weight[adopt] = incoming[adopt], incoming_weight[adopt]
         y, z = ratio_take(state.y, state.z, received.out_degree, incoming, incoming_weight,
                           baseline, baseline_weight)

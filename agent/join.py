@@ -9,7 +9,8 @@
    carry the process's life), then wait until every edge and the command have
    a subscriber, so that no message of a lockstep run is lost, and announce
    this agent with its token. A second process that claims the index is
-   refused; if two claim it at once, the one with the larger life steps back.
+   refused; if two claim it at the same moment, the one with the larger life
+   steps back as soon as it sees the other (:func:`rival_lives`).
 
 A link that gossip failed to open (seen with authentication, when two peers
 dial each other at once) is not retried by Zenoh, so after a while the
@@ -100,8 +101,7 @@ class JoinedSession:
 
     def world_lost(self) -> bool:
         """Whether the world's liveliness token has been gone for ``world_timeout``."""
-        prefix = f"{self.peer.keys.prefix}/alive/world/"
-        present = any(key.startswith(prefix) for key in self.peer.inbox.alive())
+        present = bool(self.peer.keys.alive_indices(self.peer.inbox.alive(), role="world"))
         now = time.monotonic()
         if present:
             self.world_gone_since = None
@@ -225,10 +225,11 @@ def _announce(joined: JoinedSession, keys: Keys, agent_id: int, life: int,
               who: str) -> JoinedSession:
     joined.token = joined.session.liveliness().declare_token(keys.alive("agent", agent_id,
                                                                         life))
-    time.sleep(0.3)  # another process claiming the index at the same moment shows up now
-    rivals = _claimed_by_others(joined.session, keys, agent_id, life)
-    if rivals and life > min(rivals):
-        joined.close()
-        raise RunMismatchError(f"{who} is refused: another process claimed agent {agent_id} "
-                               "at the same time, and it goes on")
     return joined
+
+
+def rival_lives(joined: JoinedSession, agent_id: int) -> set[int]:
+    """Other lives holding this agent's index, as this process's liveliness view has them
+    (two processes that claimed it at the same moment see each other here)."""
+    lives = joined.peer.keys.alive_lives(joined.peer.inbox.alive()).get(agent_id, set())
+    return lives - {joined.life}

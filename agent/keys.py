@@ -141,22 +141,24 @@ class Keys:
         return None
 
 
-    def alive_index(self, key: str) -> int | None:
-        """The index in a liveliness token's key, ``None`` if ``key`` is not one."""
+    def alive_index(self, key: str, role: str = "agent") -> int | None:
+        """The index in a liveliness token's key of ``role``, ``None`` if ``key`` is not one."""
+        if not key.startswith(f"{self.prefix}/alive/{role}/"):
+            return None
         parsed = self.parse(key)
         return parsed[1][0] if parsed is not None and parsed[0] == "alive" else None
 
-    def alive_indices(self, keys) -> set[int]:
-        """Indices of the liveliness tokens among ``keys``."""
-        return {i for i in map(self.alive_index, keys) if i is not None}
+    def alive_indices(self, keys, role: str = "agent") -> set[int]:
+        """Indices of the liveliness tokens of ``role`` among ``keys``."""
+        return {i for i in (self.alive_index(key, role) for key in keys) if i is not None}
 
-    def alive_lives(self, keys) -> dict[int, set[int]]:
-        """``index -> lives`` of the liveliness tokens among ``keys``."""
+    def alive_lives(self, keys, role: str = "agent") -> dict[int, set[int]]:
+        """``index -> lives`` of the liveliness tokens of ``role`` among ``keys``."""
         lives: dict[int, set[int]] = {}
         for key in keys:
-            parsed = self.parse(key)
-            if parsed is not None and parsed[0] == "alive":
-                lives.setdefault(parsed[1][0], set()).add(parsed[1][1])
+            if self.alive_index(key, role) is not None:
+                index, life = self.parse(key)[1]
+                lives.setdefault(index, set()).add(life)
         return lives
 
 

@@ -22,6 +22,7 @@ world's business: :func:`simworld.world_model.build_world` builds it from the
 from __future__ import annotations
 
 import copy
+import json
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -66,16 +67,20 @@ class Key:
                  type(None): "nothing"}
         return " or ".join(dict.fromkeys(names[t] for t in self.types))
 
+    def _article(self) -> str:
+        name = self.type_name()
+        return ("an " if name[0] in "aeiou" else "a ") + name
+
     def check(self, value: Any, where: str) -> Any:
         """The value, converted (``int`` to ``float`` where a number is wanted), or an error."""
         accepted = self.types
         if isinstance(value, bool) and bool not in accepted:
-            raise ConfigError(f"{where} must be a {self.type_name()}, got {value!r}")
+            raise ConfigError(f"{where} must be {self._article()}, got {value!r}")
         if isinstance(value, int) and not isinstance(value, bool) and int not in accepted \
                 and float in accepted:
             value = float(value)
         if not isinstance(value, accepted):
-            raise ConfigError(f"{where} must be a {self.type_name()}, got {value!r}")
+            raise ConfigError(f"{where} must be {self._article()}, got {value!r}")
         if self.choices and value not in self.choices:
             raise ConfigError(
                 f"{where} must be one of {', '.join(map(repr, self.choices))}, got {value!r}"
@@ -161,7 +166,8 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
     "world": (
         Key("sigma", (float, list), 0.01, "GPS noise per axis (m): one number, or one per agent"),
         Key("flow_sigma", (float, type(None)), None,
-            "noise per axis of the direct flow sensor (default sqrt(2) sigma / dt)", low=0),
+            "noise per axis of the direct flow sensor (default sqrt(2) sigma / dt)", low=0,
+            low_open=True),
         Key("start", TEXT, "gaussian", "gaussian (sd start_spread per axis, kept in the "
             "domain) or disc (uniform, radius start_spread)", choices=STARTS),
         Key("start_spread", NUMBER, 2.0, "spread of the start about the domain's centre",
@@ -683,7 +689,7 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return json.dumps(value)  # JSON string escapes are valid TOML basic strings
     if isinstance(value, int | float):
         return repr(value)
     if isinstance(value, list | tuple):

@@ -87,7 +87,7 @@ class ZenohExchange:
         self.started = 0.0
         self.share = ROUND_SHARE * spec.tick if not self.lockstep else float("inf")
         self.round_timeout = float(spec.runtime.round_timeout)
-        self._live: set[int] = set()
+        self._lives: dict[int, set[int]] = {}
         self._live_generation = -1
         peer.on("edge", self.on_edge, allowed=frozenset(self.in_neighbours))
 
@@ -154,6 +154,11 @@ class ZenohExchange:
         if rnd >= self.rounds:
             self.peer.reject("field", f"round {rnd} >= {self.rounds}")
             return
+        if message.life not in self.token_lives().get(src, ()):
+            # the sender's liveliness token names its life: a message of another life is
+            # a dead process's, or a forgery (authentication keeps forgers out entirely)
+            self.peer.reject("life", f"edge from agent {src} of a life without a token")
+            return
         known = self.lives.setdefault(src, message.life)
         if known != message.life:
             self._restarted(src, message.life)
@@ -173,14 +178,19 @@ class ZenohExchange:
         for bucket in self.buffer.values():
             bucket.pop(src, None)
 
-    def live_neighbours(self) -> set[int]:
-        """In-neighbours holding a liveliness token (re-parsed only when tokens change)."""
+    def token_lives(self) -> dict[int, set[int]]:
+        """In-neighbour -> the lives holding its liveliness token (re-parsed only when
+        tokens change)."""
         inbox = self.peer.inbox
         if inbox.generation != self._live_generation:
-            alive = self.peer.keys.alive_indices(inbox.alive())
-            self._live = alive & set(self.in_neighbours)
+            lives = self.peer.keys.alive_lives(inbox.alive())
+            self._lives = {k: v for k, v in lives.items() if k in self.slot}
             self._live_generation = inbox.generation
-        return self._live
+        return self._lives
+
+    def live_neighbours(self) -> set[int]:
+        """In-neighbours holding a liveliness token."""
+        return set(self.token_lives())
 
     def _in_step(self, src: int) -> bool:
         """Whether ``src`` kept up until the last step this agent ran (else it just joined

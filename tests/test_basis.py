@@ -7,6 +7,7 @@ import pytest
 
 from agent.basis import CosineBasis, flow_from_coefficients
 from agent.errors import ConfigError
+from agent.spec import load_spec
 
 X, Y = 10.0, 7.0
 
@@ -132,3 +133,18 @@ def test_flow_from_coefficients() -> None:
 def test_config_errors(kwargs: dict) -> None:
     with pytest.raises(ConfigError):
         CosineBasis(**kwargs)
+
+
+def test_the_run_description_builds_its_basis() -> None:
+    spec = load_spec("fig2", ["domain.width=12.0", "domain.height=8.0", "basis.first_index=1"])
+    basis = spec.basis
+    assert isinstance(basis, CosineBasis)
+    assert (basis.mbar, basis.nbar, basis.width, basis.height, basis.first_index) == (
+        2, 5, 12.0, 8.0, 1)
+    assert spec.basis is basis  # built once
+    assert spec.layout.size == basis.size == 10
+    assert (load_spec("fig3").basis.mbar, load_spec("fig3").basis.nbar) == (10, 10)
+    with pytest.raises(ConfigError, match=r"basis\.mbar must be >= 1"):
+        load_spec("fig2", ["basis.mbar=0"])
+    with pytest.raises(ConfigError, match=r"basis\.first_index must be <= 1"):
+        load_spec("fig2", ["basis.first_index=2"])

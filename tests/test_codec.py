@@ -1,4 +1,5 @@
-"""Wire codec and key layout: round trips, and every malformed input refused by reason."""
+"""Wire codec (protocol v2) and key layout: round trips of every typed message, and every
+malformed input refused by reason."""
 
 from __future__ import annotations
 
@@ -7,82 +8,184 @@ import numpy as np
 import pytest
 
 from agent import codec
+from agent.codec import (
+    CommandMessage,
+    ControlMessage,
+    EdgeMessage,
+    FixMessage,
+    RunMessage,
+    StateMessage,
+    TruthMessage,
+)
 from agent.errors import ConfigError
 from agent.keys import Keys, default_prefix
+from agent.spec import load_spec, spec_from_dict
 
 SHAPES = codec.Shapes(channels=7, basis=3, agents=4, filter_channels=5)
 RNG = np.random.default_rng(0)
 
 
-def _messages() -> dict[str, tuple[bytes, str | int]]:
+def _messages() -> dict[str, tuple[object, str | int]]:
     return {
-        "fix": (codec.encode("fix", "world", 4, t=0.4, position=1.5 + 2.5j, heading=0.3),
-                "world"),
-        "cmd": (codec.encode("cmd", 2, 4, u=-0.7), 2),
-        "edge": (codec.encode("edge", 1, 4, round=3, tau=RNG.normal(size=7),
-                              eta=RNG.normal(size=7), centre=5 + 5j), 1),
-        "state": (codec.encode("state", 3, 4, estimate=RNG.normal(size=3) + 1j,
-                               centre=4 + 4j, tau=RNG.normal(size=5),
-                               counters={"sent": 3, "late": 1}, final=True), 3),
-        "truth": (codec.encode("truth", "world", 4, t=0.4,
-                               positions=RNG.normal(size=4) + 1j * RNG.normal(size=4),
-                               headings=RNG.normal(size=4), centres=np.ones(4) * (5 + 5j)),
-                  "world"),
-        "control": (codec.encode("control", "world", 4, command="stop", reason="done"),
-                    "world"),
+        "fix": (FixMessage(step=4, t=0.4, position=1.5 + 2.5j, heading=0.3,
+                           previous_position=1.4 + 2.4j, previous_heading=0.2,
+                           no_fix=frozenset({1, 3}), flow=0.1 - 0.2j), "world"),
+        "cmd": (CommandMessage(2, 4, -0.7), 2),
+        "edge": (EdgeMessage(1, 4, 3, 0xDEADBEEF, 5 + 5j,
+                             {"tau": RNG.normal(size=7), "eta": RNG.normal(size=7)}), 1),
+        "state": (StateMessage(3, 4, RNG.normal(size=3) + 1j, 4 + 4j, RNG.normal(size=5),
+                               {"sent": 3, "late": 1}, final=True), 3),
+        "truth": (TruthMessage(4, 0.4, RNG.normal(size=4) + 1j * RNG.normal(size=4),
+                               RNG.normal(size=4), np.ones(4) * (5 + 5j),
+                               RNG.normal(size=3) + 1j, RNG.normal(size=5)), "world"),
+        "control": (ControlMessage(4, "stop", "done"), "world"),
+        "run": (RunMessage("0.1.0", load_spec("fig2").shared_dict(), 4), "world"),
     }
+
+
+def same(a, b) -> bool:
+    """Dataclass messages equal field by field, arrays bit for bit."""
+    if type(a) is not type(b):
+        return False
+    for name in a.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, dict) and isinstance(y, dict):
+            if x.keys() != y.keys() or not all(same_value(x[k], y[k]) for k in x):
+                return False
+        elif not same_value(x, y):
+            return False
+    return True
+
+
+def same_value(x, y) -> bool:
+    if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+        return isinstance(x, np.ndarray) and isinstance(y, np.ndarray) and x.dtype == y.dtype \
+            and np.array_equal(x, y)
+    return x == y
+
+
+def test_every_kind_has_a_message_class() -> None:
+    assert set(codec.MESSAGES) == set(codec.KINDS)
+    assert codec.VERSION == 2
+    assert set(_messages()) == set(codec.KINDS)
 
 
 @pytest.mark.parametrize("kind", codec.KINDS)
 def test_round_trip_of_every_kind(kind):
-    payload, sender = _messages()[kind]
+    message, sender = _messages()[kind]
+    payload = message.encode()
+    assert isinstance(payload, bytes)
+    raw = msgpack.unpackb(payload)
+    assert raw["v"] == 2 and raw["kind"] == kind and raw["from"] == sender and raw["step"] == 4
     allowed = frozenset({1}) if kind == "edge" else None
-    message = codec.decode(payload, kind, sender, SHAPES, allowed_senders=allowed)
-    assert message["kind"] == kind and message["from"] == sender and message["step"] == 4
+    shapes = None if kind == "run" else SHAPES
+    decoded = codec.decode(payload, kind, sender, shapes, allowed_senders=allowed)
+    assert type(decoded) is type(message) and decoded.kind == kind
+    assert same(decoded, message), (decoded, message)
 
 
 def test_round_trip_preserves_values_exactly():
     tau = RNG.normal(size=7)
-    payload = codec.encode("edge", 1, 9, round=2, tau=tau, eta=-tau, centre=0.1 + 0.2j)
+    payload = EdgeMessage(1, 9, 2, 5, 0.1 + 0.2j, {"tau": tau, "eta": -tau}).encode()
     message = codec.decode(payload, "edge", 1, SHAPES)
-    assert np.array_equal(message["tau"], tau) and np.array_equal(message["eta"], -tau)
-    assert message["centre"] == 0.1 + 0.2j and message["round"] == 2
+    assert np.array_equal(message.values["tau"], tau)
+    assert np.array_equal(message.values["eta"], -tau)
+    assert message.centre == 0.1 + 0.2j and message.round == 2 and message.life == 5
     estimate = RNG.normal(size=3) + 1j * RNG.normal(size=3)
-    state = codec.decode(
-        codec.encode("state", 0, 1, estimate=estimate, centre=0j, tau=None, counters={}),
-        "state", 0, SHAPES,
-    )
-    assert np.array_equal(state["estimate"], estimate) and state["tau"] is None
+    state = codec.decode(StateMessage(0, 1, estimate, 0j, None).encode(), "state", 0, SHAPES)
+    assert np.array_equal(state.estimate, estimate) and state.average is None
+    assert state.counters == {} and state.final is False
+    truth = codec.decode(TruthMessage(1, 0.1, np.zeros(4, complex), np.zeros(4),
+                                      np.zeros(4, complex)).encode(), "truth", "world", SHAPES)
+    assert truth.centralized is None and truth.input_sum is None
+
+
+def test_the_edge_fields_are_the_consensus_methods():
+    for method, fields in (("pi", {"tau": True, "eta": True}),
+                           ("ratio", {"sigma": True, "omega": False}),
+                           ("finite_time", {"x": True})):
+        spec = load_spec("fig2", [f"consensus.method={method}"])
+        shapes = codec.Shapes.of(spec)
+        assert dict(shapes.fields) == fields
+        assert (shapes.channels, shapes.basis, shapes.agents, shapes.filter_channels) == (
+            75, 10, 12, 75)
+        values = {name: (RNG.normal(size=75) if vector else 0.25)
+                  for name, vector in fields.items()}
+        payload = EdgeMessage(1, 0, 0, 1, 0j, values).encode()
+        decoded = codec.decode(payload, "edge", 1, shapes)
+        assert decoded.values.keys() == values.keys()
+        assert all(np.array_equal(decoded.values[k], values[k]) for k in values)
+        for name, vector in fields.items():
+            assert isinstance(decoded.values[name], np.ndarray if vector else float)
+        # a message of another method's fields is refused
+        other = EdgeMessage(1, 0, 0, 1, 0j, {"y": np.zeros(75)}).encode()
+        with pytest.raises(codec.WireError) as error:
+            codec.decode(other, "edge", 1, shapes)
+        assert error.value.reason == "field"
+    consensus_law = codec.Shapes.of(load_spec("fig2", ["formation.law=consensus"]))
+    assert consensus_law.channels == 77 and consensus_law.filter_channels == 75
+
+
+def test_the_run_message_carries_a_whole_description():
+    spec = load_spec("fig2", ["consensus.method=finite_time", "world.sigma=0.02",
+                              "faults.fixes={loss=0.1}"], seed=3)
+    decoded = codec.decode(RunMessage("0.1.0", spec.shared_dict()).encode(), "run", "world",
+                           None)
+    assert decoded.flowswarm == "0.1.0"
+    assert spec_from_dict(decoded.run).shared_dict() == spec.shared_dict()
+    bad = msgpack.packb({"v": 2, "kind": "run", "from": "world", "step": 0, "run": [1]})
+    with pytest.raises(codec.WireError) as error:
+        codec.decode(bad, "run", "world", None)
+    assert error.value.reason == "field"
+
+
+def _fix(**fields) -> bytes:
+    base = {"v": 2, "kind": "fix", "from": "world", "step": 4, "t": 0.4,
+            "position": [0.0, 1.0], "heading": 0.3}
+    base.update(fields)
+    return msgpack.packb({k: v for k, v in base.items() if v is not ...}, use_bin_type=True)
 
 
 def test_a_fix_says_whether_its_agent_restarted():
-    fix = codec.encode("fix", "world", 4, t=0.4, position=1j, heading=0.3)
-    assert codec.decode(fix, "fix", "world", SHAPES)["restarted"] is False  # optional
-    again = codec.encode("fix", "world", 4, t=0.4, position=1j, heading=0.3, restarted=True)
-    assert codec.decode(again, "fix", "world", SHAPES)["restarted"] is True
+    fix = FixMessage(4, 0.4, 1j, 0.3).encode()
+    assert codec.decode(fix, "fix", "world", SHAPES).restarted is False  # optional
+    again = FixMessage(4, 0.4, 1j, 0.3, restarted=True).encode()
+    assert codec.decode(again, "fix", "world", SHAPES).restarted is True
     for bad in (1, "yes", None):
-        payload = msgpack.packb({"v": 1, "kind": "fix", "from": "world", "step": 4, "t": 0.4,
-                                 "position": [0.0, 1.0], "heading": 0.3, "restarted": bad})
         with pytest.raises(codec.WireError) as error:
-            codec.decode(payload, "fix", "world", SHAPES)
+            codec.decode(_fix(restarted=bad), "fix", "world", SHAPES)
         assert error.value.reason == "field"
 
 
 def test_a_fix_names_the_agents_without_a_fix_this_step():
-    fix = codec.encode("fix", "world", 4, t=0.4, position=1j, heading=0.3)
-    assert codec.decode(fix, "fix", "world", SHAPES)["no_fix"] == frozenset()  # optional
-    some = codec.encode("fix", "world", 4, t=0.4, position=1j, heading=0.3, no_fix=[0, 3])
-    assert codec.decode(some, "fix", "world", SHAPES)["no_fix"] == {0, 3}
+    fix = FixMessage(4, 0.4, 1j, 0.3).encode()
+    assert codec.decode(fix, "fix", "world", SHAPES).no_fix == frozenset()  # optional
+    some = FixMessage(4, 0.4, 1j, 0.3, no_fix=frozenset({0, 3})).encode()
+    assert codec.decode(some, "fix", "world", SHAPES).no_fix == {0, 3}
     for bad in (3, [SHAPES.agents], [-1], [True], [0.0], list(range(SHAPES.agents)) + [0]):
-        payload = msgpack.packb({"v": 1, "kind": "fix", "from": "world", "step": 4, "t": 0.4,
-                                 "position": [0.0, 1.0], "heading": 0.3, "no_fix": bad})
         with pytest.raises(codec.WireError) as error:
-            codec.decode(payload, "fix", "world", SHAPES)
+            codec.decode(_fix(no_fix=bad), "fix", "world", SHAPES)
         assert error.value.reason == "field", bad
 
 
+def test_a_fix_carries_the_fix_before_and_the_flow_sensor():
+    decoded = codec.decode(_messages()["fix"][0].encode(), "fix", "world", SHAPES)
+    assert decoded.previous_position == 1.4 + 2.4j and decoded.previous_heading == 0.2
+    assert decoded.flow == 0.1 - 0.2j
+    plain = codec.decode(_fix(), "fix", "world", SHAPES)
+    assert plain.previous_position is None and plain.previous_heading is None
+    assert plain.flow is None
+    # a fix before without its heading is not a fix
+    with pytest.raises(codec.WireError) as error:
+        codec.decode(_fix(previous_position=[0.0, 0.5]), "fix", "world", SHAPES)
+    assert error.value.reason == "field"
+    with pytest.raises(codec.WireError) as error:
+        codec.decode(_fix(flow=[float("inf"), 0.0]), "fix", "world", SHAPES)
+    assert error.value.reason == "nonfinite"
+
+
 def _raw(**fields) -> bytes:
-    base = {"v": 1, "kind": "edge", "from": 1, "step": 4, "round": 0,
+    base = {"v": 2, "kind": "edge", "from": 1, "step": 4, "round": 0, "life": 1,
             "tau": codec.pack_array(np.zeros(7)), "eta": codec.pack_array(np.zeros(7)),
             "centre": [1.0, 2.0]}
     base.update(fields)
@@ -98,7 +201,8 @@ HOSTILE = {
     "garbage": (b"\xc1\xc1\xc1 not msgpack", "msgpack"),
     "truncated": (_raw()[:-5], "msgpack"),
     "not a map": (msgpack.packb([1, 2, 3]), "msgpack"),
-    "wrong version": (_raw(v=2), "version"),
+    "version 1": (_raw(v=1), "version"),
+    "version 3": (_raw(v=3), "version"),
     "missing version": (_raw(v=...), "version"),
     "wrong kind": (_raw(kind="cmd"), "kind"),
     "impersonation": (_raw(**{"from": 2}), "sender"),
@@ -106,6 +210,9 @@ HOSTILE = {
     "negative step": (_raw(step=-1), "field"),
     "float step": (_raw(step=1.5), "field"),
     "huge round": (_raw(round=10**6), "field"),
+    "missing life": (_raw(life=...), "field"),
+    "negative life": (_raw(life=-1), "field"),
+    "missing field": (_raw(eta=...), "field"),
     "wrong shape": (_raw(tau=_array(np.zeros(6))), "shape"),
     "2d shape": (_raw(tau=_array(np.zeros((7, 1)))), "shape"),
     "lying shape": (_raw(tau={"dtype": "<f8", "shape": [7], "data": b"\x00" * 8}), "shape"),
@@ -116,7 +223,9 @@ HOSTILE = {
     "huge value": (_raw(tau=_array(np.r_[1e300, np.zeros(6)])), "nonfinite"),
     "nan centre": (_raw(centre=[float("nan"), 0.0]), "nonfinite"),
     "centre not a pair": (_raw(centre=[1.0]), "field"),
+    "bool in centre": (_raw(centre=[True, 0.0]), "field"),
     "array not a map": (_raw(tau=[0.0] * 7), "field"),
+    "array with extra keys": (_raw(tau={**_array(np.zeros(7)), "x": 1}), "field"),
     "oversize": (b"\x00" * (codec.MAX_BYTES + 1), "oversize"),
 }
 
@@ -130,16 +239,48 @@ def test_hostile_input_is_rejected_with_its_reason(case):
     assert reason in codec.REASONS
 
 
+def test_a_peer_on_another_version_is_told_both_versions():
+    with pytest.raises(codec.WireError, match="version 1.*speaks 2"):
+        codec.decode(_raw(v=1), "edge", 1, SHAPES)
+
+
+@pytest.mark.parametrize(
+    ("kind", "sender", "fields", "reason"),
+    [
+        ("cmd", 2, {"u": float("nan")}, "nonfinite"),
+        ("cmd", 2, {"u": "left"}, "field"),
+        ("control", "world", {"command": "explode"}, "field"),
+        ("state", 3, {"estimate": _array(np.zeros(3)), "centre": [0.0, 0.0]}, "dtype"),
+        ("state", 3, {"estimate": _array(np.zeros(3, complex), "<c16"), "centre": [0.0, 0.0],
+                      "counters": {"sent": -1}}, "field"),
+        ("truth", "world", {"t": 0.1, "positions": _array(np.zeros(3, complex), "<c16"),
+                            "headings": _array(np.zeros(4)),
+                            "centres": _array(np.zeros(4, complex), "<c16")}, "shape"),
+        ("fix", "world", {"t": 0.1, "position": [2e6, 0.0], "heading": 0.0}, "nonfinite"),
+    ],
+)
+def test_other_kinds_refuse_bad_fields(kind, sender, fields, reason):
+    payload = msgpack.packb({"v": 2, "kind": kind, "from": sender, "step": 1, **fields},
+                            use_bin_type=True)
+    with pytest.raises(codec.WireError) as error:
+        codec.decode(payload, kind, sender, SHAPES)
+    assert error.value.reason == reason
+
+
 def test_sender_that_is_not_an_in_neighbour_is_rejected():
-    payload = codec.encode("edge", 3, 1, round=0, tau=np.zeros(7), eta=np.zeros(7), centre=0j)
+    payload = EdgeMessage(3, 1, 0, 1, 0j, {"tau": np.zeros(7), "eta": np.zeros(7)}).encode()
     with pytest.raises(codec.WireError) as error:
         codec.decode(payload, "edge", 3, SHAPES, allowed_senders=frozenset({1, 2}))
     assert error.value.reason == "not_neighbour"
+    # a command on another agent's key
+    with pytest.raises(codec.WireError) as error:
+        codec.decode(CommandMessage(2, 1, 0.1).encode(), "cmd", 3, SHAPES)
+    assert error.value.reason == "sender"
 
 
 def test_random_bytes_never_escape_as_anything_but_wire_error():
     rng = np.random.default_rng(7)
-    good = _messages()["edge"][0]
+    good = _messages()["edge"][0].encode()
     for trial in range(500):
         if trial % 2:
             payload = rng.bytes(int(rng.integers(0, 200)))
@@ -152,7 +293,11 @@ def test_random_bytes_never_escape_as_anything_but_wire_error():
             message = codec.decode(payload, "edge", 1, SHAPES)
         except codec.WireError:
             continue
-        assert np.all(np.isfinite(message["tau"])) and np.all(np.isfinite(message["eta"]))
+        assert np.all(np.isfinite(message.values["tau"]))
+        assert np.all(np.isfinite(message.values["eta"]))
+
+
+# ------------------------------------------------------------------ keys
 
 
 def test_keys_layout_and_parsing():
@@ -162,16 +307,53 @@ def test_keys_layout_and_parsing():
     assert keys.edge(2, 5) == "flowswarm/r1/edge/2/5"
     assert keys.state(1) == "flowswarm/r1/agent/1/state"
     assert keys.truth == "flowswarm/r1/world/truth"
-    assert keys.alive("agent", 4) == "flowswarm/r1/alive/agent/4"
+    assert keys.control == "flowswarm/r1/world/control"
+    assert keys.run == "flowswarm/r1/world/run"
+    assert keys.alive("agent", 4, 0x2A) == "flowswarm/r1/alive/agent/4/0000002a"
+    assert keys.alive("world", "w", 0xDEADBEEF) == "flowswarm/r1/alive/world/w/deadbeef"
     assert keys.parse(keys.edge(2, 5)) == ("edge", (2, 5))
     assert keys.parse(keys.command(7)) == ("cmd", (7,))
+    assert keys.parse(keys.state(7)) == ("state", (7,))
     assert keys.parse(keys.fix(0)) == ("fix", (0,))
+    assert keys.parse(keys.truth) == ("truth", ())
+    assert keys.parse(keys.control) == ("control", ())
+    assert keys.parse(keys.run) == ("run", ())
+    assert keys.parse(keys.alive("agent", 4, 0x2A)) == ("alive", (4, 0x2A))
     assert keys.parse("flowswarm/r1/edge/x/5") is None
     assert keys.parse("flowswarm/r2/edge/1/5") is None
     assert keys.parse("flowswarm/r1/edge/1/5/extra") is None
+    assert keys.parse("flowswarm/r1/alive/agent/4") is None  # a token without its life
+    assert keys.parse("flowswarm/r1/alive/agent/4/2a") is None  # life is 8 hex digits
+    assert keys.parse("flowswarm/r1/alive/agent/4/zzzzzzzz") is None
+
+
+def test_subscriber_patterns():
+    keys = Keys(default_prefix("r1"))
+    assert keys.all == "flowswarm/r1/**"
+    assert keys.all_commands == "flowswarm/r1/agent/*/cmd"
+    assert keys.all_states == "flowswarm/r1/agent/*/state"
+    assert keys.edges_to(3) == "flowswarm/r1/edge/*/3"
+    assert keys.alive_role("agent") == "flowswarm/r1/alive/agent/*/*"
+    assert keys.alive_index_pattern("agent", 2) == "flowswarm/r1/alive/agent/2/*"
+
+
+def test_liveliness_tokens_tell_lives_apart():
+    keys = Keys(default_prefix("r1"))
+    tokens = [keys.alive("agent", 1, 7), keys.alive("agent", 1, 9), keys.alive("agent", 2, 7),
+              keys.edge(1, 2), "flowswarm/other/alive/agent/3/00000001"]
+    assert keys.alive_lives(tokens) == {1: {7, 9}, 2: {7}}
+    assert keys.alive_indices(tokens) == {1, 2}
+    assert keys.alive_index(tokens[0]) == 1
+    assert keys.alive_index(keys.edge(1, 2)) is None
 
 
 @pytest.mark.parametrize("run_id", ["", "a/b", "x*", "a" * 65, "sp ace"])
 def test_bad_run_ids_are_refused(run_id):
     with pytest.raises(ConfigError):
         default_prefix(run_id)
+
+
+@pytest.mark.parametrize("prefix", ["a//b", "a/*", "a/**", "/a", "a/", "a b"])
+def test_bad_prefixes_are_refused(prefix):
+    with pytest.raises(ConfigError, match="prefix"):
+        Keys(prefix)

@@ -144,3 +144,63 @@ def test_determinism() -> None:
 def test_bad_dt() -> None:
     with pytest.raises(ConfigError):
         step_vehicles(np.array([0j]), np.array([0.0]), 0.0, 0.0, ZERO)
+
+
+def test_initial_conditions_draw_order() -> None:
+    # disc: one rng.random((3, n)) call
+    w = np.random.default_rng(8).random((3, 6))
+    r, theta = initial_conditions(6, np.random.default_rng(8), 5 + 5j, 2.0, shape="disc")
+    np.testing.assert_allclose(r, 5 + 5j + 2.0 * np.sqrt(w[0]) * np.exp(2j * np.pi * w[1]),
+                               rtol=1e-15)
+    np.testing.assert_allclose(theta, 2 * np.pi * w[2], rtol=1e-15)
+    # gaussian: one standard_normal((2, n)) call, then one random(n) call
+    rng = np.random.default_rng(9)
+    offsets, w = rng.standard_normal((2, 6)), rng.random(6)
+    r, theta = initial_conditions(6, np.random.default_rng(9), 5 + 5j, 0.5, shape="gaussian")
+    np.testing.assert_allclose(r, 5 + 5j + 0.5 * (offsets[0] + 1j * offsets[1]), rtol=1e-15)
+    np.testing.assert_allclose(theta, 2 * np.pi * w, rtol=1e-15)
+
+
+def test_gaussian_start_statistics_and_bounds() -> None:
+    r, theta = initial_conditions(20000, np.random.default_rng(10), 5 + 4j, spread=1.5,
+                                  shape="gaussian")
+    assert abs(r.real.mean() - 5) < 0.05 and abs(r.imag.mean() - 4) < 0.05
+    assert abs(r.real.std() / 1.5 - 1) < 0.03 and abs(r.imag.std() / 1.5 - 1) < 0.03
+    assert np.all((theta >= 0) & (theta < 2 * np.pi))
+    # clipped into the domain [0, X] x [0, Y]: the points outside land on its edges
+    wide, _ = initial_conditions(2000, np.random.default_rng(10), 5 + 4j, spread=6.0,
+                                 shape="gaussian", bounds=(10.0, 8.0))
+    assert wide.real.min() == 0.0 and wide.real.max() == 10.0
+    assert wide.imag.min() == 0.0 and wide.imag.max() == 8.0
+    inside, _ = initial_conditions(2000, np.random.default_rng(10), 5 + 4j, spread=6.0,
+                                   shape="gaussian")
+    assert inside.real.min() < 0  # without bounds nothing is clipped
+    np.testing.assert_array_equal(np.clip(inside.real, 0, 10), wide.real)
+
+
+def test_initial_conditions_refusals() -> None:
+    rng = np.random.default_rng(0)
+    with pytest.raises(ConfigError, match="'gaussian' or 'disc'"):
+        initial_conditions(3, rng, 5 + 5j, 1.0, shape="ring")
+    for n in (0, -1, 2.0, True):
+        with pytest.raises(ConfigError, match="number of agents"):
+            initial_conditions(n, rng, 5 + 5j)
+    for spread in (-1.0, float("nan"), "wide"):
+        with pytest.raises(ConfigError, match="spread"):
+            initial_conditions(3, rng, 5 + 5j, spread)
+
+
+def test_gps_noise_per_vehicle() -> None:
+    sigma = np.array([0.0, 0.01, 0.1])
+    r = np.full((4000, 3), 5 + 5j)
+    g = measure_positions(r, sigma, np.random.default_rng(12)) - r
+    assert np.all(g[:, 0] == 0)  # a perfect GPS
+    for k in (1, 2):
+        assert abs(g[:, k].real.std() / sigma[k] - 1) < 0.05
+        assert abs(g[:, k].imag.std() / sigma[k] - 1) < 0.05
+    # one draw for all, whatever sigma: the stream does not depend on it
+    one = measure_positions(r, 0.01, np.random.default_rng(12)) - r
+    np.testing.assert_allclose(g[:, 1], one[:, 1], rtol=1e-14)
+    for bad in (np.array([0.01, -0.01, 0.0]), np.array([np.nan, 0, 0]), "0.01", None):
+        with pytest.raises(ConfigError):
+            measure_positions(r, bad, np.random.default_rng(0))

@@ -9,6 +9,7 @@ import pytest
 
 from agent.basis import CosineBasis
 from agent.errors import ConfigError, FlowTooStrongError
+from agent.spec import load_spec
 from simworld.flowfields import (
     LAMB_OSEEN_PEAK_RADIUS,
     BasisFlow,
@@ -25,6 +26,7 @@ from simworld.flowfields import (
     random_fourier_flow,
     scaled,
 )
+from simworld.truth import build_flow as flow_of_spec
 
 X = Y = 10.0
 
@@ -244,3 +246,36 @@ def test_build_flow_checks_strength() -> None:
         build_flow({"kind": "fourier", "max_speed": 1.2}, None, X, Y, np.random.default_rng(0))
     with pytest.raises(ConfigError, match="needs a basis"):
         build_flow({"kind": "basis"}, None, X, Y, np.random.default_rng(0))
+
+
+# ------------------------------------------------------------------ from a run description
+
+
+def test_the_runs_flow_from_its_description() -> None:
+    fig2 = load_spec("fig2")
+    flow = flow_of_spec(fig2)
+    assert isinstance(flow, BasisFlow) and flow.in_span
+    assert flow.coefficients.shape == (fig2.basis.size,)
+    assert abs(max_speed_on_domain(flow, X, Y) - 0.5) < 1e-3
+    # the flow stream of the run seed: the same seed, the same flow
+    np.testing.assert_array_equal(flow_of_spec(load_spec("fig2")).coefficients,
+                                  flow.coefficients)
+    other = flow_of_spec(load_spec("fig2", seed=1))
+    assert not np.array_equal(other.coefficients, flow.coefficients)
+    fig3 = flow_of_spec(load_spec("fig3"))
+    assert isinstance(fig3, FourierFlow) and not fig3.in_span
+    uniform = flow_of_spec(load_spec("fig2", ["flow.kind=uniform", "flow.value=[0.2, 0.1]"]))
+    assert uniform.velocity(1 + 1j) == 0.2 + 0.1j
+    # a domain of its own size
+    wide = load_spec("fig2", ["domain.width=20.0", "flow.kind=double_gyre",
+                              "flow.max_speed=0.4"])
+    assert abs(max_speed_on_domain(flow_of_spec(wide), 20.0, Y) - 0.4) < 1e-3
+
+
+def test_the_runs_flow_is_checked() -> None:
+    with pytest.raises(FlowTooStrongError):
+        flow_of_spec(load_spec("fig2", ["flow.max_speed=1.2"]))
+    with pytest.raises(ConfigError, match="maxspeed"):
+        flow_of_spec(load_spec("fig2", ["flow.maxspeed=0.5"]))
+    with pytest.raises(ConfigError, match="unknown flow kind 'vortex'"):
+        flow_of_spec(load_spec("fig2", ["flow.kind=vortex"]))

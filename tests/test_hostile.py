@@ -11,13 +11,19 @@ import time
 
 import msgpack
 import numpy as np
+import pytest
 
-from agent import codec
+from agent.codec import CommandMessage, EdgeMessage, FixMessage, _pack
 from agent.keys import Keys
-from agent.plan import plan_swarm
-from agent.runconfig import load
+from agent.spec import load_spec
 from agent.transport import Endpoints, open_session
 from tests.helpers import environment, finish_alongside, flowswarm, free_port
+
+pytestmark = [pytest.mark.processes, pytest.mark.slow]
+
+
+def _edge(sender: int, step: int, tau: np.ndarray, eta: np.ndarray) -> bytes:
+    return EdgeMessage(sender, step, 0, 1, 0j, {"tau": tau, "eta": eta}).encode()
 
 
 def _attacks(keys: Keys, channels: int) -> list[tuple[str, bytes]]:
@@ -27,28 +33,20 @@ def _attacks(keys: Keys, channels: int) -> list[tuple[str, bytes]]:
     return [
         (keys.edge(0, 1), b"\x00garbage\xff"),                                  # msgpack
         (keys.edge(0, 1), msgpack.packb({"v": 99, "kind": "edge"})),             # version
-        (keys.edge(0, 1), codec.encode("edge", 2, 5, round=0, tau=zeros, eta=zeros,
-                                       centre=0j)),                              # sender
-        (keys.edge(3, 1), codec.encode("edge", 3, 5, round=0, tau=zeros, eta=zeros,
-                                       centre=0j)),                              # not_neighbour
-        (keys.edge(0, 1), codec.encode("edge", 0, 5, round=0, tau=nan, eta=zeros,
-                                       centre=0j)),                              # nonfinite
-        (keys.edge(0, 1), codec.encode("edge", 0, 5, round=0, tau=zeros + 1e300,
-                                       eta=zeros, centre=0j)),                   # nonfinite
-        (keys.edge(0, 1), codec.encode("edge", 0, 5, round=0, tau=np.zeros(3), eta=zeros,
-                                       centre=0j)),                              # shape
-        (keys.edge(0, 1), codec.encode("edge", 0, 0, round=0, tau=zeros, eta=zeros,
-                                       centre=0j)),                              # replay
-        (keys.fix(2), codec.encode("fix", "world", 10**9, t=1.0, position=float("nan"),
-                                   heading=0.0)),                                # fix NaN
-        (keys.command(4), codec.encode("cmd", 4, 10**9, u=float("inf"))),         # cmd inf
-        (keys.command(4), codec.encode("cmd", 5, 3, u=0.0)),                     # sender
-        (keys.control, codec.encode("control", "world", 0, command="selfdestruct")),  # field
-        (keys.edge(0, 1), codec.encode("edge", 0, 10**6, round=0, tau=zeros, eta=zeros,
-                                       centre=0j)),                              # future
-        (keys.fix(2), codec.encode("fix", "world", 10**6, t=1.0, position=5 + 5j,
-                                   heading=0.0)),                                # future
-        (keys.command(4), codec.encode("cmd", 4, 10**6, u=0.3)),                 # future
+        (keys.edge(0, 1), _edge(2, 5, zeros, zeros)),                            # sender
+        (keys.edge(3, 1), _edge(3, 5, zeros, zeros)),                            # not_neighbour
+        (keys.edge(0, 1), _edge(0, 5, nan, zeros)),                              # nonfinite
+        (keys.edge(0, 1), _edge(0, 5, zeros + 1e300, zeros)),                    # nonfinite
+        (keys.edge(0, 1), _edge(0, 5, np.zeros(3), zeros)),                      # shape
+        (keys.edge(0, 1), _edge(0, 0, zeros, zeros)),                            # replay
+        (keys.fix(2), _pack("fix", "world", 10**9, {"t": 1.0, "position": [np.nan, 0.0],
+                                                    "heading": 0.0})),           # fix NaN
+        (keys.command(4), _pack("cmd", 4, 10**9, {"u": float("inf")})),          # cmd inf
+        (keys.command(4), CommandMessage(5, 3, 0.0).encode()),                  # sender
+        (keys.control, _pack("control", "world", 0, {"command": "selfdestruct"})),  # field
+        (keys.edge(0, 1), _edge(0, 10**6, zeros, zeros)),                        # future
+        (keys.fix(2), FixMessage(10**6, 1.0, 5 + 5j, 0.0).encode()),             # future
+        (keys.command(4), CommandMessage(4, 10**6, 0.3).encode()),               # future
     ]
 
 
@@ -58,8 +56,8 @@ def test_hostile_peer_cannot_crash_hang_or_poison_the_swarm(tmp_path):
     listen = f"tcp/127.0.0.1:{port}"
     args = ["--agents", "6", "--duration", "10", "--set", "topology.offsets=[-1, 1]",
             "--set", f"runtime.run_id={run_id}"]
-    config = load("fig2", [a for a in args[4:] if a != "--set"], agents=6, duration=10.0)
-    channels = plan_swarm(config).params.channels
+    spec = load_spec("fig2", [a for a in args[4:] if a != "--set"], agents=6, duration=10.0)
+    channels = spec.channels
     keys = Keys(f"flowswarm/{run_id}")
     process = subprocess.Popen(
         flowswarm("demo", "--rerun", "off", "--quiet", "--listen", listen,

@@ -8,6 +8,7 @@ import pytest
 from agent.basis import CosineBasis
 from agent.errors import EstimateError, ShapeError
 from agent.information import (
+    CentralizedFilter,
     ChannelLayout,
     accumulate,
     measurement_channels,
@@ -17,6 +18,7 @@ from agent.information import (
     split_channels,
     unpack_upper,
 )
+from agent.spec import load_spec
 
 BASIS = CosineBasis(2, 5)
 
@@ -108,21 +110,34 @@ def test_measurement_channels_equal_outer_product_over_r() -> None:
 
 
 def test_prior() -> None:
-    info, vec = prior(4, 1e-3, (3,))
+    # the information of a coefficient of prior standard deviation 0.1 is 1 / 0.1^2
+    info, vec = prior(4, 100.0, (3,))
     assert info.shape == (3, 4, 4) and vec.shape == (3, 4)
-    np.testing.assert_array_equal(info[2], 1e-3 * np.eye(4))
+    np.testing.assert_array_equal(info[2], 100.0 * np.eye(4))
     np.testing.assert_array_equal(vec, 0)
     assert np.iscomplexobj(vec)
     info[0, 0, 0] = 5.0  # a writable copy, not a broadcast view
-    assert info[1, 0, 0] == 1e-3
+    assert info[1, 0, 0] == 100.0
+    # no leading axes: one filter
+    single, vector = prior(2, 4.0)
+    assert single.shape == (2, 2) and vector.shape == (2,)
+
+
+def test_prior_information_of_a_run_is_one_over_prior_sd_squared() -> None:
+    spec = load_spec("fig2", ["estimator.prior_sd=0.5"])
+    assert spec.prior_information == pytest.approx(4.0, rel=1e-15)
+    info, _ = prior(spec.basis.size, spec.prior_information)
+    # the prior covariance of every coefficient is prior_sd^2
+    np.testing.assert_allclose(np.linalg.inv(info), 0.25 * np.eye(10), rtol=1e-14)
 
 
 # ------------------------------------------------------------------ filter
 
 
-def run_filter(psi: np.ndarray, ftilde: np.ndarray, variance: float, eps: float) -> np.ndarray:
+def run_filter(psi: np.ndarray, ftilde: np.ndarray, variance: float,
+               prior_information: float) -> np.ndarray:
     layout = ChannelLayout(psi.shape[-1])
-    info, vec = prior(layout.size, eps)
+    info, vec = prior(layout.size, prior_information)
     for k in range(len(ftilde)):
         matrix, y = split_channels(measurement_channels(psi[k], ftilde[k], variance), layout)
         info, vec = accumulate(info, vec, matrix, y)
@@ -133,10 +148,10 @@ def run_filter(psi: np.ndarray, ftilde: np.ndarray, variance: float, eps: float)
 def test_filter_equals_regularized_least_squares(count: int) -> None:
     rng = np.random.default_rng(3)
     psi, ftilde, _ = measurements(rng, count)
-    variance, eps = 0.25, 1e-3
-    estimate = run_filter(psi, ftilde, variance, eps)
+    variance, prior_information = 0.25, 1e-3
+    estimate = run_filter(psi, ftilde, variance, prior_information)
     size = BASIS.size
-    a_matrix = np.vstack([psi / np.sqrt(variance), np.sqrt(eps) * np.eye(size)])
+    a_matrix = np.vstack([psi / np.sqrt(variance), np.sqrt(prior_information) * np.eye(size)])
     for part, observed in ((estimate.real, ftilde.real), (estimate.imag, ftilde.imag)):
         rhs = np.concatenate([observed / np.sqrt(variance), np.zeros(size)])
         expected, *_ = np.linalg.lstsq(a_matrix, rhs, rcond=None)
@@ -161,12 +176,12 @@ def test_information_form_equals_sequential_kalman() -> None:
     """
     rng = np.random.default_rng(5)
     psi, ftilde, _ = measurements(rng, 25)
-    variance, eps = 0.5, 1e-2
+    variance, prior_information = 0.5, 1e-2
     size = BASIS.size
     layout = ChannelLayout(size)
     x = np.zeros(size, dtype=complex)
-    P = np.eye(size) / eps
-    info, vec = prior(size, eps)
+    P = np.eye(size) / prior_information  # prior covariance prior_sd^2 Id
+    info, vec = prior(size, prior_information)
     for k in range(len(ftilde)):
         H = psi[k][None, :]
         S = (H @ P @ H.T)[0, 0] + variance
@@ -228,3 +243,56 @@ def test_batched_channels_equal_per_agent_bit_for_bit() -> None:
     for k in range(12):
         np.testing.assert_array_equal(batched[k], measurement_channels(psi[k], ftilde[k], 0.2))
 
+
+
+def test_per_agent_variance_weighs_each_measurement() -> None:
+    rng = np.random.default_rng(9)
+    psi, ftilde, _ = measurements(rng, 5)
+    variance = np.array([0.1, 0.2, 0.4, 0.8, 1.6])
+    batched = measurement_channels(psi, ftilde, variance)
+    for k in range(5):
+        np.testing.assert_array_equal(batched[k],
+                                      measurement_channels(psi[k], ftilde[k], variance[k]))
+    # twice the variance, half the information
+    np.testing.assert_allclose(batched[1], 0.5 * measurement_channels(psi[1], ftilde[1], 0.1),
+                               rtol=1e-14)
+
+
+# ------------------------------------------------------------------ centralized filter
+
+
+def test_centralized_filter_sums_every_agents_input() -> None:
+    rng = np.random.default_rng(10)
+    layout = ChannelLayout(BASIS.size)
+    start = CentralizedFilter.start(layout, 100.0)
+    np.testing.assert_array_equal(start.information, 100.0 * np.eye(10))
+    np.testing.assert_array_equal(start.estimate, 0)
+    info, vec = prior(10, 100.0)
+    current = start
+    for _ in range(4):
+        psi, ftilde, _ = measurements(rng, 6)
+        inputs = measurement_channels(psi, ftilde, 0.3)
+        before = current
+        current = current.update(inputs)
+        for k in range(6):
+            matrix, y = split_channels(inputs[k], layout)
+            info, vec = accumulate(info, vec, matrix, y)
+        np.testing.assert_allclose(current.information, info, rtol=1e-13)
+        np.testing.assert_allclose(current.vector, vec, rtol=1e-13)
+        np.testing.assert_allclose(current.estimate, solve(info, vec), rtol=1e-10)
+        assert before is not current and not np.array_equal(before.information, info)
+    # pure: the start is untouched
+    np.testing.assert_array_equal(start.information, 100.0 * np.eye(10))
+
+
+def test_centralized_filter_ignores_channels_past_the_filters() -> None:
+    """With the consensus formation law the inputs carry the circle centre too."""
+    rng = np.random.default_rng(11)
+    layout = ChannelLayout(BASIS.size)
+    psi, ftilde, _ = measurements(rng, 3)
+    inputs = measurement_channels(psi, ftilde, 0.3)
+    wider = np.concatenate([inputs, rng.normal(size=(3, 2))], axis=1)
+    a = CentralizedFilter.start(layout, 1.0).update(inputs)
+    b = CentralizedFilter.start(layout, 1.0).update(wider)
+    np.testing.assert_array_equal(a.information, b.information)
+    np.testing.assert_array_equal(a.estimate, b.estimate)

@@ -165,3 +165,22 @@ def test_measurement_variance_formula_and_monte_carlo() -> None:
     assert np.var(error.real) == pytest.approx(R, rel=0.03)
     assert np.var(error.imag) == pytest.approx(R, rel=0.03)
     assert abs(np.mean(error)) < 5 * np.sqrt(R / count)
+
+
+def test_per_agent_elapsed_time_and_variance() -> None:
+    """A step's measurements may span different times per agent (a missed fix), and
+    each vehicle has its own GPS noise (``world.sigma`` per agent)."""
+    r0, th0 = start(count=3, seed=2)
+    elapsed = np.array([0.1, 0.2, 0.3])
+    r1, th1 = np.empty(3, complex), np.empty(3)
+    for k in range(3):
+        r1[k], th1[k] = (v[0] for v in step_vehicles(r0[k:k + 1], th0[k:k + 1], 0.8,
+                                                     float(elapsed[k]), UNIFORM))
+    ftilde, where = flow_measurement(r0, r1, th0, th1, elapsed, "exact")
+    np.testing.assert_allclose(ftilde, UNIFORM.value, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(where, 0.5 * (r0 + r1))
+    sigma = np.array([0.01, 0.02, 0.04])
+    np.testing.assert_allclose(measurement_variance(sigma, 0.1), 2 * sigma**2 / 0.01,
+                               rtol=1e-14)
+    for k in range(3):
+        assert measurement_variance(sigma, 0.1)[k] == measurement_variance(float(sigma[k]), 0.1)

@@ -1,26 +1,34 @@
 """Realtime agents that cannot keep up: newest fix, folded measurements, cut rounds.
 
 The pure parts (``interval_information``, ``begin_step``'s ``extra``) are checked
-against the step functions themselves; the agent's bookkeeping on a real
-``AgentNode`` fed with real codec payloads; the whole on real processes at a
-speed no machine keeps up with.
+against the step functions themselves; the agent's bookkeeping on the real
+:class:`agent.node.FixIntake` and :class:`agent.zenoh_exchange.ZenohExchange`
+(over a real Zenoh session) fed with real codec payloads; the whole on real
+processes at a speed no machine keeps up with.
 """
 
 from __future__ import annotations
 
 import json
 import subprocess
+from collections import Counter
 
 import numpy as np
 import pytest
 
 from agent import codec
+from agent.codec import EdgeMessage, FixMessage
+from agent.consensus import RatioConsensus
 from agent.errors import ShapeError
+from agent.exchange import Received
 from agent.keys import Keys, default_prefix
-from agent.node import AgentNode
-from agent.plan import plan_swarm
-from agent.runconfig import load
-from agent.step import begin_step, initial_state, interval_information, ratio_take_round
+from agent.node import FixIntake, folded_information
+from agent.peer import Peer
+from agent.spec import load_spec
+from agent.step import Fix, begin_step, initial_state, interval_information
+from agent.transport import Endpoints, open_session
+from agent.zenoh_exchange import ZenohExchange
+from simworld.summary_text import behind_line
 from tests.helpers import environment, flowswarm
 
 RNG = np.random.default_rng(7)
@@ -35,157 +43,186 @@ def _fixes(count: int) -> tuple[np.ndarray, np.ndarray]:
     return positions, headings
 
 
+def _one(position, heading) -> Fix:
+    return Fix(np.atleast_1d(position), np.atleast_1d(heading))
+
+
 @pytest.mark.parametrize("measurement", ["exact", "paper"])
 def test_interval_information_is_the_sum_of_single_steps(measurement):
-    config = load("fig2", overrides=[f"estimator.measurement={measurement}"])
-    params = plan_swarm(config).params
+    spec = load_spec("fig2", [f"estimator.measurement={measurement}"])
     positions, headings = _fixes(5)
-    expected = np.zeros(params.layout.channels)
-    state = initial_state(params, 1)
-    state = begin_step(params, state, 0, positions[:1], headings[:1])
+    expected = np.zeros(spec.layout.channels)
+    state = initial_state(spec, [0], slots=4)
+    state = begin_step(spec, state, 0, _one(positions[0], headings[0]))
     for step in range(1, 6):
-        state = begin_step(params, state, step, positions[step:step + 1],
-                           headings[step:step + 1])
-        expected += state.tau0[0, :params.layout.channels]
-    folded = interval_information(params, positions[:-1], positions[1:], headings[:-1],
-                                  headings[1:])
+        state = begin_step(spec, state, step, _one(positions[step], headings[step]))
+        expected += state.tau0[0]
+    folded = interval_information(spec, positions[:-1], positions[1:], headings[:-1],
+                                  headings[1:], float(state.variance[0]))
     np.testing.assert_allclose(folded, expected, rtol=1e-12)
     assert np.any(folded != 0)
 
 
 def test_interval_information_of_nothing_is_zero_and_shapes_are_checked():
-    params = plan_swarm(load("fig2")).params
+    spec = load_spec("fig2")
     empty = np.zeros(0)
-    assert not np.any(interval_information(params, empty, empty, empty, empty))
+    assert not np.any(interval_information(spec, empty, empty, empty, empty, 1.0))
     with pytest.raises(ShapeError, match=r"expected shape \(2,\), got \(3,\)"):
-        interval_information(params, np.zeros(2), np.zeros(3), np.zeros(2), np.zeros(2))
+        interval_information(spec, np.zeros(2), np.zeros(3), np.zeros(2), np.zeros(2), 1.0)
 
 
 def test_begin_step_adds_extra_information_to_the_input():
-    params = plan_swarm(load("fig2")).params
+    spec = load_spec("fig2")
     positions, headings = _fixes(1)
-    state = begin_step(params, initial_state(params, 1), 0, positions[:1], headings[:1])
-    extra = RNG.normal(size=(1, params.layout.channels))
-    plain = begin_step(params, state, 1, positions[1:], headings[1:])
-    folded = begin_step(params, state, 1, positions[1:], headings[1:], extra=extra)
+    state = begin_step(spec, initial_state(spec, [0], 4), 0, _one(positions[0], headings[0]))
+    extra = RNG.normal(size=(1, spec.layout.channels))
+    plain = begin_step(spec, state, 1, _one(positions[1], headings[1]))
+    folded = begin_step(spec, state, 1, _one(positions[1], headings[1]), extra=extra)
     np.testing.assert_array_equal(folded.tau0, plain.tau0 + extra)
     with pytest.raises(ShapeError, match="extra information"):
-        begin_step(params, state, 1, positions[1:], headings[1:], extra=extra[:, :3])
+        begin_step(spec, state, 1, _one(positions[1], headings[1]), extra=extra[:, :3])
 
 
-def _node(*overrides: str) -> AgentNode:
-    config = load("fig2", overrides=list(overrides))
-    return AgentNode(config, plan_swarm(config), 0, Keys(default_prefix("test")))
+def _fix(step: int, positions, headings, **fields) -> FixMessage:
+    return FixMessage(step, 0.1 * step, complex(positions[step]), float(headings[step]),
+                      complex(positions[step - 1]), float(headings[step - 1]), **fields)
 
 
 def test_agent_steps_on_the_newest_fix_and_folds_the_ones_it_skipped():
-    node = _node()
+    spec = load_spec("fig2")
+    counters: Counter = Counter()
+    rejected: list[str] = []
+    intake = FixIntake(0, spec.steps, counters)
     positions, headings = _fixes(5)
+    shapes = codec.Shapes.of(spec)
     # out of order, and one duplicate: what a late agent may find in its inbox
     for step in (3, 1, 5, 2, 4, 4):
-        node.handle(node.keys.fix(0), codec.encode(
-            "fix", "world", step, t=0.1 * step, position=complex(positions[step]),
-            heading=float(headings[step]), previous_position=complex(positions[step - 1]),
-            previous_heading=float(headings[step - 1]),
-        ), current_step=0)
-    fix, skipped = node.take_fixes()
-    assert fix["step"] == 5
-    assert [f["step"] for f in skipped] == [1, 2, 3, 4]
-    assert not node.fixes
-    folded = node.skipped_information(skipped)
-    expected = interval_information(node.plan.params, positions[:4], positions[1:5],
-                                    headings[:4], headings[1:5])
+        message = codec.decode(_fix(step, positions, headings).encode(), "fix", "world", shapes)
+        intake.on_fix(message, (0,), lambda reason, detail: rejected.append(reason))
+    fix, skipped = intake.take()
+    assert fix.step == 5
+    assert [f.step for f in skipped] == [1, 2, 3, 4]
+    assert not intake.pending
+    state = initial_state(spec, [0], 4)
+    folded = folded_information(spec, state, skipped)
+    expected = interval_information(spec, positions[:4], positions[1:5], headings[:4],
+                                    headings[1:5], float(state.variance[0]))
     np.testing.assert_allclose(folded[0], expected, rtol=1e-12)
-    assert node.counters["intervals_folded"] == 4
     # a fix at or before the step already taken is stale, not stepped on again
-    node.handle(node.keys.fix(0), codec.encode(
-        "fix", "world", 5, t=0.5, position=1j, heading=0.0, previous_position=None,
-        previous_heading=None), current_step=5)
-    assert not node.fixes and node.counters["rejected_stale"] == 1
+    intake.on_fix(_fix(5, positions, headings), (0,),
+                  lambda reason, detail: rejected.append(reason))
+    assert not intake.pending and rejected == ["stale"]
+    intake.on_fix(_fix(4, positions, headings), (1,),
+                  lambda reason, detail: rejected.append(reason))
+    assert rejected == ["stale", "not_for_me"]
 
 
-def _edge(sender: int, step: int, rnd: int, total: float, weight: float, channels: int) -> bytes:
-    return codec.encode("edge", sender, step, round=rnd, tau=np.full(channels, total),
-                        weight=weight, centre=0j, life=1)
-
-
-def test_ratio_consensus_never_takes_an_older_running_sum():
-    """A neighbour that ran ahead: its newer sum is taken first, and its older message of
-    a later round, arriving after, must not take mass away (a negative weight)."""
-    node = _node("consensus.method=ratio")
-    params = node.plan.params
-    channels = params.channels
-    neighbour = node.in_neighbours[0]
-    slot = node.in_neighbours.index(neighbour)
-    key = node.keys.edge(neighbour, 0)
-    state = initial_state(params, 1, slots=len(node.in_neighbours))
-    state = begin_step(params, state, 0, np.array([1 + 1j]), np.array([0.1]))
-    node.handle(key, _edge(neighbour, 0, 2, total=3.0, weight=0.6, channels=channels), 0)
-    state, incoming, weights = node.running_sums(0, 0, state)
-    assert weights[0, slot] == pytest.approx(0.6)
-    state = ratio_take_round(params, state, incoming, weights, node.out_degree)
-    node.handle(key, _edge(neighbour, 0, 1, total=2.0, weight=0.4, channels=channels), 0)
-    state, incoming, weights = node.running_sums(0, 1, state)
-    assert weights[0, slot] == pytest.approx(0.6)  # the sum already taken, not 0.4
-    assert np.all(incoming[0, slot] == 3.0)
-    assert node.counters["older_sum_ignored"] == 1
-    state = ratio_take_round(params, state, incoming, weights, node.out_degree)
-    assert state.z[0] > 0
-
-
-@pytest.mark.parametrize("restarted", [False, True])
-def test_only_a_restarted_agent_gives_up_what_its_neighbours_gave(restarted):
+def test_only_a_restarted_agent_gives_up_what_its_neighbours_gave():
     """Ratio consensus: an original member whose first fixes were lost takes its
-    neighbours' running sums in full (that mass is its own; dropping it lost up to
-    three quarters of the swarm's weight); a restarted process, which the world's
-    fix marks, takes them as its baseline (what they gave its previous life died
-    with it)."""
-    node = _node("consensus.method=ratio")
-    params = node.plan.params
-    neighbour = node.in_neighbours[0]
-    slot = node.in_neighbours.index(neighbour)
-    positions, headings = _fixes(4)
-    node.handle(node.keys.fix(0), codec.encode(
-        "fix", "world", 3, t=0.3, position=complex(positions[3]), heading=float(headings[3]),
-        previous_position=complex(positions[2]), previous_heading=float(headings[2]),
-        restarted=restarted,
-    ), current_step=-1)
-    fix, _ = node.take_fixes()
-    node.start(fix)
-    assert node.new_life is restarted
-    state = initial_state(params, 1, slots=len(node.in_neighbours))
-    state = begin_step(params, state, 3, positions[3:4], headings[3:4])
-    key = node.keys.edge(neighbour, 0)
-    node.handle(key, _edge(neighbour, 3, 0, total=5.0, weight=0.8,
-                           channels=params.channels), 3)
-    state, incoming, weights = node.running_sums(3, 0, state)
-    taken = weights[0, slot] - state.received_weight[0, slot]
-    assert taken == pytest.approx(0.0 if restarted else 0.8)
+    neighbours' running sums in full (that mass is its own); a restarted process, which
+    the world's fix marks, takes them as its baseline (what they gave its previous life
+    died with it)."""
+    method = RatioConsensus(rounds=10)
+    for new_life, expected in ((False, 0.8), (True, 0.0)):
+        state = method.initial(1, 2, 3)
+        state = method.begin(state, np.ones((1, 3)), np.array([True]))
+        state = type(state)(**{**state.__dict__, "new_life": np.array([new_life])})
+        state, _ = method.send(state, 0, np.array([2.0]))
+        first = np.array([[True, False]])
+        received = Received(
+            values={"sigma": np.array([[[5.0] * 3, [0.0] * 3]]),
+                    "omega": np.array([[0.8, 0.0]])},
+            arrived=first, first=first, restarted=np.zeros((1, 2), bool),
+            in_degree=np.array([2.0]), out_degree=np.array([2.0]))
+        after = method.take(state, 0, received)
+        assert after.z[0] - state.z[0] / 3 == pytest.approx(expected)
 
 
-def test_a_neighbour_without_a_fix_is_not_waited_for_that_step_only():
-    node = _node()
-    neighbour = node.in_neighbours[0]
-    node.inbox.alive = lambda: {node.keys.alive("agent", k) for k in node.in_neighbours}
-    node.heard_step = {k: 4 for k in node.in_neighbours}  # all in step at step 4
-    positions, headings = _fixes(6)
-
-    def take(step: int, no_fix: list[int]) -> None:
-        node.handle(node.keys.fix(0), codec.encode(
-            "fix", "world", step, t=0.1 * step, position=complex(positions[step]),
-            heading=float(headings[step]), previous_position=complex(positions[step - 1]),
-            previous_heading=float(headings[step - 1]), no_fix=no_fix,
-        ), current_step=step - 1)
-        node.take_fixes()
-
-    take(5, [neighbour, 0])  # the list may name anyone, this agent too
-    assert node.awaited(5) == set(node.in_neighbours) - {neighbour}
-    for k in set(node.in_neighbours) - {neighbour}:
-        node.heard_step[k] = 5  # the others sent their step-5 values
-    take(6, [])  # the one without a fix at 5 counts as in step: waited for at 6
-    assert node.awaited(6) == set(node.in_neighbours)
+@pytest.fixture
+def session():
+    with open_session(Endpoints(listen=("tcp/127.0.0.1:0",))) as opened:
+        yield opened
 
 
+def _exchange(session, spec, agent: int = 0) -> ZenohExchange:
+    keys = Keys(default_prefix("test-exchange"))
+    peer = Peer(keys, codec.Shapes.of(spec), f"agent {agent}", __import__("logging")
+                .getLogger("test"))
+    publishers = {dst: session.declare_publisher(keys.edge(agent, dst))
+                  for dst in spec.graph.out_neighbours[agent]}
+    return ZenohExchange(spec, agent, peer, publishers, life=1)
+
+
+@pytest.mark.processes
+def test_a_neighbour_without_a_fix_is_not_waited_for_that_step_only(session):
+    spec = load_spec("fig2")
+    exchange = _exchange(session, spec)
+    neighbours = set(exchange.in_neighbours)
+    neighbour = min(neighbours)
+    exchange.live_neighbours = lambda: neighbours
+    exchange.heard_step = {k: 4 for k in neighbours}
+    exchange.step = 4  # the agent ran step 4
+    exchange.begin(5, frozenset({neighbour, 0}), 0.0)  # the list may name this agent too
+    assert exchange._awaited(5, 0) == neighbours - {neighbour}
+    for k in neighbours - {neighbour}:
+        exchange.heard_step[k] = 5  # the others sent their step-5 values
+    exchange.begin(6, frozenset(), 0.0)  # the one without a fix at 5 counts as in step
+    assert exchange._awaited(6, 0) == neighbours
+
+
+@pytest.mark.processes
+def test_an_agent_that_sat_steps_out_still_waits_for_a_neighbour_that_did_too(session):
+    """Both this agent's and a neighbour's fixes of step 5 were lost: this agent never
+    saw step 5's no_fix list, so the neighbour, last heard at step 4, is still in step
+    at step 6 (judged against the last step this agent ran)."""
+    spec = load_spec("fig2")
+    exchange = _exchange(session, spec)
+    neighbours = set(exchange.in_neighbours)
+    exchange.live_neighbours = lambda: neighbours
+    exchange.heard_step = {k: 4 for k in neighbours}
+    exchange.step = 4
+    exchange.begin(6, frozenset(), 0.0)
+    assert exchange._awaited(6, 0) == neighbours
+
+
+@pytest.mark.processes
+def test_messages_dropped_on_purpose_are_not_awaited_and_keep_the_sender_in_step(session):
+    """Lockstep, 50 % loss: the receiver evaluates the sender's decision, waits only for
+    what was sent, and a neighbour whose messages were all cut (a partition) is not
+    mistaken for one that fell behind."""
+    spec = load_spec("fig2", ["faults.loss=0.5"])
+    exchange = _exchange(session, spec)
+    neighbours = set(exchange.in_neighbours)
+    exchange.live_neighbours = lambda: neighbours
+    exchange.step = 2
+    exchange.heard_step = {k: 2 for k in neighbours}
+    exchange.begin(3, frozenset(), 0.0)
+    on_time = exchange.receive_links.decide(3, 0, count=False).on_time
+    expected = {src for src in neighbours if on_time[exchange.slot[src]]}
+    assert exchange._awaited(3, 0) == expected
+    assert all(exchange.heard_step[src] == 3 for src in neighbours - expected)
+
+
+@pytest.mark.processes
+def test_an_edge_from_a_new_life_resets_what_was_known_of_that_neighbour_if_its_token_says_so(session):
+    spec = load_spec("fig2", ["consensus.method=ratio"])
+    exchange = _exchange(session, spec)
+    src = exchange.in_neighbours[0]
+    values = {"sigma": np.ones(spec.channels), "omega": 1.0}
+    tokens = {src: {7}}
+    exchange.token_lives = lambda: tokens  # the liveliness view: life 7 holds the token
+    exchange.on_edge(EdgeMessage(src, 0, 0, 7, 0j, values), (src, 0))
+    exchange.on_edge(EdgeMessage(src, 0, 1, 8, 0j, values), (src, 0))  # no token: refused
+    assert exchange.counters["rejected_life"] == 1
+    assert exchange.counters["neighbour_restarted"] == 0
+    tokens[src] = {8}  # the process restarted: its new token came first
+    exchange.on_edge(EdgeMessage(src, 0, 1, 8, 0j, values), (src, 0))
+    assert exchange.counters["neighbour_restarted"] == 1
+    assert (0, 0) not in exchange.buffer or src not in exchange.buffer[(0, 0)]
+
+
+@pytest.mark.processes
+@pytest.mark.slow
 def test_a_world_that_cannot_keep_up_still_applies_commands(tmp_path):
     """Realtime at a speed no machine keeps up with (a 0.1 ms tick): the world runs
     late every step, the agents skip steps and cut rounds. The world must still hear
@@ -214,6 +251,8 @@ def test_a_world_that_cannot_keep_up_still_applies_commands(tmp_path):
     assert np.all(np.isfinite(series["estimates"]))
 
 
+@pytest.mark.processes
+@pytest.mark.slow
 def test_agents_fit_their_rounds_into_the_worlds_tick_at_any_rate(tmp_path):
     """runtime.rate = 40 (a 25 ms tick where dt = 0.1 s): with 30 % loss the rounds
     wait for missing values, so an agent that sized its rounds from dt / speed (100 ms)
@@ -233,6 +272,7 @@ def test_agents_fit_their_rounds_into_the_worlds_tick_at_any_rate(tmp_path):
     assert network["late"] < 6 * 101
 
 
+@pytest.mark.processes
 def test_fixes_are_stamped_when_they_arrive_not_when_handled():
     """The realtime deadline counts from a fix's arrival (a real Zenoh session)."""
     import time
@@ -253,6 +293,7 @@ def test_fixes_are_stamped_when_they_arrive_not_when_handled():
         subscriber.undeclare()
 
 
+@pytest.mark.processes
 def test_an_inbox_reset_forgets_liveliness_too():
     """An agent that opens its session again resets its inbox: tokens seen by the old
     session must not stay alive (a neighbour gone meanwhile would be awaited)."""
@@ -278,46 +319,15 @@ def test_an_inbox_reset_forgets_liveliness_too():
 
 
 def test_the_demo_says_when_agents_fell_behind_and_what_to_do():
-    from simworld.demo import _behind
-
     kept_up = {"network": {"skipped_steps": 0, "rounds_cut": 0}}
-    assert _behind(kept_up) == ""
+    assert behind_line(kept_up) == ""
     behind = {"network": {"skipped_steps": 300, "rounds_cut": 9000,
-                          "skipped_step_fraction": 0.3, "rounds_done_per_step": 2.0},
-              "config": {"consensus": {"method": "pi"}}}
-    line = _behind(behind)
-    assert "skipped 30.0 % of the steps" in line and "2.0 consensus rounds" in line
-    assert "lower --speed" in line and "consensus.method=ratio" in line
-    behind["config"]["consensus"]["method"] = "ratio"
-    assert "consensus.method=ratio" not in _behind(behind)
-
-
-def test_ratio_estimate_is_held_while_the_weight_is_tiny():
-    """An agent that hears nothing back keeps 1/(D+1) of its weight each round; a new
-    input over z < 0.01 would be blown up into a spike, so tau is held then."""
-    from agent.step import ratio_give_round
-
-    node = _node("consensus.method=ratio")
-    params = node.plan.params
-    positions, headings = _fixes(3)
-    state = initial_state(params, 1, slots=len(node.in_neighbours))
-    state = begin_step(params, state, 0, positions[:1], headings[:1])
-
-    def silent_rounds(state, count):
-        for _ in range(count):
-            state = ratio_give_round(params, state, node.out_degree)
-            # nothing new from any in-neighbour: what is taken equals what was taken
-            state = ratio_take_round(params, state, state.received, state.received_weight,
-                                     node.out_degree)
-        return state
-
-    state = silent_rounds(state, 2)  # D = 4: z = 1/25
-    assert state.z[0] == pytest.approx(0.04)
-    before = state.tau[0].copy()
-    state = begin_step(params, state, 1, positions[1:2], headings[1:2])
-    np.testing.assert_allclose(state.tau[0], state.y[0] / state.z[0])  # still y / z
-    assert not np.allclose(state.tau[0], before)
-    state = silent_rounds(state, 1)  # z = 1/125
-    held = state.tau[0].copy()
-    state = begin_step(params, state, 2, positions[2:3], headings[2:3])
-    np.testing.assert_array_equal(state.tau[0], held)
+                          "skipped_step_fraction": 0.3, "rounds_done_per_step": 2.0,
+                          "estimate_held": 12},
+              "consensus": "pi", "consensus_rounds": 10}
+    line = behind_line(behind)
+    assert "skipped 30.0 % of the steps" in line and "2.0 of 10 consensus rounds" in line
+    assert "lower --speed" in line and "consensus.method=finite_time" in line
+    assert "12 agent-steps kept their previous estimate" in line
+    behind["consensus"] = "finite_time"
+    assert "consensus.method=finite_time" not in behind_line(behind)

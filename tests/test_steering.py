@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from agent import spec as spec_module
 from agent import steering
 from agent.basis import CosineBasis
 from agent.errors import ConfigError
+from agent.spec import load_spec
+from agent.step import finish_step, initial_state
 from simworld.dynamics import initial_conditions, step_vehicles
 from simworld.flowfields import UniformFlow, random_basis_flow
 from simworld.metrics import formation_metrics
@@ -189,3 +194,33 @@ def test_formation_converges_in_known_flow() -> None:
     history = np.array(history)
     assert history[0] > 1.0 and history[-1] < 1e-4
     assert np.diff(history).max() < 1e-6
+
+
+def test_the_run_description_knows_the_same_laws() -> None:
+    assert spec_module.LAWS == steering.LAWS
+    for law in steering.LAWS:
+        topology = ["topology.kind=complete"] if law == "all_to_all" else []
+        assert load_spec("fig2", [f"formation.law={law}", *topology]).formation.law == law
+    with pytest.raises(ConfigError, match=r"formation\.law must be one of"):
+        load_spec("fig2", ["formation.law=ring"])
+
+
+def test_the_agents_command_is_the_turn_rate_law_on_their_estimate() -> None:
+    """With the true coefficients as its estimate, an agent's command is the Laplacian
+    law of this module (the step only adds the estimate and the neighbours' centres)."""
+    spec = load_spec("fig2", duration=1.0)
+    flow = random_basis_flow(spec.basis, np.random.default_rng(30), max_speed=0.5)
+    graph = spec.graph
+    r, theta = initial_conditions(12, np.random.default_rng(31), 5 + 5j, 1.0)
+    u, _, _ = formation_step(r, theta, flow, graph, spec.omega0, spec.formation.gain)
+    state = initial_state(spec, np.arange(12), 4)
+    state = replace(state, position=r, heading=theta,
+                    estimate=np.broadcast_to(flow.coefficients, (12, 10)).copy())
+    f = flow.velocity(r)
+    _, unit = steering.course(theta, f)
+    centre = steering.circle_centre(r, unit, spec.omega0)
+    sums = np.array([centre[list(n)].sum() for n in graph.in_neighbours])
+    state = replace(state, centre=centre)
+    # complete=False: the estimate is kept as it is, and the command computed from it
+    _, command = finish_step(spec, state, sums, graph.in_degree, complete=False)
+    np.testing.assert_allclose(command, u, rtol=1e-10, atol=1e-12)

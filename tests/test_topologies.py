@@ -9,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from topologies.errors import GainError, TopologyError, UnstableConsensusError
+from agent import errors as agent_errors
 from topologies import (
     Digraph,
     build,
@@ -27,6 +27,8 @@ from topologies import (
     save,
     spectral_radius,
 )
+from topologies.errors import GainError, TopologyError, UnstableConsensusError
+from topologies.graph import paper_offsets
 
 PAPER = dict(k_p=5.0, k_i=5.0, xi=1.0)
 
@@ -303,6 +305,46 @@ def test_build_refuses_unknown_kinds_keys_and_bad_graphs(tmp_path):
         build({"kind": "file", "path": str(tmp_path / "chord.json")}, 3)
     with pytest.raises(TopologyError, match="declares 3 agents but the run has n=4"):
         build({"kind": "file", "path": str(tmp_path / "chord.json")}, 4)
+
+
+@pytest.mark.parametrize(
+    ("n", "offsets"),
+    [(1, ()), (2, (1,)), (3, (-1, 1)), (4, (-1, 1, 2)), (5, (-2, -1, 1, 2)),
+     (12, (-2, -1, 1, 2))],
+)
+def test_paper_offsets_adapt_to_small_rings(n, offsets):
+    assert paper_offsets(n) == offsets
+    residues = [o % n for o in offsets]
+    assert len(set(residues)) == len(residues) and 0 not in residues
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
+def test_default_ring_builds_for_every_small_swarm(n):
+    graph = build("ring", n)
+    assert graph == build({"kind": "ring"}, n)
+    assert graph.n == n and graph.is_symmetric() and graph.is_balanced()
+    # everyone hears everyone else while the paper's four offsets do not fit
+    expected = n - 1 if n <= 5 else 4
+    assert all(len(nbrs) == expected for nbrs in graph.in_neighbours)
+    if n == 1:
+        assert graph.in_neighbours == ((),) and graph.edges == []
+    else:
+        assert graph == ring(n, paper_offsets(n))
+
+
+def test_explicit_offsets_are_not_adapted():
+    with pytest.raises(TopologyError, match="self loop"):
+        build({"kind": "ring", "offsets": [1]}, 1)
+    with pytest.raises(TopologyError, match="use offsets \\(-1, 1\\)"):
+        ring(3)  # the paper's offsets named outright: refused, with the working ones
+
+
+def test_graph_errors_are_value_errors_and_shared_with_agent():
+    for error in (TopologyError, UnstableConsensusError, GainError):
+        assert issubclass(error, ValueError)
+    assert agent_errors.TopologyError is TopologyError
+    assert agent_errors.UnstableConsensusError is UnstableConsensusError
+    assert agent_errors.GainError is GainError
 
 
 # ----------------------------------------------------------------------------- stability

@@ -102,8 +102,13 @@ def dashboard(
         rrb.TimeSeriesView(name="Consensus disagreement",
                            origin="/metrics/consensus_disagreement",
                            plot_legend=rrb.PlotLegend(visible=False)),
-        rrb.TimeSeriesView(name="Network (agents' counters; hover for the agent)",
-                           origin="/network", plot_legend=rrb.PlotLegend(visible=False)),
+        rrb.TimeSeriesView(name="Network totals", origin=f"/{e.NETWORK_TOTAL}",
+                           plot_legend=rrb.PlotLegend(corner="LeftTop", visible=True)),
+        rrb.TimeSeriesView(name="Late, missing, rejected, dropped per agent (hover for the "
+                           "agent)", origin="/network",
+                           contents=[f"+ /network/{name}" for name in
+                                     ("late", "missing", "rejected", "dropped")],
+                           plot_legend=rrb.PlotLegend(visible=False)),
         rrb.TextLogView(name="Events", origin="/log"),
     )
     return rrb.Blueprint(

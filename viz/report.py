@@ -1,18 +1,29 @@
-"""``flowswarm report RUN_DIR``: the note's figures as PNG files.
+"""``flowswarm report RUN_DIR [RUN_DIR ...]``: the note's figures as PNG files.
 
-From a run directory (``summary.json``, ``timeseries.npz``, ``run.toml``):
+From one run directory (``summary.json``, ``timeseries.npz``, ``run.toml``),
+:func:`make_report` writes:
 
 - ``fig2a_trajectories.png`` -- the agents' trajectories over the true flow,
   with their inertial velocities at the end (whole domain, and a close-up of
   the formation);
-- ``fig2b_coefficient_errors.png`` -- the focus agent's coefficient errors
-  ``|ahat_j - a_j|`` and its coefficient RMSE beside the centralized filter's
-  (only when the true flow is in the span of the basis); otherwise
-  ``fig2b_flow_rmse.png`` with the flow RMSE of every agent and of the
-  centralized filter;
+- ``fig2b_coefficient_errors.png`` -- on log axes: the focus agent's
+  coefficient errors ``|ahat_kj - a_j|``, every agent's coefficient RMSE
+  (faint) with the focus agent's and the centralized filter's, and the flow
+  errors (on the last orbit's path, over the domain, and of the no-flow
+  estimate); only when the true flow is in the span of the basis. Otherwise
+  ``fig2b_flow_rmse.png``: the path and domain flow errors of every agent and
+  of the centralized filter, with the no-flow line;
 - ``fig3_flow_maps.png`` -- true and estimated flow, and the percent flow
-  error ``100 |fhat - f| / |f|`` of the focus agent at the two map times
-  (t = 10 s and the end), with the paths flown so far.
+  error ``100 |fhat - f| / |f|`` of the focus agent at the map times
+  (t = 10 s and the end), with the paths flown so far drawn faintly;
+- ``fig_methods.png`` -- the run's consensus method: its estimate gap over
+  time and its messages per step.
+
+From several run directories of one scenario and seed that differ in
+``consensus.method``, :func:`make_comparison` writes ``fig_methods.png``
+comparing them: the estimate gap over time (log scale), the messages per step
+(bars) and the worst agent's error over the centralized filter's.
+:func:`report_command` is what ``flowswarm report`` runs.
 
 matplotlib is an optional extra (``pip install 'flowswarm[report]'``); it is
 used through its object API (no pyplot, no global backend change).
@@ -21,6 +32,7 @@ used through its object API (no pyplot, no global backend change).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +44,10 @@ from simworld.truth import build_flow
 
 #: Seconds of trajectory drawn solid in Fig. 2a (the rest is faded).
 SETTLE = 20.0
+#: Values below this are drawn at it on the log axes (an exact zero has no logarithm).
+LOG_FLOOR = 1e-16
+#: A colour per consensus method in the comparison, in the order they are drawn.
+METHOD_COLOURS = {"pi": "C0", "ratio": "C1", "finite_time": "C2", "centralized": "k"}
 
 
 class ReportDependencyError(RuntimeError):
@@ -74,6 +90,39 @@ class RunData:
         self.name = str(self.summary.get("scenario", self.spec.scenario))
         self.t = self.series["t"]
         self.agents = self.series["positions"].shape[1]
+        self.run_dir = run_dir
+        method = self.spec.method
+        self.method = str(self.summary.get("consensus", method.name))
+        self.rounds = int(self.summary.get("consensus_rounds", method.rounds))
+        self.messages_per_step = int(self.summary.get(
+            "messages_per_step", method.messages_per_step(self.spec.graph)))
+        self.seed = self.summary.get("seed", self.spec.seed)
+
+    def get(self, name: str) -> np.ndarray | None:
+        """A series, or ``None`` when the run did not record it (or it is all NaN)."""
+        values = self.series.get(name)
+        if values is None or not values.size or not np.isfinite(values).any():
+            return None
+        return values
+
+    def estimate_gap(self) -> tuple[np.ndarray, str]:
+        """The estimate gap over time and its label.
+
+        ``max_k RMS(ahat_k - ahat_c) / RMS(ahat_c - a)`` as recorded when there
+        are true coefficients; otherwise the same from the recorded estimates,
+        relative to ``RMS(ahat_c)`` (the size of the centralized estimate).
+        """
+        recorded = self.get("estimate_gap")
+        if recorded is not None:
+            return recorded, r"estimate gap $\max_k \mathrm{RMS}(\hat a_k - \hat a_c)\,/\," \
+                r"\mathrm{RMS}(\hat a_c - a)$"
+        estimates, central = self.series["estimates"], self.series["estimate_centralized"]
+        spread = np.sqrt(np.mean(np.abs(estimates - central[:, None]) ** 2, axis=-1))
+        size = np.sqrt(np.mean(np.abs(central) ** 2, axis=-1))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gap = np.where(size > 0, spread.max(axis=1) / size, np.nan)
+        return gap, r"$\max_k \mathrm{RMS}(\hat a_k - \hat a_c)\,/\,\mathrm{RMS}(\hat a_c)$ " \
+            "(no true coefficients)"
 
     def index_at(self, t: float) -> int:
         return int(np.argmin(np.abs(self.t - t)))
@@ -108,7 +157,7 @@ def _quiver(ax, points, vectors, colour, scale: float, **kwargs) -> None:
               angles="xy", scale_units="xy", scale=scale, **kwargs)
 
 
-def figure_2a(run: RunData, path: Path) -> Path:
+def draw_2a(run: RunData):
     """Trajectories over the true flow, with the final inertial velocities."""
     figure = _figure(11.5, 5.6)
     whole, close = figure.subplots(1, 2)
@@ -131,11 +180,11 @@ def figure_2a(run: RunData, path: Path) -> Path:
             _quiver(ax, fine[near], fine_truth[near], "0.6", 1.0, width=0.003)
         else:
             _quiver(ax, points, truth, "0.6", 1.0, width=0.0025)
+        faded = _joined(smooth_paths(run, len(run.t) - 1))
+        ax.plot(faded.real, faded.imag, color="0.45", lw=0.5, alpha=0.3)
+        early = smooth_paths(run, settle)
         for k in range(run.agents):
-            ax.plot(positions[:, k].real, positions[:, k].imag, color=colours[k], lw=0.5,
-                    alpha=0.25)
-            ax.plot(positions[: settle + 1, k].real, positions[: settle + 1, k].imag,
-                    color=colours[k], lw=1.0)
+            ax.plot(early[:, k].real, early[:, k].imag, color=colours[k], lw=1.0)
         ax.plot(circle.real, circle.imag, "k--", lw=0.8,
                 label="circle of radius 1/|$\\omega_0$| about the mean centre")
         ax.plot(positions[0].real, positions[0].imag, "o", mfc="none", mec="k", ms=4,
@@ -143,7 +192,7 @@ def figure_2a(run: RunData, path: Path) -> Path:
         ax.scatter(final.real, final.imag, c=colours, s=22, zorder=3, label="end")
         _quiver(ax, final, velocity, "k", 2.0 if zoom else 1.0, width=0.004, zorder=4)
     _domain_axes(whole, run, f"{run.name}: trajectories over the true flow (N = {run.agents}; "
-                 f"solid: first {run.t[settle]:g} s, faded: to {run.t[-1]:g} s)")
+                 f"coloured: first {run.t[settle]:g} s, faint grey: to {run.t[-1]:g} s)")
     close.set_xlim(centre.real - span, centre.real + span)
     close.set_ylim(centre.imag - span, centre.imag + span)
     close.set_aspect("equal")
@@ -151,64 +200,195 @@ def figure_2a(run: RunData, path: Path) -> Path:
     close.set_title("close-up of the formation; black: inertial velocity "
                     r"$e^{i\theta_k} + f(r_k)$ at the end", fontsize=10)
     whole.legend(loc="upper right", fontsize=8)
+    return figure
+
+
+def figure_2a(run: RunData, path: Path) -> Path:
+    """:func:`draw_2a` saved to ``path``."""
+    return _save(draw_2a(run), path)
+
+
+def _floor(values: np.ndarray) -> np.ndarray:
+    """Values for a log axis: at least :data:`LOG_FLOOR`; exact zeros (e.g. every agent
+    still at the prior at t = 0) and NaN are gaps."""
+    values = np.asarray(values, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isnan(values) | (values == 0.0), np.nan,
+                        np.maximum(values, LOG_FLOOR))
+
+
+def _nanmax(values: np.ndarray, axis: int = 1) -> np.ndarray:
+    """``nanmax`` that returns NaN for all-NaN rows without a warning."""
+    values = np.asarray(values, dtype=float)
+    empty = np.isnan(values).all(axis=axis)
+    filled = np.where(np.isnan(values), -np.inf, values).max(axis=axis)
+    return np.where(empty, np.nan, filled)
+
+
+def _tidy_log_axes(figure) -> None:
+    """Plain numbers (0.24, not 2.4 x 10^-1) on log axes that span under two decades."""
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    plain = FuncFormatter(lambda value, _: f"{value:g}")
+    for ax in figure.axes:
+        if ax.get_yscale() != "log":
+            continue
+        low, high = ax.get_ylim()
+        if low > 0 and np.log10(high / low) < 2.0:
+            ax.yaxis.set_major_formatter(plain)
+            ax.yaxis.set_minor_formatter(plain if np.log10(high / low) < 1.0
+                                         else NullFormatter())
+
+
+def _save(figure, path: Path) -> Path:
+    _tidy_log_axes(figure)
     figure.savefig(path)
     return path
 
 
-def figure_2b(run: RunData, focus: int, path: Path) -> Path:
-    """The focus agent's coefficient errors and RMSE beside the centralized filter's."""
+def _coefficient_colours(count: int) -> list:
+    """Colours for the coefficient lines: tab10 without its red (the focus agent's),
+    then tab20b."""
+    from matplotlib import colormaps
+
+    tab10, tab20b = colormaps["tab10"], colormaps["tab20b"]
+    palette = [tab10(i) for i in (0, 1, 2, 4, 5, 6, 7, 8, 9)] + [tab20b(i) for i in range(20)]
+    return [palette[j % len(palette)] for j in range(count)]
+
+
+def _legend_outside(ax, **kwargs) -> None:
+    """The legend right of the axes, so that it hides no line."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=8,
+              frameon=False, **kwargs)
+
+
+def _every_agent(ax, run: RunData, values: np.ndarray, focus: int, label: str) -> None:
+    """Every agent's series faintly in its colour, the focus agent's bold on top."""
+    colours = _colours(run.agents)
+    for k in range(values.shape[1]):
+        if k != focus:
+            ax.plot(run.t, _floor(values[:, k]), color=colours[k], lw=0.6, alpha=0.45)
+    ax.plot([], [], color="0.55", lw=0.6, alpha=0.7,
+            label=f"the other {run.agents - 1} agents (faint)")
+    ax.plot(run.t, _floor(values[:, focus]), color="C3", lw=1.6, label=f"agent {focus} {label}")
+
+
+def _flow_errors(ax, run: RunData, focus: int | None) -> None:
+    """Path and domain flow errors beside the centralized filter's and the no-flow line."""
+    t = run.t
+    path, domain = run.get("flow_rmse_path"), run.series["flow_rmse"]
+    if path is not None:
+        if focus is None:
+            ax.plot(t, _floor(_nanmax(path)), color="C3", lw=1.4,
+                    label="on the last orbit's path: worst agent")
+        central = run.get("flow_rmse_path_centralized")
+        if central is not None:
+            ax.plot(t, _floor(central), "k--", lw=1.2, label="on the path: centralized")
+    ax.plot(t, _floor(_nanmax(domain)), color="C0", lw=1.4,
+            label="over the domain: worst agent")
+    ax.plot(t, _floor(run.series["flow_rmse_centralized"]), color="C0", ls="--", lw=1.2,
+            label="over the domain: centralized")
+    zero = run.get("flow_rmse_zero")
+    if zero is not None:
+        ax.plot(t, zero, color="0.5", ls=":", lw=1.6,
+                label=r"no-flow estimate $\hat f = 0$ (RMS of $|f|$)")
+    ax.set_yscale("log")
+
+
+def draw_2b(run: RunData, focus: int):
+    """On log axes: the focus agent's coefficient errors and RMSE beside the centralized
+    filter's; every agent's RMSE; the flow errors and the no-flow line."""
     truth = run.series["true_coefficients"]
     estimates = run.series["estimates"][:, focus]
     t = run.t
-    figure = _figure(10.0, 7.0)
-    top, bottom = figure.subplots(2, 1, sharex=True)
+    figure = _figure(12.0, 10.5)
+    top, middle, bottom = figure.subplots(3, 1, sharex=True)
     basis = run.spec.basis
     first = basis.first_index
+    cmap = _coefficient_colours(truth.size)
     for j in range(truth.size):
         m, n = divmod(j, basis.nbar)
-        top.plot(t, np.abs(estimates[:, j] - truth[j]), lw=1.0,
-                 label=f"$a_{{{m + first},{n + first}}}$")
+        top.plot(t, _floor(np.abs(estimates[:, j] - truth[j])), lw=0.9, color=cmap[j],
+                 label=f"$|\\hat a_{{{focus},{m + first}{n + first}}} - a_{{{m + first}"
+                 f"{n + first}}}|$" if truth.size <= 24 else None)
+    top.plot(t, _floor(run.series["coef_rmse"][:, focus]), color="C3", lw=2.2,
+             label=f"agent {focus}: RMSE over the coefficients")
+    top.plot(t, _floor(run.series["coef_rmse_centralized"]), "k--", lw=1.6,
+             label="centralized filter: RMSE")
     top.set_yscale("log")
-    top.set_ylabel(rf"$|\hat a_{{{focus},j}} - a_j|$")
-    top.set_title(f"{run.name}: coefficient errors of agent {focus}", fontsize=10)
-    top.legend(ncol=5, fontsize=7, loc="upper right")
+    top.set_ylabel("coefficient error")
+    note = "" if truth.size <= 24 else f" ({truth.size} coefficients; not labelled)"
+    top.set_title(f"{run.name}: coefficient errors of agent {focus}, each coefficient "
+                  f"$j = (m, n)$, and their RMSE{note}", fontsize=10)
+    _legend_outside(top, ncol=1 if truth.size <= 12 else 2)
     everyone = run.series["coef_rmse"]
-    for k in range(everyone.shape[1]):
-        if k != focus:
-            bottom.plot(t, everyone[:, k], color="0.75", lw=0.6)
-    bottom.plot(t, everyone[:, focus], color="C3", lw=1.6, label=f"agent {focus}")
-    bottom.plot(t, run.series["coef_rmse_centralized"], "k--", lw=1.4, label="centralized")
-    bottom.plot([], [], color="0.75", lw=0.6, label="other agents")
-    bottom.set_yscale("log")
-    bottom.set_xlabel("t (s)")
-    bottom.set_ylabel("coefficient RMSE")
+    _every_agent(middle, run, everyone, focus, "(coefficient RMSE)")
+    middle.plot(t, _floor(run.series["coef_rmse_centralized"]), "k--", lw=1.4,
+                label="centralized")
+    observable = run.get("coef_rmse_observable")
+    if observable is not None:
+        middle.plot(t, _floor(_nanmax(observable)), color="C4", lw=1.0,
+                    label="worst agent, observed subspace")
+        central = run.get("coef_rmse_observable_centralized")
+        if central is not None:
+            middle.plot(t, _floor(central), color="C4", ls="--", lw=1.0,
+                        label="centralized, observed subspace")
+    middle.set_yscale("log")
+    middle.set_ylabel("coefficient RMSE")
     final = run.summary.get("ratios", {}).get("coef_rmse_worst")
-    note = "" if final is None else f" (final worst / centralized = {final:.3f})"
-    bottom.set_title("decentralized vs centralized" + note, fontsize=10)
-    bottom.legend(fontsize=8)
-    figure.savefig(path)
-    return path
+    note = "" if final is None else f" (at the end, worst agent / centralized = {final:.3f})"
+    middle.set_title("every agent beside the centralized filter" + note, fontsize=10)
+    _legend_outside(middle)
+    path_errors = run.get("flow_rmse_path")
+    if path_errors is not None:
+        _every_agent(bottom, run, path_errors, focus, "(on the path)")
+    _flow_errors(bottom, run, focus if path_errors is not None else None)
+    bottom.set_xlabel("t (s)")
+    bottom.set_ylabel(r"flow error RMS $|\hat f - f|$")
+    bottom.set_title("flow error on the last orbit's path (the headline figure) and over the "
+                     "whole domain", fontsize=10)
+    _legend_outside(bottom)
+    return figure
+
+
+def figure_2b(run: RunData, focus: int, path: Path) -> Path:
+    """:func:`draw_2b` saved to ``path``."""
+    return _save(draw_2b(run, focus), path)
+
+
+def draw_flow_rmse(run: RunData, focus: int):
+    """Flow errors of every agent and of the centralized filter (flows not in the span)."""
+    figure = _figure(12.0, 7.5)
+    upper, lower = figure.subplots(2, 1, sharex=True)
+    path_errors = run.get("flow_rmse_path")
+    if path_errors is not None:
+        _every_agent(upper, run, path_errors, focus, "")
+        central = run.get("flow_rmse_path_centralized")
+        if central is not None:
+            upper.plot(run.t, _floor(central), "k--", lw=1.4, label="centralized")
+        upper.set_yscale("log")
+    upper.set_ylabel(r"RMS $|\hat f - f|$ on the path")
+    upper.set_title(f"{run.name}: the true flow is not in the span of the basis (no true "
+                    "coefficients): flow error on the last orbit's path", fontsize=10)
+    _legend_outside(upper)
+    _every_agent(lower, run, run.series["flow_rmse"], focus, "")
+    lower.plot(run.t, _floor(run.series["flow_rmse_centralized"]), "k--", lw=1.4,
+               label="centralized")
+    zero = run.get("flow_rmse_zero")
+    if zero is not None:
+        lower.plot(run.t, zero, color="0.5", ls=":", lw=1.6,
+                   label=r"no-flow estimate $\hat f = 0$")
+    lower.set_yscale("log")
+    lower.set_xlabel("t (s)")
+    lower.set_ylabel(r"RMS $|\hat f - f|$ over the domain")
+    lower.set_title("flow RMSE over the whole domain (most of it never visited)", fontsize=10)
+    _legend_outside(lower)
+    return figure
 
 
 def figure_flow_rmse(run: RunData, focus: int, path: Path) -> Path:
-    """Flow RMSE of every agent and of the centralized filter (flows not in the span)."""
-    figure = _figure(10.0, 4.5)
-    ax = figure.subplots()
-    rmse = run.series["flow_rmse"]
-    for k in range(rmse.shape[1]):
-        if k != focus:
-            ax.plot(run.t, rmse[:, k], color="0.75", lw=0.6)
-    ax.plot(run.t, rmse[:, focus], color="C3", lw=1.6, label=f"agent {focus}")
-    ax.plot(run.t, run.series["flow_rmse_centralized"], "k--", lw=1.4, label="centralized")
-    ax.plot([], [], color="0.75", lw=0.6, label="other agents")
-    ax.set_yscale("log")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("flow RMSE over the domain")
-    ax.set_title(f"{run.name}: the true flow is not in the span of the basis, so there are "
-                 "no true coefficients; flow RMSE instead", fontsize=10)
-    ax.legend(fontsize=8)
-    figure.savefig(path)
-    return path
+    """:func:`draw_flow_rmse` saved to ``path``."""
+    return _save(draw_flow_rmse(run, focus), path)
 
 
 def _clipped(flow: np.ndarray, limit: float) -> np.ndarray:
@@ -216,21 +396,52 @@ def _clipped(flow: np.ndarray, limit: float) -> np.ndarray:
     return np.where(speed > limit, flow * (limit / np.maximum(speed, 1e-300)), flow)
 
 
-def _paths(ax, run: RunData, upto: int, colour: str) -> None:
-    """The paths flown up to series index ``upto``: lines, or dots where sampled coarsely."""
+def smooth_paths(run: RunData, upto: int, per_sample: int = 8) -> np.ndarray:
+    """The paths flown up to series index ``upto``, ``(points, N)`` complex.
+
+    Where the series is sampled coarsely (``output.metrics_every`` > 1), the
+    samples are joined by cubic Hermite arcs whose end tangents are the
+    vehicles' inertial velocities ``e^{i theta} + f(r)``, so the paths are the
+    curves flown rather than polygons.
+    """
     positions = run.series["positions"][: upto + 1]
-    sampled = float(np.median(np.diff(run.t))) if len(run.t) > 1 else 0.0
-    if sampled * abs(run.spec.omega0) > 0.3:  # under ~20 samples per lap
-        ax.plot(positions.real.ravel(), positions.imag.ravel(), ".", color=colour, ms=0.8,
-                alpha=0.35)
-    else:
-        ax.plot(positions.real, positions.imag, color=colour, lw=0.4, alpha=0.35)
-    ax.plot(positions[-1].real, positions[-1].imag, "o", color="C3", ms=3.5, mec="w",
-            mew=0.5)
+    headings = run.series["headings"][: upto + 1]
+    t = run.t[: upto + 1]
+    if len(t) < 2 or float(np.median(np.diff(t))) * abs(run.spec.omega0) <= 0.15:
+        return positions
+    velocity = np.exp(1j * headings) + run.flow.velocity(positions.ravel()).reshape(
+        positions.shape)
+    s = np.linspace(0.0, 1.0, per_sample, endpoint=False)[None, :, None]
+    h = np.diff(t)[:, None, None]
+    s2, s3 = s * s, s * s * s
+    p0, p1 = positions[:-1, None], positions[1:, None]
+    v0, v1 = velocity[:-1, None], velocity[1:, None]
+    arcs = ((2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * h * v0
+            + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * h * v1)
+    return np.concatenate([arcs.reshape(-1, positions.shape[1]), positions[-1:]])
 
 
-def figure_3(run: RunData, focus: int, path: Path, samples: int = 101) -> Path:
-    """True vs estimated flow, and percent-error maps at the two map times.
+def _joined(paths: np.ndarray) -> np.ndarray:
+    """``(points, N)`` paths as one sequence with NaN between agents: drawn as one line,
+    whose overlaps are no darker than the rest."""
+    gaps = np.full((1, paths.shape[1]), np.nan + 0j)
+    return np.concatenate([paths, gaps]).T.ravel()
+
+
+def _paths(ax, run: RunData, upto: int, colour: str, alpha: float = 0.35) -> None:
+    """The paths flown up to series index ``upto``, faint, and the positions then.
+
+    All paths are one line (NaN between agents), so where they overlap they
+    are no less faint: the map under them stays readable.
+    """
+    joined = _joined(smooth_paths(run, upto))
+    ax.plot(joined.real, joined.imag, color=colour, lw=0.5, alpha=alpha, solid_joinstyle="round")
+    end = run.series["positions"][upto]
+    ax.plot(end.real, end.imag, "o", color="C3", ms=3.5, mec="w", mew=0.5)
+
+
+def draw_3(run: RunData, focus: int, samples: int = 101):
+    """True vs estimated flow, and percent-error maps at the map times with the paths.
 
     The maps are evaluated on a ``samples x samples`` grid from the focus
     agent's estimates at the map times (the same definition as the run's
@@ -242,7 +453,7 @@ def figure_3(run: RunData, focus: int, path: Path, samples: int = 101) -> Path:
     if "map_t" not in series:
         raise ConfigError("timeseries.npz has no flow-error maps (map_t)")
     map_t = series["map_t"]
-    figure = _figure(5.0 * (1 + len(map_t)) + 1.0, 5.6)
+    figure = _figure(5.0 * (1 + len(map_t)) + 1.0, 5.8)
     axes = figure.subplots(1, 1 + len(map_t))
     clip = float(run.spec.estimator.clip)
     points, psi, truth = run.grid(15)
@@ -252,7 +463,7 @@ def figure_3(run: RunData, focus: int, path: Path, samples: int = 101) -> Path:
     _quiver(ax, points, truth, "0.55", 1.0, width=0.004, label="true f")
     _quiver(ax, points, estimate, "#d99a00", 1.0, width=0.004,
             label=f"agent {focus}: fhat (|fhat| clipped at {clip:g})")
-    _paths(ax, run, end, "C3")
+    _paths(ax, run, end, "C3", alpha=0.25)
     _domain_axes(ax, run, f"{run.name}: true (grey) and estimated (gold) flow\n"
                  f"of agent {focus} at t = {map_t[-1]:g} s; red: paths flown")
     ax.legend(loc="upper right", fontsize=7)
@@ -268,18 +479,134 @@ def figure_3(run: RunData, focus: int, path: Path, samples: int = 101) -> Path:
         with np.errstate(divide="ignore", invalid="ignore"):
             percent = (100.0 * error / np.abs(fine_truth)).reshape(samples, samples)
         image = ax.pcolormesh(x, y, np.clip(percent, 1.0, 1000.0), cmap="viridis", norm=norm,
-                              shading="gouraud")
+                              shading="gouraud", rasterized=True)
         contours = ax.contour(x, y, percent, levels=[10.0, 100.0], colors=["w", "0.85"],
                               linewidths=0.7)
         ax.clabel(contours, fmt="%g %%", fontsize=7)
-        _paths(ax, run, index, "w")
+        _paths(ax, run, index, "w", alpha=0.15)
         label = f"\nmedian within 2 radii of the formation: {near[number]:.1f} %" \
             if number < len(near) else ""
         _domain_axes(ax, run, f"percent flow error of agent {focus} at t = {when:g} s{label}")
+        ax.text(0.01, 0.01, f"white: paths flown to t = {run.t[index]:g} s; red: positions",
+                transform=ax.transAxes, fontsize=7, color="w", va="bottom")
     figure.colorbar(image, ax=list(axes[1:]), shrink=0.85, extend="both",
                     label=r"$100\,|\hat f - f| / |f|$ (%), log scale")
-    figure.savefig(path)
-    return path
+    return figure
+
+
+def figure_3(run: RunData, focus: int, path: Path, samples: int = 101) -> Path:
+    """:func:`draw_3` saved to ``path``."""
+    return _save(draw_3(run, focus, samples), path)
+
+
+# -- consensus methods compared ---------------------------------------------------------
+
+
+def _labels(runs: Sequence[RunData]) -> list[str]:
+    """A label per run: its method, with its directory where a method repeats."""
+    methods = [run.method for run in runs]
+    return [f"{run.method} ({run.run_dir.name})" if methods.count(run.method) > 1
+            else run.method for run in runs]
+
+
+def _excess(run: RunData) -> tuple[np.ndarray, str] | None:
+    """``|worst agent / centralized - 1|`` over time, by coefficients or else on the path."""
+    for name, what in (("coef_rmse", "coefficient RMSE"), ("flow_rmse_path", "path flow error")):
+        values, central = run.get(name), run.get(f"{name}_centralized")
+        if values is not None and central is not None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                return np.abs(_nanmax(values) / central - 1.0), what
+    return None
+
+
+def draw_methods(runs: Sequence[RunData]):
+    """Consensus methods side by side: estimate gap, messages per step, excess error."""
+    figure = _figure(12.0, 8.0)
+    grid = figure.add_gridspec(2, 2, height_ratios=[3, 2])
+    gap_ax = figure.add_subplot(grid[0, :])
+    bars = figure.add_subplot(grid[1, 0])
+    excess_ax = figure.add_subplot(grid[1, 1], sharex=gap_ax)
+    labels = _labels(runs)
+    colours = [METHOD_COLOURS.get(run.method, f"C{4 + i}") for i, run in enumerate(runs)]
+    gap_label = ""
+    for run, label, colour in zip(runs, labels, colours, strict=True):
+        gap, gap_label = run.estimate_gap()
+        final = gap[np.isfinite(gap)][-1] if np.isfinite(gap).any() else np.nan
+        gap_ax.plot(run.t, _floor(gap), color=colour, lw=1.3,
+                    label=f"{label}: {run.rounds} round{'s' if run.rounds != 1 else ''}/step, "
+                    f"final {final:.2g}")
+    gap_ax.set_yscale("log")
+    gap_ax.set_xlabel("t (s)")
+    gap_ax.set_ylabel("estimate gap")
+    first = runs[0]
+    gap_ax.set_title(f"{first.name}, N = {first.agents}, seed {first.seed}, graph "
+                     f"{first.spec.graph.name}: how far the "
+                     f"agents' estimates are from the centralized filter's\n{gap_label} "
+                     "(exact zeros, as at t = 0, not drawn)", fontsize=10)
+    _legend_outside(gap_ax)
+    messages = [run.messages_per_step for run in runs]
+    drawn = bars.bar(range(len(runs)), messages, color=colours)
+    bars.bar_label(drawn, labels=[
+        f"{m:,}\n{r.rounds} round{'s' if r.rounds != 1 else ''}"
+        for m, r in zip(messages, runs, strict=True)], fontsize=8, padding=2)
+    bars.set_xticks(range(len(runs)), labels, fontsize=8, rotation=15 if len(runs) > 3 else 0)
+    bars.set_xlim(-0.6, max(len(runs), 3) - 0.4)
+    bars.set_ylabel("messages per step (whole swarm)")
+    bars.set_ylim(0, 1.35 * max(messages))
+    bars.set_title("messages per step\n(centralized: each agent to a centre and back)",
+                   fontsize=9)
+    what = None
+    for run, label, colour in zip(runs, labels, colours, strict=True):
+        excess = _excess(run)
+        if excess is not None:
+            values, what = excess
+            excess_ax.plot(run.t, _floor(values), color=colour, lw=1.1, label=label)
+    excess_ax.set_yscale("log")
+    excess_ax.set_xlabel("t (s)")
+    excess_ax.set_ylabel("|worst / centralized - 1|")
+    excess_ax.set_title(f"worst agent's {what or 'error'} over the centralized\nfilter's, "
+                        "minus 1 (0: as good as the centralized filter)", fontsize=9)
+    return figure
+
+
+def figure_methods(runs: Sequence[RunData], path: Path) -> Path:
+    """:func:`draw_methods` saved to ``path``."""
+    return _save(draw_methods(runs), path)
+
+
+def _check_comparable(runs: Sequence[RunData]) -> None:
+    first = runs[0]
+    for run in runs[1:]:
+        for what, a, b in (("scenario", first.name, run.name), ("agents", first.agents,
+                                                                 run.agents),
+                           ("seed", first.seed, run.seed)):
+            if a != b:
+                raise ConfigError(
+                    f"cannot compare {run.run_dir} with {first.run_dir}: {what} {b} there, "
+                    f"{a} here (compare runs of one scenario, N and seed that differ in "
+                    "consensus.method)"
+                )
+
+
+def make_comparison(run_dirs: Sequence[Path | str], out: Path | str) -> list[Path]:
+    """``fig_methods.png`` in ``out`` comparing the consensus methods of ``run_dirs``.
+
+    Raises
+    ------
+    ConfigError
+        No run directories, one that is not a run directory, or runs of
+        different scenarios, swarm sizes or seeds.
+    ReportDependencyError
+        matplotlib is not installed.
+    """
+    _figure(1, 1)
+    if not run_dirs:
+        raise ConfigError("no run directories to compare")
+    runs = [RunData(Path(run_dir)) for run_dir in run_dirs]
+    _check_comparable(runs)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return [figure_methods(runs, out / "fig_methods.png")]
 
 
 def make_report(
@@ -309,4 +636,27 @@ def make_report(
         written.append(figure_flow_rmse(run, focus, out / "fig2b_flow_rmse.png"))
     if "map_t" in run.series:
         written.append(figure_3(run, focus, out / "fig3_flow_maps.png"))
+    written.append(figure_methods([run], out / "fig_methods.png"))
     return written
+
+
+def report_command(run_dirs: Sequence[Path | str], out: Path | str | None = None,
+                   focus_agent: int | None = None) -> list[Path]:
+    """``flowswarm report RUN_DIR [RUN_DIR ...] [--out DIR] [--focus-agent K]``.
+
+    One directory: :func:`make_report` (into ``--out``, default the run
+    directory). Several: :func:`make_comparison` into ``--out``, which is then
+    required (no run directory is the obvious place for a comparison).
+    """
+    run_dirs = list(run_dirs)
+    if len(run_dirs) == 1:
+        return make_report(run_dirs[0], out, focus_agent=focus_agent)
+    if not run_dirs:
+        raise ConfigError("flowswarm report needs a run directory")
+    if out is None:
+        raise ConfigError("with several run directories flowswarm report compares their "
+                          "consensus methods: say where to write it with --out DIR")
+    if focus_agent is not None:
+        raise ConfigError("--focus-agent applies to the figures of one run directory, not "
+                          "to the comparison of several")
+    return make_comparison(run_dirs, out)
