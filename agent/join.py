@@ -40,6 +40,10 @@ class RunMismatchError(ConfigError):
     """This process's run description, version or agent index disagrees with the run's."""
 
 
+class WorldGoneError(RuntimeError):
+    """The world left before this agent could join."""
+
+
 def new_life() -> int:
     """A random incarnation number for this process (32 bits)."""
     return int.from_bytes(os.urandom(4), "little")
@@ -97,6 +101,7 @@ class JoinedSession:
     subscribers: list
     world_timeout: float
     token: object = None
+    claim: object = None
     world_gone_since: float | None = field(default=None)
 
     def world_lost(self) -> bool:
@@ -111,7 +116,7 @@ class JoinedSession:
         return now - self.world_gone_since >= self.world_timeout
 
     def close(self) -> None:
-        for item in (self.token, *self.subscribers):
+        for item in (self.token, self.claim, *self.subscribers):
             try:
                 if item is not None:
                     item.undeclare()
@@ -143,6 +148,8 @@ def _declare(session, spec: RunSpec, agent_id: int, life: int) -> JoinedSession:
                                                 inbox.liveliness_callback, history=True),
         session.liveliness().declare_subscriber(keys.alive_role("world"),
                                                 inbox.liveliness_callback, history=True),
+        session.liveliness().declare_subscriber(keys.claims_of(agent_id),
+                                                inbox.liveliness_callback, history=True),
     ]
     options = publisher_options(spec.runtime.clock)
     edges = {dst: session.declare_publisher(keys.edge(agent_id, dst), **options)
@@ -155,19 +162,27 @@ def _declare(session, spec: RunSpec, agent_id: int, life: int) -> JoinedSession:
 
 
 def _claimed_by_others(session, keys: Keys, agent_id: int, life: int) -> set[int]:
-    """Lives of other processes holding a token for ``agent_id``."""
-    found = []
-    for reply in session.liveliness().get(keys.alive_index_pattern("agent", agent_id),
-                                          timeout=2.0):
-        if reply.ok is not None:
-            found.append(str(reply.ok.key_expr))
-    return keys.alive_lives(found).get(agent_id, set()) - {life}
+    """Lives of other processes holding a claim on ``agent_id``."""
+    found = [str(reply.ok.key_expr) for reply in
+             session.liveliness().get(keys.claims_of(agent_id), timeout=2.0)
+             if reply.ok is not None]
+    return keys.claim_lives(found).get(agent_id, set()) - {life}
 
 
 def _routes_up(joined: JoinedSession, deadline: float, interrupted: threading.Event) -> list:
-    """Publishers still without a subscriber at ``deadline`` (empty when all are matched)."""
+    """Publishers still without a subscriber at ``deadline`` (empty when all are matched).
+
+    Gives up early when the world's token goes away: the run it agreed to is over.
+    """
     waiting = [*joined.edge_publishers.values(), joined.command_publisher]
+    keys, inbox = joined.peer.keys, joined.peer.inbox
+    seen = False  # a session opened again hears the world's token only after a moment
     while waiting and time.monotonic() < deadline and not interrupted.is_set():
+        present = bool(keys.alive_indices(inbox.alive(), role="world"))
+        if seen and not present:
+            raise WorldGoneError("the world's liveliness token went away while this agent "
+                                 "waited for routes to its neighbours")
+        seen = seen or present
         waiting = [p for p in waiting if not p.matching_status.matching]
         time.sleep(0.01)
     return waiting
@@ -189,7 +204,7 @@ def join(spec: RunSpec, agent_id: int, endpoints: Endpoints,
     deadline = time.monotonic() + timeout
     retry_after = min(5.0, timeout / 2)
     life = new_life()
-    agreed = False
+    agreed, previous = False, None
     while True:
         joined = _declare(open_session(endpoints), spec, agent_id, life)
         try:
@@ -203,22 +218,42 @@ def join(spec: RunSpec, agent_id: int, endpoints: Endpoints,
                     return None
                 check_agreement(spec, world, who)
                 agreed = True
-            if _claimed_by_others(joined.session, keys, agent_id, life):
-                raise RunMismatchError(f"{who} is refused: another process already runs agent "
-                                       f"{agent_id} in run {spec.runtime.run_id!r}")
-            waiting = _routes_up(joined, min(deadline, time.monotonic() + retry_after),
-                                 interrupted)
+            _claim(joined, keys, agent_id, life, who, first=previous is None)
+            if previous is not None:
+                # the new session holds the claim now: another process asking meanwhile
+                # always found one of them
+                previous.close()
+                previous = None
+            try:
+                waiting = _routes_up(joined, min(deadline, time.monotonic() + retry_after),
+                                     interrupted)
+            except WorldGoneError as error:
+                log.error("%s: %s; exiting", who, error)
+                joined.close()
+                return None
             if not waiting:
                 return _announce(joined, keys, agent_id, life, who)
         except BaseException:
             joined.close()
+            if previous is not None:
+                previous.close()
             raise
-        joined.close()
         names = ", ".join(str(p.key_expr) for p in waiting)
         if time.monotonic() >= deadline or interrupted.is_set():
+            joined.close()
             log.error("%s: no subscriber for %s after %.0f s", who, names, timeout)
             return None
         log.warning("%s: no route yet to %s; opening the session again", who, names)
+        previous = joined
+
+
+def _claim(joined: JoinedSession, keys: Keys, agent_id: int, life: int, who: str,
+           first: bool) -> None:
+    """Take the agent index (refused if another process holds it) with a claim token."""
+    if first and _claimed_by_others(joined.session, keys, agent_id, life):
+        raise RunMismatchError(f"{who} is refused: another process already runs agent "
+                               f"{agent_id} in run {keys.prefix}")
+    joined.claim = joined.session.liveliness().declare_token(keys.claim(agent_id, life))
 
 
 def _announce(joined: JoinedSession, keys: Keys, agent_id: int, life: int,
@@ -231,5 +266,6 @@ def _announce(joined: JoinedSession, keys: Keys, agent_id: int, life: int,
 def rival_lives(joined: JoinedSession, agent_id: int) -> set[int]:
     """Other lives holding this agent's index, as this process's liveliness view has them
     (two processes that claimed it at the same moment see each other here)."""
-    lives = joined.peer.keys.alive_lives(joined.peer.inbox.alive()).get(agent_id, set())
+    keys = joined.peer.keys
+    lives = keys.claim_lives(joined.peer.inbox.alive()).get(agent_id, set())
     return lives - {joined.life}

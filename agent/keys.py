@@ -12,12 +12,15 @@ key                                   from -> to             payload (:mod:`agen
 ``<prefix>/world/truth``              world -> anyone        ``truth``
 ``<prefix>/world/control``            world -> everyone      ``control``
 ``<prefix>/world/run``                queryable of the world ``run`` (the reply)
-``<prefix>/alive/<role>/<k>/<life>``  liveliness tokens      --
+``<prefix>/alive/<role>/<k>/<life>``  liveliness tokens      -- (ready to step)
+``<prefix>/claim/agent/<k>/<life>``   liveliness tokens      -- (index taken)
 ====================================  =====================  ==============================
 
 A liveliness token names the process's incarnation (``life``, 8 hex digits),
-so two processes that claim one agent index are told apart. No other module
-builds or parses key strings.
+so two processes that claim one agent index are told apart. An agent holds
+its ``claim`` token from the moment its run description agreed with the
+world's, and its ``alive`` token once every route it sends on is up. No
+other module builds or parses key strings.
 """
 
 from __future__ import annotations
@@ -97,6 +100,30 @@ class Keys:
     def edges_to(self, destination: int) -> str:
         """Every edge key into ``destination`` (senders are checked on receipt)."""
         return f"{self.prefix}/edge/*/{destination}"
+
+    def claim(self, index: int, life: int) -> str:
+        return f"{self.prefix}/claim/agent/{index}/{life:08x}"
+
+    @property
+    def all_claims(self) -> str:
+        return f"{self.prefix}/claim/agent/*/*"
+
+    def claims_of(self, index: int) -> str:
+        return f"{self.prefix}/claim/agent/{index}/*"
+
+    def claim_lives(self, keys) -> dict[int, set[int]]:
+        """``index -> lives`` of the claim tokens among ``keys``."""
+        lives: dict[int, set[int]] = {}
+        head = f"{self.prefix}/claim/agent/"
+        for key in keys:
+            if key.startswith(head):
+                parts = key[len(head):].split("/")
+                try:
+                    index, life = _index(parts[0]), _life(parts[1])
+                except (ValueError, IndexError):
+                    continue
+                lives.setdefault(index, set()).add(life)
+        return lives
 
     def alive_role(self, role: str) -> str:
         return f"{self.prefix}/alive/{role}/*/*"

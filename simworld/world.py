@@ -35,7 +35,13 @@ from agent.keys import Keys, default_prefix
 from agent.peer import Peer
 from agent.spec import RunSpec, dump
 from agent.step import Fix, begin_step, initial_state
-from agent.transport import Endpoints, listening_on, open_session, publisher_options
+from agent.transport import (
+    Endpoints,
+    configured_mode,
+    listening_on,
+    open_session,
+    publisher_options,
+)
 from simworld.progress import ProgressLine
 from simworld.rundir import prepare_run_dir, write_atomically
 from simworld.truth import Truth, build_flow
@@ -93,24 +99,31 @@ def wait_for_agents(peer: WorldPeer, spec: RunSpec, interrupted: threading.Event
     timeout = float(spec.runtime.join_timeout)
     deadline = time.monotonic() + timeout
     keys, wanted = peer.keys, set(range(spec.agents))
-    lives: dict[int, set[int]] = {}
+    ready: dict[int, set[int]] = {}
     while time.monotonic() < deadline:
         if interrupted.is_set():
             raise RunAbortedError("interrupted")
-        found = [str(r.ok.key_expr) for r in
-                 peer.session.liveliness().get(keys.alive_role("agent"), timeout=2.0)
-                 if r.ok is not None]
-        lives = keys.alive_lives(found)
-        if set(lives) >= wanted:
+        ready = keys.alive_lives(_tokens(peer.session, keys.alive_role("agent")))
+        if set(ready) >= wanted:
             return
         time.sleep(0.1)
-    missing = sorted(wanted - set(lives))
-    twice = sorted(k for k, found in lives.items() if len(found) > 1)
-    extra = f"; agents {twice} were claimed by two processes" if twice else ""
-    raise RunAbortedError(
-        f"agents {missing} did not announce themselves within {timeout:.0f} s ({len(lives)} of "
-        f"{spec.agents} are up{extra}); an agent whose run description differs from this "
-        "world's refuses itself: see its log")
+    claimed = keys.claim_lives(_tokens(peer.session, keys.all_claims))
+    absent = sorted(wanted - set(claimed) - set(ready))
+    waiting = sorted((wanted & set(claimed)) - set(ready))
+    parts = []
+    if absent:
+        parts.append(f"agents {absent} did not announce themselves within {timeout:.0f} s "
+                     f"({len(ready)} of {spec.agents} are up); an agent whose run description "
+                     "differs from this world's refuses itself: see its log")
+    if waiting:
+        parts.append(f"agents {waiting} joined but are not ready: they wait for routes to "
+                     "their neighbours")
+    raise RunAbortedError("; ".join(parts))
+
+
+def _tokens(session, pattern: str) -> list[str]:
+    return [str(r.ok.key_expr) for r in session.liveliness().get(pattern, timeout=2.0)
+            if r.ok is not None]
 
 
 def _fix_messages(step: int, t: float, fix: Fix, state: WorldState, no_fix: list[int]):
@@ -195,6 +208,14 @@ class WorldLoop:
                       {"spread": float(np.max(np.abs(centres - centres.mean())))})
 
 
+def _where(session, endpoints: Endpoints) -> str:
+    """Where the world can be reached: its listeners, or the router it is a client of."""
+    mode = configured_mode(endpoints)
+    if mode == "client":
+        return f"is a Zenoh client (of {', '.join(endpoints.connect) or 'the configured router'})"
+    return f"listening on {', '.join(listening_on(session, mode)) or '(no listener)'}"
+
+
 def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = True) -> int:
     """Run the world until the last step, then write the outputs; returns an exit status."""
     flow = build_flow(spec)  # refuse a flow the vehicles cannot fly in before anything
@@ -211,14 +232,14 @@ def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = T
     status, reason, elapsed, step = EXIT_DONE, "run complete", 0.0, -1
     with open_session(endpoints) as session:
         peer = WorldPeer(session, spec, keys, state)
-        log.info("world of run %s listening on %s", spec.runtime.run_id,
-                 ", ".join(listening_on(session)) or "(no listener)")
+        log.info("world of run %s %s", spec.runtime.run_id, _where(session, endpoints))
         try:
             wait_for_agents(peer, spec, interrupted)
             log.info("all %d agents are up; running %d steps (%s)", spec.agents, spec.steps,
                      spec.runtime.clock)
             state.start()
             loop = WorldLoop(spec, peer, state, outputs, progress)
+            outputs.last_write = time.monotonic()  # partial writes count from step 0
             started = time.perf_counter()
             for step in range(spec.steps + 1):
                 if interrupted.is_set():

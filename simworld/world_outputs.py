@@ -30,7 +30,7 @@ from simworld.world_state import WorldState
 #: Recorded steps after which a snapshot no longer waits for late agent states.
 SETTLE_STEPS = 20
 #: Wall seconds between partial writes.
-PARTIAL_EVERY = 3.0
+PARTIAL_EVERY = 2.0
 
 
 @dataclass

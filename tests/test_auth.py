@@ -33,6 +33,7 @@ from agent.transport import Endpoints, zenoh_config
 from tests.helpers import free_port
 
 zenoh = pytest.importorskip("zenoh")
+pytestmark = pytest.mark.processes  # real Zenoh sessions
 
 SWARM = "authtest/swarm"
 INTRUDER = "authtest/intruder"

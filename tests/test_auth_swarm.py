@@ -6,10 +6,14 @@ import subprocess
 import threading
 import time
 
+import pytest
+
 from agent.auth import write_dictionary
 from agent.keys import Keys
 from agent.transport import Endpoints, Inbox, open_session
 from tests.helpers import environment, flowswarm, free_port, kill_tree
+
+pytestmark = [pytest.mark.processes, pytest.mark.slow]
 
 USERS = {"world": "w-secret", "fleet": "f-secret"}
 

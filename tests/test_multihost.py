@@ -18,6 +18,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -29,6 +30,8 @@ import numpy as np
 import pytest
 
 from tests.helpers import REPO, environment
+
+pytestmark = pytest.mark.processes
 
 AGENTS = 6
 DURATION = 6.0
@@ -243,83 +246,115 @@ def _check_connectivity(spaces: Namespaces, processes: Processes, tmp: Path) -> 
         assert listener.wait(20) == 0, _tail(log)
 
 
-def test_world_and_agents_on_three_hosts_reproduce_the_sim(namespaces, processes, tmp_path):
-    spaces: Namespaces = namespaces
-    _check_connectivity(spaces, processes, tmp_path)
+def _flowswarm(*args: str) -> list[str]:
+    return [sys.executable, "-m", "flowswarm", *args]
 
-    run_id = f"mh-{os.getpid()}"
+
+def _run_and_compare(spaces: Namespaces, processes: Processes, tmp_path: Path,
+                     world: tuple[str, list[str]], agent_groups: list[tuple[str, str, list[str]]],
+                     ) -> dict:
+    """Start the world and the ``flowswarm agents`` supervisors, wait for the end, and
+    check the run against ``flowswarm sim`` on the same options; returns the summary."""
+    run_id = f"mh-{os.getpid()}-{len(processes.started)}"
     options = ["--scenario", "fig2", "--agents", str(AGENTS), "--duration", str(DURATION),
                "--seed", str(SEED), "--set", f"runtime.run_id={run_id}"]
-    python = sys.executable
-    world_endpoint = f"tcp/{HOSTS['w']}:{PORT}"
     multi = tmp_path / "multi"
     logs = tmp_path / "logs"
-    logs.mkdir()
+    logs.mkdir(exist_ok=True)
     started = time.monotonic()
-    world = processes.start("world", spaces.exec("w", [
-        python, "-m", "simworld.cli", "world", *options, "--listen", world_endpoint,
-        "--out", str(multi), "--quiet",
-    ]), logs / "world.log")
-    agents = {
-        k: processes.start(f"agent {k}", spaces.exec(AGENT_HOST[k], [
-            python, "-m", "agent", "--id", str(k), *options,
-            "--listen", f"tcp/{HOSTS[AGENT_HOST[k]]}:0", "--connect", world_endpoint,
-        ]), logs / f"agent-{k}.log")
-        for k in range(AGENTS)
+    world_host, world_args = world
+    world_process = processes.start("world", spaces.exec(world_host, _flowswarm(
+        "world", *options, *world_args, "--out", str(multi), "--quiet")), logs / "world.log")
+    supervisors = {
+        host: processes.start(f"agents on {host}", spaces.exec(host, _flowswarm(
+            "agents", "--ids", ids, *options, *args, "--log-dir", str(logs / host))),
+            logs / f"agents-{host}.log")
+        for host, ids, args in agent_groups
     }
-
     deadline = started + WORLD_TIMEOUT
-    while world.poll() is None:
+    while world_process.poll() is None:
         if time.monotonic() > deadline:
             pytest.fail(f"the world did not finish within {WORLD_TIMEOUT:.0f} s:\n"
                         f"{_tail(logs / 'world.log')}")
-        for k, agent in agents.items():
-            code = agent.poll()
+        for host, supervisor in supervisors.items():
+            code = supervisor.poll()
             if code is not None and code != 0:
-                pytest.fail(f"agent {k} exited with status {code} during the run:\n"
-                            f"{_tail(logs / f'agent-{k}.log')}")
+                pytest.fail(f"the agents on {host} stopped with status {code}:\n"
+                            f"{_tail(logs / f'agents-{host}.log')}")
         time.sleep(0.1)
-    assert world.returncode == 0, f"world failed:\n{_tail(logs / 'world.log', 40)}"
-    for k, agent in agents.items():
+    assert world_process.returncode == 0, f"world failed:\n{_tail(logs / 'world.log', 40)}"
+    assert re.search(r"listening on tcp/|is a Zenoh client", (logs / "world.log").read_text())
+    for host, supervisor in supervisors.items():
         try:
-            code = agent.wait(20)
+            code = supervisor.wait(30)
         except subprocess.TimeoutExpired:
-            pytest.fail(f"agent {k} did not stop after the world:\n"
-                        f"{_tail(logs / f'agent-{k}.log')}")
-        assert code == 0, f"agent {k} exited {code}:\n{_tail(logs / f'agent-{k}.log')}"
-    run_seconds = time.monotonic() - started
+            pytest.fail(f"the agents on {host} did not stop after the world:\n"
+                        f"{_tail(logs / f'agents-{host}.log')}")
+        assert code == 0, f"agents on {host} exited {code}:\n{_tail(logs / f'agents-{host}.log')}"
+        assert "finished" in (logs / f"agents-{host}.log").read_text()
+    assert time.monotonic() - started < WORLD_TIMEOUT
 
     sim = subprocess.run(
-        [python, "-m", "simworld.cli", "sim", *options, "--out", str(tmp_path / "sim"),
-         "--quiet"],
+        _flowswarm("sim", *options, "--out", str(tmp_path / "sim"), "--quiet",
+                   "--set", "engine.kernel=messages"),
         env=environment(), cwd=REPO, capture_output=True, text=True, timeout=60,
     )
     assert sim.returncode == 0, sim.stderr[-2000:]
-
     dist_summary = json.loads((multi / "summary.json").read_text())
-    sim_summary = json.loads((tmp_path / "sim" / "summary.json").read_text())
-    assert dist_summary["mode"] == "distributed"
-    assert dist_summary["clock"] == "lockstep"
-    assert dist_summary["agents"] == AGENTS
+    assert dist_summary["mode"] == "distributed" and dist_summary["clock"] == "lockstep"
     network = dist_summary["network"]
-    assert network["sent"] > 0 and network["received"] > 0
+    assert network["sent"] > 0 and network["received"] == network["sent"]
     assert network["agents_reporting"] == AGENTS
     # checked before the series: a message lost between hosts (counted as missing by
     # the agent that waited round_timeout for it) is the cause when the series differ
     for counter in ("missing", "late", "rejected", "dropped", "agent_states_missing"):
         assert network[counter] == 0, f"network {counter} = {network[counter]}: {network}"
-
     dist_series = np.load(multi / "timeseries.npz")
     sim_series = np.load(tmp_path / "sim" / "timeseries.npz")
     steps = int(round(DURATION / 0.1)) + 1
-    for name in ("estimates", "positions"):
+    for name in ("estimates", "positions", "commands", "estimate_centralized"):
         a, b = dist_series[name], sim_series[name]
-        assert a.shape == b.shape, f"{name}: {a.shape} != {b.shape}"
-        assert a.shape[0] == steps, name
-        scale = float(np.max(np.abs(b)))
-        error = float(np.max(np.abs(a - b)))
-        assert error <= 1e-9 * scale, f"{name} differs from the sim by {error:g} (scale {scale:g})"
+        assert a.shape == b.shape and a.shape[0] == steps, f"{name}: {a.shape} != {b.shape}"
+        assert np.array_equal(a, b), f"{name} differs from the sim by {np.max(np.abs(a - b)):g}"
+    return dist_summary
 
-    spread = dist_summary["final"]["center_spread"]
-    assert spread == pytest.approx(sim_summary["final"]["center_spread"], rel=1e-9, abs=1e-12)
-    assert run_seconds < WORLD_TIMEOUT
+
+@pytest.mark.processes
+@pytest.mark.slow
+def test_world_and_agents_on_three_hosts_reproduce_the_sim(namespaces, processes, tmp_path):
+    """Peer mode, as the README's several-machines section says: the world listens on its
+    host's address; each host's agents are started by one `flowswarm agents` and listen
+    on their host's address (port 0), connecting to the world; gossip completes the mesh."""
+    _check_connectivity(namespaces, processes, tmp_path)
+    world_endpoint = f"tcp/{HOSTS['w']}:{PORT}"
+    _run_and_compare(namespaces, processes, tmp_path, ("w", ["--listen", world_endpoint]), [
+        (host, ids, ["--listen", f"tcp/{HOSTS[host]}:0", "--connect", world_endpoint])
+        for host, ids in (("a", "0-2"), ("b", "3-5"))])
+
+
+@pytest.mark.processes
+@pytest.mark.slow
+def test_a_fleet_in_client_mode_runs_through_a_router(namespaces, processes, tmp_path):
+    """A router on one host (`flowswarm router`), the world on a second and every agent on
+    a third, all in client mode (a Zenoh configuration file that says so): the run is the
+    one-host run, bit for bit."""
+    _check_connectivity(namespaces, processes, tmp_path)
+    router_endpoint = f"tcp/{HOSTS['w']}:{PORT + 1}"
+    client = tmp_path / "client.json5"
+    client.write_text(json.dumps({"mode": "client",
+                                  "connect": {"endpoints": [router_endpoint]},
+                                  "scouting": {"multicast": {"enabled": False}}}))
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    router = processes.start("router", namespaces.exec("w", _flowswarm(
+        "router", "--listen", router_endpoint)), logs / "router.log")
+    deadline = time.monotonic() + 30
+    while "listening on" not in (logs / "router.log").read_text():
+        assert router.poll() is None, f"the router died:\n{_tail(logs / 'router.log')}"
+        assert time.monotonic() < deadline, "the router never listened"
+        time.sleep(0.1)
+    summary = _run_and_compare(namespaces, processes, tmp_path,
+                               ("a", ["--zenoh-config", str(client)]),
+                               [("b", "0-5", ["--zenoh-config", str(client)])])
+    assert summary["final"]["center_spread"] is not None
+    assert router.poll() is None  # it routes for whoever comes next

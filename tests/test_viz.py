@@ -423,15 +423,12 @@ def _viz_counters(log: Path) -> tuple[int, dict]:
     return int(match.group("frames")), counters
 
 
-@pytest.mark.processes
-@pytest.mark.slow
-def test_live_viewer_shows_a_real_distributed_run_with_centralized_metrics(tmp_path):
-    """``flowswarm demo --agents 6 --duration 3 --rerun save FILE``: the viewer peer's
-    recording has every truth it got and the centralized figures (from the world's
-    truth messages) in every frame from its first to the last step."""
-    from viz import entities as e
-
-    out, rrd = tmp_path / "run", tmp_path / "live.rrd"
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory):
+    """``flowswarm demo --agents 6 --duration 3 --rerun save FILE``: a real distributed run
+    (world and six agent processes over Zenoh) with the viewer peer saving a recording."""
+    root = tmp_path_factory.mktemp("live")
+    out, rrd = root / "run", root / "live.rrd"
     started = time.monotonic()
     demo = subprocess.Popen(
         flowswarm("demo", "--agents", "6", "--duration", "3", "--out", str(out), "--quiet",
@@ -440,11 +437,23 @@ def test_live_viewer_shows_a_real_distributed_run_with_centralized_metrics(tmp_p
     _, stderr = finish(demo, 180, "flowswarm demo with a viewer")
     assert demo.returncode == 0, stderr[-2000:]
     assert time.monotonic() - started < 180
+    summary = json.loads((out / "summary.json").read_text())
+    frames, counters = _viz_counters(out / "viz.log")
+    return rrd, summary, frames, counters
+
+
+@pytest.mark.processes
+@pytest.mark.slow
+def test_live_viewer_shows_a_real_distributed_run_with_centralized_metrics(live_run):
+    """The viewer's recording has the centralized figures (from the world's truth
+    messages) in every frame from its first to the last step, the log10 summaries, the
+    path flow error, the no-flow line and the agents' network counters."""
+    from viz import entities as e
+
+    rrd, summary, frames, counters = live_run
     verify = subprocess.run([_rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True,
                             text=True, timeout=60)
     assert verify.returncode == 0, verify.stderr
-    summary = json.loads((out / "summary.json").read_text())
-    frames, counters = _viz_counters(out / "viz.log")
     rows, _, timelines, store, reader = _read(rrd)
     assert {"sim_time", "step"} <= timelines
     assert reader.recordings()[0].recording_id == f"fig2-{summary['config']['runtime']['run_id']}"
@@ -452,12 +461,10 @@ def test_live_viewer_shows_a_real_distributed_run_with_centralized_metrics(tmp_p
     moved = rows[f"/{e.AGENTS}"]
     assert moved == counters["truth"] - counters.get("frames_dropped", 0)
     assert frames in (moved, moved + 1)  # + the final states' frame
+    for entity in (*e.FRAME_ENTITIES, "metrics/center_spread"):
+        assert rows[f"/{entity}"] == moved, entity
     times = [t for t, _ in _column(store, f"/{e.AGENTS}", "Points2D:positions", True)]
     assert times[-1] == pytest.approx(3.0)
-    # at least five true states per simulated second while the viewer followed
-    assert moved >= 5 * (times[-1] - times[0]), (times, counters)
-    for entity in (*e.FRAME_ENTITIES, "/metrics/center_spread"):
-        assert rows[f"/{entity.strip('/')}"] == moved, entity
     # the centralized figures: from the first frame to the last, in every row
     for entity in (e.COEF_RMSE, e.FLOW_RMSE, e.FLOW_RMSE_PATH):
         logged = _column(store, f"/{entity}", "Scalars:scalars", True)
@@ -482,6 +489,29 @@ def test_live_viewer_shows_a_real_distributed_run_with_centralized_metrics(tmp_p
     assert len(sent) == 6 and min(sent) > 0
     assert sum(sent) <= summary["network"]["sent"]
     assert rows[f"/{e.NETWORK_TOTAL}"] >= moved - 1
+
+
+@pytest.mark.processes
+@pytest.mark.slow
+def test_live_viewer_logs_every_truth_it_can(live_run):
+    """The world publishes its truth every ``runtime.truth_every`` = 2 steps, five per
+    simulated second; the viewer logs every one it gets unless they come faster than
+    ``--max-fps`` (10) per wall second, when it drops frames (``frames_dropped``)."""
+    from viz import entities as e
+
+    rrd, summary, _, counters = live_run
+    rows, _, _, store, _ = _read(rrd)
+    truths = counters["truth"]
+    assert truths == summary["steps_done"] // 2 + 1  # nothing lost on the way
+    # what a viewer capped at 10 frames per wall second (bursts of 5) may log meanwhile
+    cap = 5 + 10 * summary["wall_time_s"]
+    if truths > cap:
+        pytest.skip(f"{truths} truths in {summary['wall_time_s']:.1f} s of wall time: more "
+                    "than the viewer's --max-fps 10 lets it log")
+    assert counters.get("frames_dropped", 0) == 0, counters
+    times = [t for t, _ in _column(store, f"/{e.AGENTS}", "Points2D:positions", True)]
+    assert rows[f"/{e.AGENTS}"] >= 5 * (times[-1] - times[0]) + 1, (times, counters)
+    assert max(np.diff(times)) == pytest.approx(0.2)
 
 
 # ------------------------------------------------------------ the viewer's exits

@@ -1,13 +1,13 @@
 """The Rerun dashboard of a swarm run, as a blueprint in code.
 
 Left: the whole domain, the swarm over the true (grey) and estimated (gold)
-flow. Right, top: a view that follows the formation (its origin is the
-``swarm/follow`` transform, the mean circle centre) beside the focus agent's
-percent flow-error map with its colour bar. Below them two tab groups of
-error series on log10 axes, each with a short legend (worst and median agent,
-the focus agent, the centralized filter) and a per-agent tab with the legend
-off (hover a line for its agent), and a tab group of formation, consensus,
-network and events.
+flow, above a tab group of formation, consensus, network and events. Right,
+top: a view that follows the formation (its origin is the ``swarm/follow``
+transform, the mean circle centre) beside the focus agent's percent
+flow-error map with its colour bar and the agents' trails. Below them two tab
+groups of error series on log10 axes, each with a short legend (worst and
+median agent, the focus agent, the centralized filter) and a per-agent tab
+with the legend off (hover a line for its agent).
 """
 
 from __future__ import annotations
@@ -20,11 +20,17 @@ from viz import entities as e
 FOLLOW_RADII = 2.6
 
 
-def _series(name: str, origin: str, legend: bool = True, y_range=None) -> rrb.TimeSeriesView:
+def _whole_run() -> rrb.TimeAxis:
+    """A time axis from the start of the run to the time cursor (the whole run so far)."""
+    return rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
+                                                 end=rrb.TimeRangeBoundary.cursor_relative()))
+
+
+def _series(name: str, origin: str, legend: bool = True, contents=None,
+            corner: str = "RightTop") -> rrb.TimeSeriesView:
     return rrb.TimeSeriesView(
-        name=name, origin=f"/{origin}",
-        plot_legend=rrb.PlotLegend(corner="RightTop", visible=legend),
-        axis_y=None if y_range is None else rrb.ScalarAxis(range=y_range),
+        name=name, origin=f"/{origin}", contents=contents or "$origin/**",
+        plot_legend=rrb.PlotLegend(corner=corner, visible=legend), axis_x=_whole_run(),
     )
 
 
@@ -70,7 +76,7 @@ def dashboard(
     error_map = rrb.Spatial2DView(
         name=f"Agent {focus_agent}'s percent flow error (log colour scale)",
         origin="/",
-        contents=["+ /flow/error/**", f"+ /{e.TRAILS}", f"+ /{e.AGENTS}", f"+ /{e.DOMAIN}"],
+        contents=["+ /flow/error/**", f"+ /{e.TRAILS}", f"+ /{e.DOMAIN}"],
         visual_bounds=rrb.VisualBounds2D(x_range=[-margin, width + margin],
                                          y_range=[-margin, height + 1.6]),
         background=(255, 255, 255),
@@ -91,34 +97,23 @@ def dashboard(
         left, right = rrb.Tabs(*coefficient), rrb.Tabs(*path)
     else:
         left, right = rrb.Tabs(path[0], path[1]), rrb.Tabs(path[2])
-    formation = rrb.TimeSeriesView(
-        name="Centre spread, radius error",
-        origin="/metrics",
-        contents=["+ /metrics/center_spread", "+ /metrics/radius_error"],
-        plot_legend=rrb.PlotLegend(corner="RightTop", visible=True),
-    )
     others = rrb.Tabs(
-        formation,
-        rrb.TimeSeriesView(name="Consensus disagreement",
-                           origin="/metrics/consensus_disagreement",
-                           plot_legend=rrb.PlotLegend(visible=False)),
-        rrb.TimeSeriesView(name="Network totals", origin=f"/{e.NETWORK_TOTAL}",
-                           plot_legend=rrb.PlotLegend(corner="LeftTop", visible=True)),
-        rrb.TimeSeriesView(name="Late, missing, rejected, dropped per agent (hover for the "
-                           "agent)", origin="/network",
-                           contents=[f"+ /network/{name}" for name in
-                                     ("late", "missing", "rejected", "dropped")],
-                           plot_legend=rrb.PlotLegend(visible=False)),
+        _series("Centre spread, radius error", "metrics",
+                contents=["+ /metrics/center_spread", "+ /metrics/radius_error"]),
+        _series("Consensus disagreement", "metrics/consensus_disagreement", legend=False),
+        _series("Network totals", e.NETWORK_TOTAL, corner="LeftTop"),
+        _series("Late, missing, rejected, dropped per agent (hover for the agent)", "network",
+                legend=False, contents=[f"+ /network/{name}" for name in
+                                        ("late", "missing", "rejected", "dropped")]),
         rrb.TextLogView(name="Events", origin="/log"),
     )
     return rrb.Blueprint(
         rrb.Horizontal(
-            swarm,
+            rrb.Vertical(swarm, others, row_shares=[7, 3]),
             rrb.Vertical(
                 rrb.Horizontal(follow, error_map),
                 rrb.Horizontal(left, right),
-                others,
-                row_shares=[5, 4, 3],
+                row_shares=[1, 1],
             ),
             column_shares=[4, 5],
         ),
