@@ -204,7 +204,7 @@ def test_messages_dropped_on_purpose_are_not_awaited_and_keep_the_sender_in_step
 
 
 @pytest.mark.processes
-def test_an_edge_from_a_new_life_resets_what_was_known_of_that_neighbour_if_its_token_says_so(session):
+def test_a_new_life_resets_what_was_known_of_a_neighbour_once_its_token_says_so(session):
     spec = load_spec("fig2", ["consensus.method=ratio"])
     exchange = _exchange(session, spec)
     src = exchange.in_neighbours[0]
