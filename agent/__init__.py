@@ -3,7 +3,7 @@
 Pure numpy functions (no I/O, clock, logging or networking) implementing
 Peterson and Paley, "Distributed Estimation for Motion Coordination in an
 Unknown Spatially Varying Flowfield" (AIAA JGCD engineering note), as written
-out in ``SPEC.md``.
+out in ``docs/method.md``.
 """
 
 __version__ = "0.1.0"

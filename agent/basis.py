@@ -1,4 +1,4 @@
-"""Cosine basis for the flowfield (SPEC section 4).
+"""Cosine basis for the flowfield (docs/method.md, section 4).
 
 The flow is modelled as ``f(r) = sum_{m,n} a_{m,n} psi_{m,n}(r)`` with
 

@@ -163,6 +163,21 @@ def _link(values: dict, where: str, base: LinkFaults | None = None) -> LinkFault
                          for k, v in merged.items()})
 
 
+#: What the world's fixes and the agents' commands can lose (they are sent once a step
+#: and never held back or doubled).
+_LOSS_KEYS = ("loss", "p_good_to_bad", "p_bad_to_good", "loss_good", "loss_bad")
+
+
+def _loss_only(values: dict, where: str) -> LinkFaults:
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where} must be a table like {{ loss = 0.05 }}, got {values!r}")
+    other = sorted(set(values) - set(_LOSS_KEYS))
+    if other:
+        raise ConfigError(f"{where}: only loss is injected on this link ({', '.join(_LOSS_KEYS)}); "
+                          f"{other} are for the consensus edges")
+    return _link(values, where)
+
+
 def _edge_pair(value: Any, agents: int, where: str) -> tuple[int, int]:
     if (
         not isinstance(value, list | tuple) or len(value) != 2
@@ -239,8 +254,8 @@ def plan_from_section(
         seed=seed,
         edges=default,
         per_edge=per_edge,
-        fixes=_link(section.get("fixes", {}), "faults.fixes"),
-        commands=_link(section.get("commands", {}), "faults.commands"),
+        fixes=_loss_only(section.get("fixes", {}), "faults.fixes"),
+        commands=_loss_only(section.get("commands", {}), "faults.commands"),
         partitions=tuple(partitions),
         crashes=tuple(crashes),
     )

@@ -31,7 +31,7 @@ class ChannelLayout:
     """How ``C`` and ``y`` are laid out in one consensus vector ``tau``.
 
     ``tau = [upper triangle of C (row-major), Re y, Im y]``, of length
-    ``d = l (l + 1) / 2 + 2 l`` (SPEC section 7).
+    ``d = l (l + 1) / 2 + 2 l`` (docs/method.md, section 7).
     """
 
     size: int

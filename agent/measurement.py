@@ -1,4 +1,4 @@
-"""Local flow measurement from two position fixes (SPEC section 5).
+"""Local flow measurement from two position fixes (docs/method.md, section 5).
 
 A vehicle moves as ``dr/dt = e^{i theta} + f(r)``. Over one step of length
 ``dt`` its displacement is ``r(t) - r(t - dt) = int e^{i theta} dt + int f dt``,

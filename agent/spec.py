@@ -15,7 +15,7 @@ the PI consensus (``docs/method.md``, section 7), the finite-time schedule,
 the fault plan against the clock.
 
 What is checked here is everything an agent needs. The true flow is the
-world's business: :func:`simworld.world_model.build_world` builds it from the
+world's business: :func:`simworld.truth.build_flow` builds it from the
 ``[flow]`` section and refuses ``|f| >= 1``.
 """
 

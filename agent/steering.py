@@ -1,4 +1,4 @@
-"""Circular-formation steering in a (known or estimated) flow (SPEC section 3).
+"""Circular-formation steering in a (known or estimated) flow (docs/method.md, section 3).
 
 Vehicle: ``dr/dt = e^{i theta} + f(r)``, ``dtheta/dt = u``. Inertial speed and
 course: ``s e^{i gamma} = e^{i theta} + f``. Circle centre (Peterson and

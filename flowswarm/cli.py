@@ -8,7 +8,8 @@
 ``flowswarm agents``   several agent peers of this host, supervised
 ``flowswarm viz``      a viewer peer: a running swarm to Rerun
 ``flowswarm router``   a Zenoh router, for client-mode fleets
-``flowswarm report``   PNG figures of a run directory
+``flowswarm report``   PNG figures of a run directory (or of a sweep)
+``flowswarm sweep``    Monte-Carlo sweeps over seeds and grids, locally or on Dask
 ``flowswarm keys``     every run-file key with its default and meaning
 ``flowswarm bench``    speed and memory figures
 =====================  ================================================================
@@ -38,6 +39,7 @@ from agent.router import run_router
 from agent.spec import RunSpec, dump, schema_table
 from agent.transport import add_endpoint_options, endpoints_from_args, for_run
 from flowswarm.bench import run_bench
+from flowswarm.sweep import add_sweep_parser
 from simworld.engine import run
 from simworld.launcher import Viewer, run_agents, run_demo
 from simworld.outputs import write_summary, write_timeseries
@@ -160,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     keys = commands.add_parser("keys", help="every run-file key with its default and meaning")
     keys.set_defaults(handler=_cmd_keys)
+
+    add_sweep_parser(commands)
 
     bench = commands.add_parser("bench", help="print speed and memory figures")
     bench.add_argument("target", choices=["engine", "runtime", "realtime", "faults", "viz"],

@@ -1,4 +1,4 @@
-"""Vehicle dynamics, GPS and initial conditions of the simulated world (SPEC section 2).
+"""Vehicle dynamics, GPS and initial conditions of the simulated world (docs/method.md, section 2).
 
 Each vehicle obeys (Peterson and Paley, eq. 1)
 
@@ -6,7 +6,7 @@ Each vehicle obeys (Peterson and Paley, eq. 1)
 
 with the turn-rate command ``u`` held constant over a step (zero-order hold).
 
-Integration scheme (derived here; SPEC section 2 asks for "RK4 or better").
+Integration scheme (derived here; docs/method.md, section 2 asks for "RK4 or better").
 Under the hold the heading is exact, ``theta(s) = theta0 + u s``, and so is its
 contribution to the position,
 
@@ -47,7 +47,8 @@ __all__ = [
 def inertial_velocity(
     r: np.ndarray | complex, theta: np.ndarray | float, flow: Flowfield
 ) -> np.ndarray:
-    """Inertial velocity ``rdot = s e^{i gamma} = e^{i theta} + f(r)`` (SPEC section 2)."""
+    """Inertial velocity ``rdot = s e^{i gamma} = e^{i theta} + f(r)`` (docs/method.md,
+    section 2)."""
     return np.exp(1j * np.asarray(theta, dtype=float)) + flow.velocity(r)
 
 

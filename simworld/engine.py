@@ -70,6 +70,9 @@ def check_engine(spec: RunSpec) -> None:
             f"faults {', '.join(timed)} are wall-clock delays, which the in-process engine "
             "has no clock for; run them with `flowswarm demo --clock realtime`"
         )
+    if spec.faults.crashes:
+        raise ConfigError("faults.crashes kill and restart agent processes: the launcher "
+                          "(`flowswarm demo`) carries them out; the in-process engine has none")
 
 
 def run(spec: RunSpec, progress: Progress | None = None,

@@ -1,19 +1,19 @@
-"""True flowfields of the simulated world (SPEC sections 2, 4 and 9).
+"""True flowfields of the simulated world (docs/method.md, sections 2, 4 and 9).
 
 Complex notation throughout: a position is ``r = x + i y`` and a flow velocity
 is ``f = u + i v``. Every flow offers
 
 * ``velocity(r)``: ``f(r)``, a complex array of the shape of ``r``;
 * ``jacobian(r)``: ``(f_x, f_y) = (df/dx, df/dy) = (u_x + i v_x, u_y + i v_y)``,
-  analytic, complex arrays of the shape of ``r`` (the control law of SPEC
-  section 3 needs ``fdot = f_x Re(rdot) + f_y Im(rdot)``);
+  analytic, complex arrays of the shape of ``r`` (the control law of
+  docs/method.md, section 3, needs ``fdot = f_x Re(rdot) + f_y Im(rdot)``);
 * ``name``, ``describe()`` (json-able parameters), ``in_span`` and
   ``coefficients`` (only a :class:`BasisFlow` lies in the span of a basis, so
-  only it has true coefficients to compare estimates with, SPEC section 10).
+  only it has true coefficients to compare estimates with, docs/method.md, section 10).
 
 All flows are immutable and linear in one amplitude, so :func:`scaled` can set
 the maximum speed over the domain. A world refuses flows with ``|f| >= 1``
-(SPEC section 2); :func:`check_flow` enforces this and :func:`build_flow`
+(docs/method.md, section 2); :func:`check_flow` enforces this and :func:`build_flow`
 always calls it.
 """
 
@@ -106,7 +106,7 @@ class Flowfield(ABC):
 
 @dataclass(frozen=True, eq=False)
 class BasisFlow(Flowfield):
-    """A flow in the span of a cosine basis (SPEC section 4).
+    """A flow in the span of a cosine basis (docs/method.md, section 4).
 
     ``f(r) = sum_j a_j psi_j(r)`` with ``psi_{m,n}(r) = cos(pi m y / Y) cos(pi n x / X)``
     (Peterson and Paley, eq. 5). Because ``psi`` is real,
@@ -172,7 +172,7 @@ class BasisFlow(Flowfield):
 def random_basis_flow(
     basis: CosineBasis, rng: np.random.Generator, max_speed: float = 0.5
 ) -> BasisFlow:
-    """A random flow in the span of ``basis`` (SPEC section 9, ``fig2``).
+    """A random flow in the span of ``basis`` (docs/method.md, section 9, ``fig2``).
 
     Coefficients ``a_j = z_{0j} + i z_{1j}`` with ``z ~ N(0, 1)`` drawn as one
     ``rng.standard_normal((2, l))`` call (row 0 real parts, row 1 imaginary
@@ -197,7 +197,7 @@ class FourierFlow(Flowfield):
     ``pi / Y``) and generic phases, no mode is a finite sum of the basis
     functions ``cos(pi n x / X)``: its cosine series on ``[0, X]`` has
     coefficients decaying only like ``1 / n^2`` (non-zero end slope), so any
-    truncated basis leaves a residual (SPEC section 9, ``fig3``).
+    truncated basis leaves a residual (docs/method.md, section 9, ``fig3``).
 
     Jacobian: ``df/dx = -sum_k c_k kx_k sin(kx_k x + phx_k) cos(ky_k y + phy_k)``,
     ``df/dy = -sum_k c_k ky_k cos(kx_k x + phx_k) sin(ky_k y + phy_k)``.
@@ -256,7 +256,7 @@ def random_fourier_flow(
     modes: int = 8,
     max_speed: float = 0.5,
 ) -> FourierFlow:
-    """A random smooth flow outside every cosine-basis span (SPEC section 9, ``fig3``).
+    """A random smooth flow outside every cosine-basis span (docs/method.md, section 9, ``fig3``).
 
     Draw order (fixed): ``w = rng.random((4, K))`` gives
     ``kx = (0.3 + 2.7 w_0) pi / X``, ``ky = (0.3 + 2.7 w_1) pi / Y`` (so the
@@ -589,7 +589,7 @@ def scaled(flow: Flowfield, max_speed: float, width: float, height: float) -> Fl
 
 
 def check_flow(flow: Flowfield, width: float, height: float, limit: float = 1.0) -> float:
-    """Refuse a flow the unit-speed vehicles cannot beat (SPEC section 2).
+    """Refuse a flow the unit-speed vehicles cannot beat (docs/method.md, section 2).
 
     Returns
     -------

@@ -1,4 +1,4 @@
-"""Run outputs (DESIGN.md, Outputs): ``summary.json`` and ``timeseries.npz``."""
+"""Run outputs (docs/outputs.md): ``summary.json`` and ``timeseries.npz``."""
 
 from __future__ import annotations
 

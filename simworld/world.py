@@ -226,6 +226,9 @@ def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = T
     interrupted = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: interrupted.set())
+    if spec.faults.crashes:
+        log.warning("faults.crashes are carried out by the launcher (flowswarm demo); a world "
+                    "started by itself does not kill or restart agents")
     keys = Keys(default_prefix(spec.runtime.run_id))
     state = WorldState(spec)
     outputs = Outputs(spec, flow, out)

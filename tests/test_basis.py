@@ -1,4 +1,4 @@
-"""Tests for agent.basis: the cosine basis of SPEC section 4."""
+"""Tests for agent.basis: the cosine basis of docs/method.md, section 4."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests for agent.consensus: the PI round as pure functions (SPEC section 7) and the
+"""Tests for agent.consensus: the PI round as pure functions (docs/method.md, section 7) and the
 consensus methods (pi, ratio, finite_time, centralized) as objects."""
 
 from __future__ import annotations

@@ -226,7 +226,7 @@ def test_per_edge_overrides_and_crashes():
 def test_timed_faults_and_activity():
     assert not FaultPlan().active and not FaultPlan().edges_active
     assert plan(delay=0.1).timed_faults() == ["delay"]
-    assert plan({"fixes": {"jitter": 0.1}}).timed_faults() == ["jitter"]
+    assert plan({"jitter": 0.1}).timed_faults() == ["jitter"]
     assert plan({"edges": [{"src": 0, "dst": 1, "delay": 0.2}]}).timed_faults() == ["delay"]
     only_fixes = plan({"fixes": {"loss": 0.1}})
     assert only_fixes.active and not only_fixes.edges_active
@@ -250,7 +250,8 @@ def test_timed_faults_and_activity():
         ({"crashes": [{"agent": 12, "at": 1.0}]}, "agent must be in"),
         ({"crashes": [{"agent": 1, "at": 3.0, "restart": 2.0}]}, "restart must come after"),
         ({"fixes": {"loss": "much"}}, "must be a number"),
-        ({"commands": {"delay": 61}}, "[0, 60]"),
+        ({"commands": {"delay": 0.1}}, "only loss is injected on this link"),
+        ({"fixes": {"reorder": 0.1}}, "only loss is injected on this link"),
     ],
 )
 def test_bad_fault_plans_are_refused(section, message):

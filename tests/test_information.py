@@ -1,4 +1,4 @@
-"""Tests for agent.information: the information filter of SPEC section 6."""
+"""Tests for agent.information: the information filter of docs/method.md, section 6."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests for agent.measurement: flow measurements from two fixes (SPEC section 5)."""
+"""Tests for agent.measurement: flow measurements from two fixes (docs/method.md, section 5)."""
 
 from __future__ import annotations
 

@@ -246,7 +246,9 @@ def test_lockstep_refuses_wall_clock_faults() -> None:
     with pytest.raises(ConfigError, match=r"delay.*lockstep.*runtime\.clock = \"realtime\""):
         load_spec("fig2", ["faults.delay=0.01"])
     with pytest.raises(ConfigError, match="jitter.*realtime"):
-        load_spec("fig2", ["faults.fixes={jitter=0.01}"])
+        load_spec("fig2", ["faults.jitter=0.01"])
+    with pytest.raises(ConfigError, match="only loss is injected"):
+        load_spec("fig2", ["faults.fixes={jitter=0.01}", "runtime.clock=realtime"])
     spec = load_spec("fig2", ["faults.delay=0.01", "runtime.clock=realtime"])
     assert spec.faults.timed_faults() == ["delay"]
 

@@ -1,4 +1,4 @@
-"""Tests for communication graphs and PI-consensus stability (SPEC sections 1 and 7)."""
+"""Tests for communication graphs and PI-consensus stability (docs/method.md, sections 1 and 7)."""
 
 from __future__ import annotations
 
@@ -374,7 +374,7 @@ def test_paper_ring_is_stable_and_neutral_mode_is_left_out():
 
 
 def test_directed_rings_are_continuous_time_unstable():
-    # SPEC section 7: about +2.0 (receive from k-1) and +3.9 (k-1 and k-2)
+    # docs/method.md, section 7: about +2.0 (receive from k-1) and +3.9 (k-1 and k-2)
     one = max_real_part(directed_ring(12, 1), **PAPER)
     two = max_real_part(directed_ring(12, 2), **PAPER)
     assert one == pytest.approx(2.0355, abs=1e-3)
@@ -385,7 +385,7 @@ def test_directed_rings_are_continuous_time_unstable():
 def test_largest_stable_substep_on_paper_ring():
     g = ring(12)
     h_max = largest_stable_substep(g, **PAPER)
-    assert h_max == pytest.approx(0.034444, abs=1e-5)  # SPEC: about 0.034
+    assert h_max == pytest.approx(0.034444, abs=1e-5)  # docs/method.md, section 7: about 0.034
     assert spectral_radius(g, h=h_max * (1 - 1e-6), **PAPER) < 1.0
     assert spectral_radius(g, h=h_max * (1 + 1e-6), **PAPER) > 1.0
     # the stable set is the interval (0, h_max)

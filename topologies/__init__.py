@@ -1,4 +1,4 @@
-"""Communication graphs and PI-consensus stability checks (SPEC sections 1 and 7).
+"""Communication graphs and PI-consensus stability checks (docs/method.md, sections 1 and 7).
 
 ``graph`` builds, validates, loads and saves directed communication graphs
 (``Digraph``: agent ``k`` receives from its in-neighbours ``N_k``); ``stability``

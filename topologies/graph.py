@@ -1,4 +1,4 @@
-"""Communication graphs for the swarm (SPEC sections 1 and 7).
+"""Communication graphs for the swarm (docs/method.md, sections 1 and 7).
 
 Agent ``k`` *receives from* its in-neighbours ``N_k``. The graph Laplacian over
 in-neighbours is
@@ -338,7 +338,7 @@ def directed_ring(n: int, hops: int = 1) -> Digraph:
     """Directed ring: agent ``k`` receives from ``k-1, ..., k-hops`` (mod ``n``).
 
     Balanced and strongly connected, but not symmetric: with ``K_P = K_I`` the PI
-    consensus on it is unstable (SPEC section 7).
+    consensus on it is unstable (docs/method.md, section 7).
     """
     name = f"directed_ring(n={n}, hops={hops})"
     n = _check_n(n, name, minimum=2)

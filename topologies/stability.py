@@ -1,4 +1,4 @@
-"""Stability of PI dynamic average consensus on a graph (SPEC section 7).
+"""Stability of PI dynamic average consensus on a graph (docs/method.md, section 7).
 
 Per channel, with the stacked state ``z = [tau; eta]`` (``2n`` values),
 

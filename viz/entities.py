@@ -135,6 +135,8 @@ ERROR_COLORMAP = "viridis"
 ERROR_TICKS = (1.0, 10.0, 100.0, 1000.0)
 #: Values below this are logged as it in the log10 series (log10 of 0 is -inf).
 LOG_FLOOR = 1e-15
+#: Swarms up to this size have every agent labelled in the 2D views.
+LABELLED = 12
 #: Names of the summary series of the log10 error entities.
 SUMMARY_SERIES = ("worst agent", "median agent")
 # a 12-colour qualitative palette (tab10 plus two)
@@ -195,7 +197,7 @@ class Frame:
     agent_centres : complex array (N,), optional
         The circle centres the agents computed (from their estimates).
     metrics : mapping, optional
-        SPEC section 10 metrics, keyed as :data:`simworld.metrics.SERIES`;
+        docs/method.md, section 10 metrics, keyed as :data:`simworld.metrics.SERIES`;
         ``None`` values are not logged. Without ``flow_rmse_path`` (the live
         viewer), the logger computes it from the true positions it was given
         over the last orbit and ``estimates`` / ``centralized``.
@@ -394,7 +396,9 @@ class SwarmLogger:
         )
         radii = np.full(n, 0.09, dtype=np.float32)
         radii[self.focus] = 0.16
-        labels = [f"{k}" for k in range(n)]
+        # every agent labelled up to LABELLED agents; beyond, only the focus agent (the
+        # others are told apart by colour, and named when hovered)
+        labels = [f"{k}" if n <= LABELLED else "" for k in range(n)]
         labels[self.focus] = f"{self.focus} (focus)"
         rec.log(
             AGENTS,

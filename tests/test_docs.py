@@ -1,0 +1,54 @@
+"""The repository explains itself: its docs exist where they are cited, nothing cites a
+file the repository does not hold, and the README stays short and in step with the code."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from agent.spec import SECTIONS
+from tests.helpers import REPO
+
+TEXT_FILES = [p for pattern in ("*.md", "*.py", "*.toml") for p in REPO.rglob(pattern)
+              if ".venv" not in p.parts and "runs" not in p.parts and ".git" not in p.parts]
+
+
+def test_every_cited_doc_exists_and_every_cited_method_section_is_there():
+    method = (REPO / "docs" / "method.md").read_text()
+    headings = set(re.findall(r"^##+ (\d+b?) ", method, flags=re.MULTILINE))
+    for path in TEXT_FILES:
+        text = path.read_text(errors="replace")
+        for name in re.findall(r"docs/([a-z_]+\.md)", text):
+            assert (REPO / "docs" / name).is_file(), f"{path} cites docs/{name}"
+        for number in re.findall(r"docs/method\.md, sections? (\d+b?)", text):
+            assert number in headings, f"{path} cites docs/method.md section {number}"
+
+
+def test_nothing_cites_a_document_the_repository_does_not_hold():
+    for path in TEXT_FILES:
+        if path.name == "test_docs.py":
+            continue
+        text = path.read_text(errors="replace")
+        for outside in ("SPEC.md", "DESIGN.md", "SPEC section", "shared/seed", "../shared"):
+            assert outside not in text, f"{path} cites {outside!r}"
+
+
+def test_the_readme_is_short_and_lists_the_run_file_sections_of_the_schema():
+    readme = (REPO / "README.md").read_text()
+    assert len(readme.splitlines()) <= 250
+    listed = re.search(r"Sections: (.*?)\.", readme, flags=re.DOTALL)
+    assert listed, "the README lists the run file's sections"
+    named = re.findall(r"`(\w+)`", listed.group(1))
+    assert named == list(SECTIONS), f"README sections {named} != schema {list(SECTIONS)}"
+
+
+def test_a_licence_is_there_and_matches_the_package_metadata():
+    licence = (REPO / "LICENSE").read_text()
+    assert "Apache License" in licence and "Version 2.0" in licence
+    assert 'license = { text = "Apache-2.0" }' in (REPO / "pyproject.toml").read_text()
+
+
+def test_every_docs_page_is_linked_from_the_readme():
+    readme = (REPO / "README.md").read_text()
+    for page in sorted((REPO / "docs").glob("*.md")):
+        assert f"docs/{page.name}" in readme, f"README does not link docs/{page.name}"
