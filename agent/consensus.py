@@ -36,12 +36,13 @@ agent process and the engine round identically.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from agent.errors import ConfigError
+from agent.evolve import evolve
 from topologies.finite_time import apply_round, finite_time_schedule, outgoing
 from topologies.graph import Digraph
 from topologies.stability import check_stability, round_matrix
@@ -256,7 +257,7 @@ class PIConsensus:
             state.tau, state.eta, state.tau0, sum_in_slot_order(received.values["tau"]),
             sum_in_slot_order(received.values["eta"]), received.in_degree, self.gains,
         )
-        return replace(state, tau=tau, eta=eta)
+        return evolve(state, tau=tau, eta=eta)
 
     def average(self, state: PIState) -> np.ndarray:
         return state.tau
@@ -327,12 +328,12 @@ class RatioConsensus:
         column = fresh[:, None]
         y = np.where(column, target, state.y + (target - state.last_input))
         z = np.where(fresh, 1.0, state.z)
-        return replace(state, y=y, z=z, last_input=target, tau=_ratio(y, z, state.tau))
+        return evolve(state, y=y, z=z, last_input=target, tau=_ratio(y, z, state.tau))
 
     def send(self, state: RatioState, rnd: int, out_degree: np.ndarray) -> tuple[RatioState, dict]:
         sent, sent_weight = ratio_give(state.y, state.z, state.sent, state.sent_weight,
                                        out_degree)
-        return replace(state, sent=sent, sent_weight=sent_weight), {
+        return evolve(state, sent=sent, sent_weight=sent_weight), {
             "sigma": sent, "omega": sent_weight}
 
     def stand_in(self, state: RatioState, rnd: int) -> dict[str, np.ndarray]:
@@ -350,7 +351,7 @@ class RatioConsensus:
         baseline[adopt], baseline_weight[adopt] = incoming[adopt], incoming_weight[adopt]
         y, z = ratio_take(state.y, state.z, received.out_degree, incoming, incoming_weight,
                           baseline, baseline_weight)
-        return replace(state, y=y, z=z, tau=_ratio(y, z, state.tau), received=incoming.copy(),
+        return evolve(state, y=y, z=z, tau=_ratio(y, z, state.tau), received=incoming.copy(),
                        received_weight=incoming_weight.copy())
 
     def average(self, state: RatioState) -> np.ndarray:
@@ -460,7 +461,7 @@ class CentralizedConsensus:
 
     def begin(self, state: FiniteTimeState, target: np.ndarray,
               fresh: np.ndarray) -> FiniteTimeState:
-        return replace(state, x=target.copy())
+        return evolve(state, x=target.copy())
 
     def send(self, state, rnd: int, out_degree: np.ndarray) -> tuple[Any, dict]:
         return state, {"x": state.x}
@@ -470,7 +471,7 @@ class CentralizedConsensus:
 
     def take(self, state: FiniteTimeState, rnd: int, received: Received) -> FiniteTimeState:
         # the centre's exchange delivers the network mean in the single slot of "mean"
-        return replace(state, x=received.values["mean"][:, 0, :].copy())
+        return evolve(state, x=received.values["mean"][:, 0, :].copy())
 
     def average(self, state: FiniteTimeState) -> np.ndarray:
         return state.x
@@ -533,11 +534,11 @@ class StepOperator:
         if self.kind == "pi":
             n = state.tau.shape[0]
             result = self.phi @ np.concatenate([state.tau, state.eta]) + self.gamma @ state.tau0
-            return replace(state, tau=result[:n], eta=result[n:])
+            return evolve(state, tau=result[:n], eta=result[n:])
         if self.kind == "ratio":
             y, z = self.phi @ state.y, self.phi @ state.z
-            return replace(state, y=y, z=z, tau=_ratio(y, z, state.tau))
-        return replace(state, x=self.phi @ state.x)
+            return evolve(state, y=y, z=z, tau=_ratio(y, z, state.tau))
+        return evolve(state, x=self.phi @ state.x)
 
 
 def build_method(spec: RunSpec) -> ConsensusMethod:

@@ -136,6 +136,24 @@ class NeighbourMemory:
         known_stamp[newer] = np.broadcast_to(stamp, known_stamp.shape)[newer]
         self._heard |= newer
 
+    def offer_slot(self, key: int, agent: int, slot: int, values: dict, stamp: int) -> None:
+        """:meth:`offer` of one message (``values`` of one slot): the agent process's path,
+        the same policy without building batch-shaped masks."""
+        known_stamp = self._stamp.get(key)
+        if known_stamp is None:
+            known_stamp = self._stamp[key] = np.full(self.valid.shape, -1, dtype=np.int64)
+        if stamp <= known_stamp[agent, slot] or not self.valid[agent, slot]:
+            return
+        for name, value in values.items():
+            stored = self._known.get((key, name))
+            if stored is None:
+                shape = self.valid.shape + np.shape(value)
+                stored = self._known[(key, name)] = np.zeros(
+                    shape, dtype=np.asarray(value).dtype)
+            stored[agent, slot] = value
+        known_stamp[agent, slot] = stamp
+        self._heard[agent, slot] = True
+
     def forget(self, slots: np.ndarray) -> None:
         """A neighbour restarted (bool ``(A, slots)``): its old values mean nothing now."""
         for stamp in self._stamp.values():
@@ -246,6 +264,7 @@ class CentralExchange(InMemoryExchange):
     def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received:
         received = super().exchange(step, rnd, outgoing)
         vector = outgoing.values["x"]
+        self.delivered += 2 * len(vector)  # every input up to the centre, the mean back
         mean = np.broadcast_to(vector.mean(axis=0), vector.shape)[:, None, :]
         received.values["mean"] = mean
         return received

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from scipy.linalg import lapack
 
 from agent.errors import EstimateError, ShapeError
 
@@ -134,22 +135,56 @@ def accumulate(
     return information + matrix_increment, vector + vector_increment
 
 
+def solve_each(information: np.ndarray, vector: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``ahat = I^{-1} i`` of every system by Cholesky, ``I = G G^T``, and which succeeded.
+
+    ``G z = i``, ``G^T ahat = z`` with LAPACK's ``potrf``/``potrs`` (real and
+    imaginary parts of ``i`` as two right-hand sides), one system at a time:
+    measured, that beats numpy's batched calls for a swarm's small systems, and
+    one agent and a batch of agents round identically. A system whose ``I`` is
+    not positive definite (a corrupted accumulation) gets ``ahat = 0`` and
+    ``ok = False``.
+
+    Parameters
+    ----------
+    information : float array (..., l, l)
+    vector : complex array (..., l)
+
+    Returns
+    -------
+    estimate : complex array (..., l)
+    ok : bool array (...)
+    """
+    lead, size = information.shape[:-2], information.shape[-1]
+    matrices = information.reshape(-1, size, size)
+    rhs = np.stack([vector.real, vector.imag], axis=-1).reshape(-1, size, 2)
+    count = matrices.shape[0]
+    ok = np.ones(count, dtype=bool)
+    solution = np.zeros((count, size, 2))
+    potrf, potrs = lapack.dpotrf, lapack.dpotrs
+    for k in range(count):
+        factor, info = potrf(matrices[k], lower=1, clean=0)
+        if info != 0:
+            ok[k] = False
+            continue
+        solution[k], info = potrs(factor, rhs[k], lower=1)
+        ok[k] = info == 0
+    estimate = (solution[..., 0] + 1j * solution[..., 1]).reshape(*lead, size)
+    return estimate, ok.reshape(lead)
+
+
 def solve(information: np.ndarray, vector: np.ndarray) -> np.ndarray:
-    """``ahat = I^{-1} i`` by Cholesky, ``I = G G^T``: ``G z = i``, ``G^T ahat = z``.
+    """``ahat = I^{-1} i`` by Cholesky (:func:`solve_each`).
 
     Raises
     ------
     EstimateError
         When ``I`` is not positive definite (a corrupted accumulation).
     """
-    try:
-        factor = np.linalg.cholesky(information)
-    except np.linalg.LinAlgError as error:
-        raise EstimateError(f"information matrix is not positive definite: {error}") from None
-    rhs = np.stack([vector.real, vector.imag], axis=-1)
-    intermediate = np.linalg.solve(factor, rhs)
-    solution = np.linalg.solve(np.swapaxes(factor, -1, -2), intermediate)
-    return solution[..., 0] + 1j * solution[..., 1]
+    estimate, ok = solve_each(information, vector)
+    if not np.all(ok):
+        raise EstimateError("information matrix is not positive definite")
+    return estimate
 
 
 @dataclass(frozen=True)

@@ -45,18 +45,14 @@ def wrap_angle(angle: np.ndarray) -> np.ndarray:
 
 
 def heading_integral_factor(x: np.ndarray) -> np.ndarray:
-    """``phi(x) = (e^{i x} - 1) / (i x)``, with a series where ``|x|`` is small.
+    """``phi(x) = (e^{i x} - 1) / (i x) = e^{i x / 2} sin(x / 2) / (x / 2)``  (``phi(0) = 1``).
 
-    The series ``sum_k (i x)^k / (k + 1)!`` to ``k = 5`` avoids the cancellation
-    of the closed form near ``x = 0`` (truncation error ``|x|^6 / 5040``, below
-    1e-21 for ``|x| < 1e-3``).
+    The second form has no cancellation near ``x = 0``: numpy's
+    ``sinc(y) = sin(pi y) / (pi y)`` is exact at 0 and accurate to rounding
+    for small ``y`` (``sin`` of a small argument loses nothing).
     """
     x = np.asarray(x, dtype=float)
-    small = np.abs(x) < 1e-3
-    safe = np.where(small, 1.0, x)
-    closed = (np.exp(1j * safe) - 1.0) / (1j * safe)
-    series = 1.0 + 0.5j * x - x**2 / 6.0 - 1j * x**3 / 24.0 + x**4 / 120.0 + 1j * x**5 / 720.0
-    return np.where(small, series, closed)
+    return np.exp(0.5j * x) * np.sinc(x * (0.5 / np.pi))
 
 
 def flow_measurement(

@@ -174,14 +174,15 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
             low=0),
     ),
     "output": (
-        Key("metrics_every", INTEGER, 1, "steps between recorded metrics", low=1),
+        Key("metrics_every", INTEGER, 5, "steps between recorded metrics (and the agents' "
+            "published states)", low=1),
         Key("grid", INTEGER, 21, "grid points per axis of the flow-error metrics", low=2,
             high=1000),
     ),
     "engine": (
-        Key("kernel", TEXT, "messages", "messages (round by round, equal to the processes "
-            "bit for bit) or operator (all rounds as one linear map; faster)",
-            choices=("messages", "operator")),
+        Key("kernel", TEXT, "auto", "operator (all rounds of a step as one linear map: fast), "
+            "messages (round by round: equal to the processes bit for bit), or auto "
+            "(operator, unless messages can be lost)", choices=("auto", "operator", "messages")),
     ),
     "runtime": (
         Key("run_id", TEXT, "run", "key prefix flowswarm/<run_id>"),
@@ -423,7 +424,9 @@ class RunSpec:
 
     def __getattr__(self, name: str) -> Section:
         if name in SECTIONS:
-            return Section(name, self.values[name])
+            # read in every step: made once (the instance is frozen, its dict is not)
+            section = self.__dict__[name] = Section(name, self.values[name])
+            return section
         raise AttributeError(name)
 
     # -- derived values -------------------------------------------------------------
@@ -506,6 +509,16 @@ class RunSpec:
         """The consensus method (:mod:`agent.consensus`), built and checked for this graph."""
         return build_method(self)
 
+    @property
+    def kernel(self) -> str:
+        """The engine kernel this run uses: ``auto`` resolved (``operator`` unless a
+        consensus message can be lost, then ``messages``)."""
+        kernel = self.values["engine"]["kernel"]
+        if kernel != "auto":
+            return kernel
+        lossy = self.faults.edges_active or self.faults.fixes.active
+        return "messages" if lossy else "operator"
+
     @cached_property
     def faults(self):
         """The injected faults (:class:`agent.faults.FaultPlan`), seeded from the run seed."""
@@ -585,10 +598,12 @@ class RunSpec:
             )
 
     def _check_kernel(self, where: str) -> None:
-        if self.values["engine"]["kernel"] == "operator" and self.faults.edges_active:
+        faults = self.faults
+        if self.values["engine"]["kernel"] == "operator" and (faults.edges_active
+                                                              or faults.fixes.active):
             raise ConfigError(
                 f"{where}: engine.kernel = operator needs every message delivered; with "
-                "injected edge faults use engine.kernel = messages"
+                "injected edge or fix faults use engine.kernel = messages (or auto)"
             )
 
     def _check_faults_against_clock(self, where: str) -> None:

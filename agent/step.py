@@ -31,7 +31,8 @@ import numpy as np
 
 from agent import information, steering
 from agent.consensus import ConsensusMethod, sum_in_slot_order
-from agent.errors import EstimateError, ShapeError
+from agent.errors import ShapeError
+from agent.evolve import evolve
 from agent.exchange import Exchange, Outgoing
 from agent.measurement import flow_measurement, measurement_variance
 from agent.spec import RunSpec
@@ -135,6 +136,14 @@ def estimated_flow(
     return steering.clip_flow(flow, flow_x, flow_y, float(spec.estimator.clip))
 
 
+def _flow_only(spec: RunSpec, estimate: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """``fhat`` alone, clipped as :func:`estimated_flow` clips it (no gradient needed)."""
+    flow = (spec.basis.evaluate(position) * estimate).sum(axis=-1)
+    limit = float(spec.estimator.clip)
+    speed = np.abs(flow)
+    return flow * np.where(speed > limit, limit / np.maximum(speed, 1e-300), 1.0)
+
+
 def interval_information(
     spec: RunSpec,
     previous_position: np.ndarray,
@@ -224,19 +233,19 @@ def begin_step(
     channels = spec.layout.channels
     if extra is not None and extra.shape != (state.count, channels):
         raise ShapeError("extra information", (state.count, channels), extra.shape)
-    tau0 = _measure(spec, state, step, replace(fix, position=position, heading=heading))
+    tau0 = _measure(spec, state, step, evolve(fix, position=position, heading=heading))
     if extra is not None:
         tau0 = tau0 + extra
     fresh = ~state.started
     total = np.where(fresh[:, None], tau0, state.total + tau0)
 
-    previous_flow = estimated_flow(spec, state.estimate, position)[0]
+    previous_flow = _flow_only(spec, state.estimate, position)
     _, course_unit = steering.course(heading, previous_flow)
     centre = steering.circle_centre(position, course_unit, spec.omega0)
     target = total if spec.method.cumulative else tau0
     if spec.formation.law == "consensus":
         target = np.concatenate([target, centre.real[:, None], centre.imag[:, None]], axis=1)
-    return replace(
+    return evolve(
         state,
         step=np.full(state.count, step, dtype=np.int64),
         position=position,
@@ -289,7 +298,7 @@ def run_step(
     if centre_sum is None:
         centre_sum = np.zeros(state.count, dtype=complex)
     complete = done == method.rounds or not method.needs_every_round
-    state, command = finish_step(spec, replace(state, consensus=consensus), centre_sum,
+    state, command = finish_step(spec, evolve(state, consensus=consensus), centre_sum,
                                  exchange.in_degree, complete)
     return StepResult(state, command, done, missing)
 
@@ -329,10 +338,10 @@ def finish_step(
         information_matrix, vector = information.accumulate(
             base_matrix, base_vector, agents * mean_information, agents * mean_vector)
         estimate, failures = _solve_or_keep(information_matrix, vector, state.estimate)
-        state = replace(state, information=information_matrix, vector=vector,
+        state = evolve(state, information=information_matrix, vector=vector,
                         estimate=estimate, solve_failures=state.solve_failures + failures)
     else:
-        state = replace(state, held=state.held + 1)
+        state = evolve(state, held=state.held + 1)
     return state, _command(spec, state, average, neighbour_centre_sum, in_degree)
 
 
@@ -360,17 +369,8 @@ def _solve_or_keep(
     information_matrix: np.ndarray, vector: np.ndarray, previous: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Solve every agent's filter; an agent whose ``I`` fails keeps its last estimate."""
-    try:
-        return information.solve(information_matrix, vector), np.zeros(len(vector), np.int64)
-    except EstimateError:
-        estimate = previous.copy()
-        failures = np.zeros(len(vector), np.int64)
-        for k in range(len(vector)):
-            try:
-                estimate[k] = information.solve(information_matrix[k], vector[k])
-            except EstimateError:
-                failures[k] = 1
-        return estimate, failures
+    estimate, ok = information.solve_each(information_matrix, vector)
+    return np.where(ok[:, None], estimate, previous), (~ok).astype(np.int64)
 
 
 def keep_where(active: np.ndarray, new: Any, old: Any) -> Any:

@@ -212,7 +212,6 @@ class ZenohExchange:
 
     def _received(self, step: int, rnd: int, outgoing: Outgoing) -> Received:
         now = stamp_of(step, rnd)
-        width = len(self.in_neighbours)
         for key in sorted(k for k in self.buffer if stamp_of(*k) <= now):
             bucket = self.buffer.pop(key)
             if self.lockstep and key != (step, rnd):
@@ -220,15 +219,10 @@ class ZenohExchange:
                 self.counters["late"] += len(bucket)
                 continue
             for src, message in bucket.items():
-                mask = np.zeros((1, width), dtype=bool)
-                mask[0, self.slot[src]] = True
-                values = {name: np.broadcast_to(np.asarray(value, dtype=float),
-                                                (1, width) + np.shape(value))
-                          for name, value in message.values.items()}
-                stamp = stamp_of(message.step, message.round)
-                self.memory.offer(self.memory_key(message.round), values, mask, stamp)
-                self.memory.offer(CENTRE, {"centre": np.full((1, width), message.centre)},
-                                  mask, stamp)
+                slot, stamp = self.slot[src], stamp_of(message.step, message.round)
+                self.memory.offer_slot(self.memory_key(message.round), 0, slot,
+                                       message.values, stamp)
+                self.memory.offer_slot(CENTRE, 0, slot, {"centre": message.centre}, stamp)
         received = self.memory.received(outgoing, step, rnd, self.in_degree, self.out_degree)
         self.counters["missing"] += received.missing
         return received

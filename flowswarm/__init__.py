@@ -23,12 +23,20 @@ both sit above the four layers (``topologies`` < ``agent`` < ``simworld`` <
 
 from __future__ import annotations
 
-from agent import __version__
-from agent.exchange import Exchange, InMemoryExchange, Outgoing, Received
-from agent.spec import RunSpec, dump, load_spec, spec_from_dict
-from agent.step import AgentState, Fix, initial_state, run_step
-from simworld.engine import run as run_sim
-from simworld.recorder import RunResult
+import os
+
+# One BLAS thread unless told otherwise, set before numpy loads: the matrices here are
+# small, and a second thread per process costs far more than it gives on a machine
+# whose cores the swarm's processes already share (measured: fig3 15x slower under load)
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+from agent import __version__  # noqa: E402
+from agent.exchange import Exchange, InMemoryExchange, Outgoing, Received  # noqa: E402
+from agent.spec import RunSpec, dump, load_spec, spec_from_dict  # noqa: E402
+from agent.step import AgentState, Fix, initial_state, run_step  # noqa: E402
+from simworld.engine import run as run_sim  # noqa: E402
+from simworld.recorder import RunResult  # noqa: E402
 
 __all__ = [
     "AgentState", "Exchange", "Fix", "InMemoryExchange", "Outgoing", "Received", "RunResult",

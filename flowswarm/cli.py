@@ -76,13 +76,20 @@ def _clock_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The whole command tree."""
     parser = argparse.ArgumentParser(
         prog="flowswarm",
         description="Distributed flowfield estimation and circular-formation control "
         "(Peterson & Paley) for a swarm of vehicles.")
     parser.add_argument("--version", action="version", version=f"flowswarm {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (_add_sim, _add_demo, _add_world, _add_agent, _add_agents, _add_viz, _add_router,
+                _add_report, _add_keys, add_sweep_parser, _add_bench):
+        add(commands)
+    return parser
 
+
+def _add_sim(commands) -> None:
     sim = commands.add_parser("sim", help="run the whole swarm in this process")
     add_run_options(sim)
     sim.add_argument("--out", type=Path, required=True, help="run directory to write")
@@ -90,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_rerun_option(sim, "off")
     sim.set_defaults(handler=_cmd_sim)
 
+
+def _add_demo(commands) -> None:
     demo = commands.add_parser("demo", help="world + N agents as separate processes here")
     add_run_options(demo)
     demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="run directory")
@@ -106,6 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quiet", action="store_true", help="no progress display")
     demo.set_defaults(handler=_cmd_demo)
 
+
+def _add_world(commands) -> None:
     world = commands.add_parser("world", help="the world peer of a distributed run")
     add_run_options(world)
     world.add_argument("--out", type=Path, required=True, help="run directory to write")
@@ -116,10 +127,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_log_options(world)
     world.set_defaults(handler=_cmd_world)
 
+
+def _add_agent(commands) -> None:
     agent = commands.add_parser("agent", help="one agent peer (same as python -m agent)")
     add_agent_arguments(agent)
     agent.set_defaults(handler=run_agent_command)
 
+
+def _add_agents(commands) -> None:
     agents = commands.add_parser("agents", help="several agent peers of this host, supervised")
     agents.add_argument("--ids", required=True, help="agent indices, e.g. 0-5 or 0,2,4")
     add_run_options(agents)
@@ -131,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_endpoint_options(agents)
     agents.set_defaults(handler=_cmd_agents)
 
+
+def _add_viz(commands) -> None:
     viz = commands.add_parser("viz", help="follow a distributed run and stream it to Rerun",
                               description="A Zenoh peer that only subscribes (truth, agent "
                               "states, control) and logs the swarm to Rerun until the world "
@@ -147,11 +164,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_log_options(viz)
     viz.set_defaults(handler=_cmd_viz)
 
+
+def _add_router(commands) -> None:
     router = commands.add_parser("router", help="a Zenoh router for client-mode processes")
     add_endpoint_options(router)
     add_log_options(router)
     router.set_defaults(handler=_cmd_router)
 
+
+def _add_report(commands) -> None:
     report = commands.add_parser("report", help="PNG figures of a run directory")
     report.add_argument("run_dir", type=Path, metavar="RUN_DIR",
                         help="a directory written by flowswarm sim / world")
@@ -160,11 +181,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="agent of Fig. 2b (default: the run's focus agent)")
     report.set_defaults(handler=_cmd_report)
 
+
+def _add_keys(commands) -> None:
     keys = commands.add_parser("keys", help="every run-file key with its default and meaning")
     keys.set_defaults(handler=_cmd_keys)
 
-    add_sweep_parser(commands)
 
+def _add_bench(commands) -> None:
     bench = commands.add_parser("bench", help="print speed and memory figures")
     bench.add_argument("target", choices=["engine", "runtime", "realtime", "faults", "viz"],
                        help="what to measure")
@@ -173,7 +196,6 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true",
                        help="short runs (a smoke test of the benchmark)")
     bench.set_defaults(handler=_cmd_bench)
-    return parser
 
 
 # -- handlers ---------------------------------------------------------------------------

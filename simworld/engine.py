@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import replace
 
 import numpy as np
 
 from agent.consensus import sum_in_slot_order
 from agent.errors import ConfigError
+from agent.evolve import evolve
 from agent.exchange import CentralExchange, InMemoryExchange
 from agent.faults import COMMAND, FIX, LinkSet
 from agent.information import CentralizedFilter
@@ -57,7 +57,7 @@ def _operator_step(spec: RunSpec, state: AgentState, step: int, fix: Fix,
     consensus = operator(state.consensus)
     centres = sum_in_slot_order(exchange.gather(state.centre)[..., None])[..., 0]
     exchange.delivered += len(exchange.slot_edges) * spec.rounds
-    state, command = finish_step(spec, replace(state, consensus=consensus), centres,
+    state, command = finish_step(spec, evolve(state, consensus=consensus), centres,
                                  exchange.in_degree)
     return StepResult(state, command, spec.rounds, 0)
 
@@ -91,7 +91,7 @@ def run(spec: RunSpec, progress: Progress | None = None,
     n, steps, every = spec.agents, spec.steps, int(spec.output.metrics_every)
     kind = CentralExchange if spec.method.name == "centralized" else InMemoryExchange
     exchange = kind(spec.graph, spec.faults, spec.rounds, spec.dt)
-    operator = spec.method.operator(spec.graph) if spec.engine.kernel == "operator" else None
+    operator = spec.method.operator(spec.graph) if spec.kernel == "operator" else None
     agents = initial_state(spec, np.arange(n), slots=exchange.index.shape[1])
     centralized = CentralizedFilter.start(spec.layout, spec.prior_information)
     fix_links = LinkSet(spec.faults, FIX, [(-1, k) for k in range(n)])
@@ -99,17 +99,19 @@ def run(spec: RunSpec, progress: Progress | None = None,
     recorder = Recorder(spec, flow)
     map_steps = recorder.map_steps()
     commands = np.zeros(n)
+    everyone = np.ones(n, dtype=bool)
     started = time.perf_counter()
     for step in range(steps + 1):
         fix = truth.fixes()
-        active = fix_links.decide(step).sent > 0
+        active = fix_links.decide(step).sent > 0 if fix_links.active else everyone
         exchange.sending = active
         if operator is None:
             result = run_step(spec, agents, step, fix, exchange)
         else:
             result = _operator_step(spec, agents, step, fix, exchange, operator)
         agents = result.state if active.all() else keep_where(active, result.state, agents)
-        answered = active & (command_links.decide(step).sent > 0)
+        answered = active & (command_links.decide(step).sent > 0) if command_links.active \
+            else active
         commands = np.where(answered, result.command, commands)
         # the centralized filter takes the measurements the swarm takes: none from an
         # agent whose fix was lost (its next step measures from that fix on)
@@ -128,7 +130,7 @@ def run(spec: RunSpec, progress: Progress | None = None,
     elapsed = time.perf_counter() - started
     summary = build_summary(
         spec, recorder, elapsed, solve_failures=int(agents.solve_failures.sum()),
-        estimate_held=int(agents.held.sum()), engine_kernel=spec.engine.kernel,
+        estimate_held=int(agents.held.sum()), engine_kernel=spec.kernel,
         edge_messages_delivered=exchange.delivered,
     )
     if spec.faults.active:

@@ -36,14 +36,14 @@ class ProgressLine:
         self.last_draw, self.last_decile = now, decile
         elapsed = now - self.started
         rate = step / elapsed if elapsed > 0 else 0.0
-        remaining = (steps - step) / rate if rate > 0 else float("nan")
+        eta = f"{(steps - step) / rate:5.1f}s" if rate > 0 else "   --"
         shown = "  ".join(
             f"{name} {value:.3g}" for name, value in figures.items() if value is not None
         )
         bar = "#" * int(20 * fraction)
         text = (
             f"{self.label} [{bar:<20}] {step}/{steps} {rate:6.0f} steps/s "
-            f"eta {remaining:5.1f}s  {shown}"
+            f"eta {eta}  {shown}"
         )
         if self.interactive:
             self.stream.write("\r\x1b[2K" + text + ("\n" if done else ""))

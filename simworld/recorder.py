@@ -45,15 +45,16 @@ class Recorder:
         }
         self.maps: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.orbit = 2.0 * np.pi / abs(spec.omega0)
-        self._path: deque[tuple[float, np.ndarray]] = deque()
+        # (t, basis rows, true flow) of the recorded positions of the last orbit
+        self._path: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
 
     def _path_points(self, t: float, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Basis and true flow where the swarm flew over the last orbit (up to ``t``)."""
-        self._path.append((t, positions.copy()))
+        self._path.append((t, self.spec.basis.evaluate(positions), self.flow.velocity(positions)))
         while self._path and self._path[0][0] < t - self.orbit:
             self._path.popleft()
-        points = np.concatenate([p for _, p in self._path])
-        return self.spec.basis.evaluate(points), self.flow.velocity(points)
+        return (np.concatenate([psi for _, psi, _ in self._path]),
+                np.concatenate([f for _, _, f in self._path]))
 
     def record(
         self,

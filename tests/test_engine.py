@@ -16,10 +16,14 @@ from simworld import metrics
 from simworld.engine import check_engine, run
 from simworld.truth import STREAMS, Truth, build_flow, stream_rng
 
+#: Every step recorded, every round run as the processes run them.
+EVERY_STEP = ("output.metrics_every=1", "engine.kernel=messages")
+
 
 def spec_of(overrides=(), **options):
     options.setdefault("duration", 5.0)
-    return load_spec("fig2", list(overrides), **options)
+    # every step recorded, round by round: what these tests count and compare
+    return load_spec("fig2", [*EVERY_STEP, *overrides], **options)
 
 
 @pytest.fixture(scope="module")
@@ -268,7 +272,7 @@ def test_exact_methods_equal_the_centralized_filter(method: str) -> None:
 
 @pytest.mark.parametrize("method", ["pi", "ratio", "finite_time"])
 def test_a_single_agent_runs(method: str) -> None:
-    result = run(load_spec("fig2", [f"consensus.method={method}"], agents=1, duration=1.0))
+    result = run(load_spec("fig2", [*EVERY_STEP, f"consensus.method={method}"], agents=1, duration=1.0))
     assert result.series["positions"].shape == (11, 1)
     assert result.summary["messages_per_step"] == 0
     assert result.summary["edge_messages_delivered"] == 0
@@ -280,7 +284,7 @@ def test_a_single_agent_runs(method: str) -> None:
 
 
 def test_fig3_runs() -> None:
-    result = run(load_spec("fig3", agents=4, duration=0.3))
+    result = run(load_spec("fig3", EVERY_STEP, agents=4, duration=0.3))
     series = result.series
     assert series["estimates"].shape[1:] == (4, 100)
     # a Fourier flow is not in the span: no coefficient metrics

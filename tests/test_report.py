@@ -108,7 +108,7 @@ def test_fig2b_is_on_log_axes_with_every_agent_and_legends_outside(fig2_runs):
 
 
 def test_fig3_maps_show_the_paths_flown(fig2_runs):
-    from viz.report import RunData, draw_3
+    from viz.report import RunData, draw_3, smooth_paths
 
     run = RunData(fig2_runs["pi"])
     figure = draw_3(run, 5, samples=41)
@@ -116,13 +116,15 @@ def test_fig3_maps_show_the_paths_flown(fig2_runs):
     maps = [ax for ax in figure.axes if ax.get_title().startswith("percent flow error")]
     assert [ax.get_title().split("\n")[0] for ax in maps] == [
         "percent flow error of agent 5 at t = 10 s", "percent flow error of agent 5 at t = 12 s"]
-    for ax, upto in zip(maps, (100, 120), strict=True):
+    for ax, when in zip(maps, (10.0, 12.0), strict=True):
         paths = [line for line in ax.get_lines() if line.get_alpha() is not None
                  and line.get_alpha() <= 0.3]
         assert len(paths) == 1  # all paths as one faint line, NaN between agents
         x = np.asarray(paths[0].get_xdata(), dtype=float)
-        assert np.isnan(x).sum() == N and len(x) == N * (upto + 2)
-        assert np.nanmin(x) >= 0 and np.nanmax(x) <= 10
+        flown = smooth_paths(run, run.index_at(when))  # the paths up to the map's time
+        assert np.isnan(x).sum() == N and len(x) == N * (len(flown) + 1)
+        np.testing.assert_allclose(x[: len(flown)], flown[:, 0].real)
+        assert np.nanmin(x) > -0.1 and np.nanmax(x) < 10.1  # on the domain (arcs may graze)
 
 
 def test_coarse_series_paths_are_the_curves_flown(tmp_path):
@@ -131,7 +133,7 @@ def test_coarse_series_paths_are_the_curves_flown(tmp_path):
     from viz.report import RunData, smooth_paths
 
     coarse = RunData(_sim(tmp_path / "coarse", "fig2", 6.0, "output.metrics_every=10"))
-    fine = RunData(_sim(tmp_path / "fine", "fig2", 6.0))
+    fine = RunData(_sim(tmp_path / "fine", "fig2", 6.0, "output.metrics_every=1"))
     paths = smooth_paths(coarse, len(coarse.t) - 1, per_sample=10)
     assert paths.shape == (10 * (len(coarse.t) - 1) + 1, N)
     np.testing.assert_allclose(paths[::10], coarse.series["positions"], atol=1e-12)

@@ -256,8 +256,18 @@ def test_lockstep_refuses_wall_clock_faults() -> None:
 def test_operator_kernel_refuses_edge_faults() -> None:
     with pytest.raises(ConfigError, match="kernel = messages"):
         load_spec("fig2", ["engine.kernel=operator", "faults.loss=0.1"])
-    # faults of fixes and commands do not touch the consensus messages
-    assert load_spec("fig2", ["engine.kernel=operator", "faults.fixes={loss=0.1}"])
+    # a lost fix leaves its agent out of a step, which the one linear map cannot do
+    with pytest.raises(ConfigError, match="kernel = messages"):
+        load_spec("fig2", ["engine.kernel=operator", "faults.fixes={loss=0.1}"])
+    # lost commands do not touch the consensus messages
+    assert load_spec("fig2", ["engine.kernel=operator", "faults.commands={loss=0.1}"])
+
+
+def test_the_default_kernel_is_the_fast_one_unless_messages_can_be_lost() -> None:
+    assert load_spec("fig2").kernel == "operator"
+    assert load_spec("fig2", ["faults.loss=0.1"]).kernel == "messages"
+    assert load_spec("fig2", ["faults.fixes={loss=0.1}"]).kernel == "messages"
+    assert load_spec("fig2", ["engine.kernel=messages"]).kernel == "messages"
 
 
 def test_load_spec_refuses_unknown_keywords() -> None:
@@ -398,7 +408,7 @@ def test_spec_from_dict_fills_in_the_preset() -> None:
      (4, ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2)))],
 )
 def test_default_ring_adapts_to_small_swarms(agents: int, neighbours) -> None:
-    spec = load_spec("fig2", agents=agents, duration=0.5)
+    spec = load_spec("fig2", ["output.metrics_every=1"], agents=agents, duration=0.5)
     assert spec.graph.in_neighbours == neighbours
     assert spec.focus_agent == agents - 1
     for method in ("pi", "ratio", "finite_time", "centralized"):

@@ -29,6 +29,9 @@ from agent.step import (
 from simworld.engine import run
 from simworld.truth import Truth, build_flow
 
+#: Every step recorded, every round run as the processes run them.
+EVERY_STEP = ["output.metrics_every=1", "engine.kernel=messages"]
+
 
 def exchange_of(spec) -> InMemoryExchange:
     kind = CentralExchange if spec.method.name == "centralized" else InMemoryExchange
@@ -60,7 +63,7 @@ def relative(a: np.ndarray, b: np.ndarray) -> float:
 
 @pytest.mark.parametrize("method", ["finite_time", "centralized"])
 def test_exact_methods_give_every_agent_the_centralized_filter(method: str) -> None:
-    spec = load_spec("fig2", [f"consensus.method={method}"], duration=1.0)
+    spec = load_spec("fig2", [*EVERY_STEP, f"consensus.method={method}"], duration=1.0)
     for step, _, result, central in drive(spec, 6):
         state = result.state
         assert result.rounds == spec.rounds and result.missing == 0
@@ -75,7 +78,7 @@ def test_exact_methods_give_every_agent_the_centralized_filter(method: str) -> N
 
 
 def test_step_zero_measures_nothing() -> None:
-    spec = load_spec("fig2", duration=1.0)
+    spec = load_spec("fig2", EVERY_STEP, duration=1.0)
     _, before, result, central = next(drive(spec, 1))
     np.testing.assert_array_equal(result.state.tau0, 0.0)
     np.testing.assert_array_equal(before.information, result.state.information)
@@ -84,7 +87,7 @@ def test_step_zero_measures_nothing() -> None:
 
 
 def test_ratio_with_many_rounds_approaches_the_centralized_filter() -> None:
-    spec = load_spec("fig2", ["consensus.method=ratio", "consensus.rounds=200"], duration=1.0)
+    spec = load_spec("fig2", [*EVERY_STEP, "consensus.method=ratio", "consensus.rounds=200"], duration=1.0)
     for step, _, result, central in drive(spec, 4):
         if step > 0:
             for k in range(spec.agents):
@@ -98,7 +101,7 @@ def test_pi_mean_follows_the_first_order_law_through_run_step() -> None:
     """On a balanced graph ``mean(tau)`` moves by ``h xi (mean(tau0) - mean(tau))`` per
     round, whatever the disagreement: after ``p`` rounds the gap shrinks by
     ``(1 - h xi)^p``."""
-    spec = load_spec("fig2", duration=1.0)
+    spec = load_spec("fig2", EVERY_STEP, duration=1.0)
     gains, rounds = spec.method.gains, spec.rounds
     factor = (1.0 - gains.h * gains.xi) ** rounds
     for step, before, result, _ in drive(spec, 8):
@@ -110,7 +113,7 @@ def test_pi_mean_follows_the_first_order_law_through_run_step() -> None:
 
 
 def test_pi_average_tracks_a_constant_input() -> None:
-    spec = load_spec("fig2", duration=1.0)
+    spec = load_spec("fig2", EVERY_STEP, duration=1.0)
     method = spec.method
     exchange = exchange_of(spec)
     rng = np.random.default_rng(0)
@@ -140,7 +143,7 @@ def test_pi_average_tracks_a_constant_input() -> None:
 
 
 def test_begin_step_refuses_wrong_shapes() -> None:
-    spec = load_spec("fig2", duration=1.0)
+    spec = load_spec("fig2", EVERY_STEP, duration=1.0)
     state = initial_state(spec, np.arange(12), 4)
     with pytest.raises(ShapeError, match="fix position"):
         begin_step(spec, state, 0, Fix(np.zeros(11, complex), np.zeros(12)))
@@ -156,7 +159,7 @@ def one_agent(spec):
 
 
 def test_a_gap_between_fixes_is_measured_over_its_length() -> None:
-    spec = load_spec("fig2", duration=1.0)
+    spec = load_spec("fig2", EVERY_STEP, duration=1.0)
     r0, r1 = np.array([4.0 + 4.0j]), np.array([4.3 + 4.1j])
     th0, th1 = np.array([0.2]), np.array([0.35])
     state = begin_step(spec, one_agent(spec), 2, Fix(r0, th0))
@@ -176,7 +179,7 @@ def test_a_gap_between_fixes_is_measured_over_its_length() -> None:
 
 
 def test_extra_information_is_added_to_the_step() -> None:
-    spec = load_spec("fig2", duration=1.0)
+    spec = load_spec("fig2", EVERY_STEP, duration=1.0)
     state = begin_step(spec, one_agent(spec), 0, Fix(np.array([4 + 4j]), np.array([0.1])))
     fix = Fix(np.array([4.1 + 4.0j]), np.array([0.2]))
     plain = begin_step(spec, state, 1, fix)
@@ -186,7 +189,7 @@ def test_extra_information_is_added_to_the_step() -> None:
 
 
 def test_interval_information_sums_the_intervals() -> None:
-    spec = load_spec("fig2", duration=1.0)
+    spec = load_spec("fig2", EVERY_STEP, duration=1.0)
     rng = np.random.default_rng(3)
     r = 5 + rng.normal(size=4) + 1j * rng.normal(size=4)
     th = rng.uniform(0, 6, 4)
@@ -207,7 +210,7 @@ def test_interval_information_sums_the_intervals() -> None:
 
 
 def test_initial_state_per_agent() -> None:
-    spec = load_spec("fig2", ["world.sigma=[0.01, 0.02, 0.03]"], agents=3)
+    spec = load_spec("fig2", [*EVERY_STEP, "world.sigma=[0.01, 0.02, 0.03]"], agents=3)
     state = initial_state(spec, np.array([2, 0]), slots=2)
     assert state.count == 2
     np.testing.assert_allclose(state.variance, measurement_variance(np.array([0.03, 0.01]),
@@ -219,7 +222,7 @@ def test_initial_state_per_agent() -> None:
 
 
 def test_estimated_flow_is_clipped() -> None:
-    spec = load_spec("fig2", ["estimator.clip=0.8"], duration=1.0)
+    spec = load_spec("fig2", [*EVERY_STEP, "estimator.clip=0.8"], duration=1.0)
     estimate = np.zeros((2, 10), complex)
     estimate[0, 0] = 3.0 + 4.0j  # |fhat| = 5 everywhere
     estimate[1, 0] = 0.3
@@ -245,7 +248,7 @@ class CutExchange:
 
 
 def test_a_method_that_needs_every_round_keeps_its_estimate_when_cut_short() -> None:
-    spec = load_spec("fig2", ["consensus.method=finite_time"], duration=1.0)
+    spec = load_spec("fig2", [*EVERY_STEP, "consensus.method=finite_time"], duration=1.0)
     steps = list(drive(spec, 3))
     state = steps[-1][2].state
     fix = Truth(spec, build_flow(spec)).fixes()
@@ -255,7 +258,7 @@ def test_a_method_that_needs_every_round_keeps_its_estimate_when_cut_short() -> 
     np.testing.assert_array_equal(result.state.estimate, state.estimate)
     np.testing.assert_array_equal(result.state.held, state.held + 1)
     # the PI consensus goes on with what it has
-    spec = load_spec("fig2", duration=1.0)
+    spec = load_spec("fig2", EVERY_STEP, duration=1.0)
     state = list(drive(spec, 3))[-1][2].state
     result = run_step(spec, state, 3, fix, CutExchange(exchange_of(spec), keep=2))
     assert result.rounds == 2
@@ -267,7 +270,7 @@ def test_a_method_that_needs_every_round_keeps_its_estimate_when_cut_short() -> 
 
 
 def test_keep_where_merges_nested_states() -> None:
-    spec = load_spec("fig2", agents=4, duration=1.0)
+    spec = load_spec("fig2", EVERY_STEP, agents=4, duration=1.0)
     old = initial_state(spec, np.arange(4), 3)
     new = replace(
         old,
@@ -300,7 +303,7 @@ def test_keep_where_merges_nested_states() -> None:
 
 @pytest.mark.parametrize("method", ["pi", "ratio", "finite_time", "centralized"])
 def test_engine_runs_every_method(method: str) -> None:
-    spec = load_spec("fig2", [f"consensus.method={method}"], duration=2.0)
+    spec = load_spec("fig2", [*EVERY_STEP, f"consensus.method={method}"], duration=2.0)
     result = run(spec)
     summary = result.summary
     assert summary["complete"] and summary["consensus"] == method
@@ -325,7 +328,7 @@ def test_ratio_under_loss_conserves_mass_in_the_engine(faults) -> None:
     """What the agents hold plus what is in flight (given, not yet taken) is what was put
     in: ``sum_k y_k + sum_edges (sigma_src - rho_slot) = sum_k total_k``, and likewise the
     weights sum to the number of agents that have started."""
-    spec = load_spec("fig2", ["consensus.method=ratio", *faults], duration=3.0)
+    spec = load_spec("fig2", [*EVERY_STEP, "consensus.method=ratio", *faults], duration=3.0)
     neighbours = spec.graph.in_neighbours
     checks = []
 
@@ -352,7 +355,7 @@ def test_ratio_under_loss_conserves_mass_in_the_engine(faults) -> None:
 
 
 def test_engine_with_lost_fixes_sits_those_agents_out() -> None:
-    spec = load_spec("fig2", ["faults.fixes={loss=0.2}"], duration=2.0)
+    spec = load_spec("fig2", [*EVERY_STEP, "faults.fixes={loss=0.2}"], duration=2.0)
     links = LinkSet(spec.faults, FIX, [(-1, k) for k in range(12)])
     seen = []
     result = run(spec, observer=lambda step, t, truth, agents, c, latest:
@@ -368,7 +371,7 @@ def test_engine_with_lost_fixes_sits_those_agents_out() -> None:
 
 
 def test_engine_with_lost_commands_holds_the_last_one() -> None:
-    spec = load_spec("fig2", ["faults.commands={loss=0.2}"], duration=2.0)
+    spec = load_spec("fig2", [*EVERY_STEP, "faults.commands={loss=0.2}"], duration=2.0)
     links = LinkSet(spec.faults, COMMAND, [(k, -1) for k in range(12)])
     result = run(spec)
     commands = result.series["commands"]

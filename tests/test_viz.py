@@ -27,6 +27,8 @@ from tests.helpers import REPO, environment, finish, flowswarm, free_port
 
 STEPS = 30  # fig2 with a 3 s duration: steps 0..30
 N = 12
+#: Simulated seconds between the refreshes of the flow maps (SwarmLogger's map_every).
+MAP_EVERY = 0.5
 
 
 def _rerun_cli() -> str:
@@ -121,6 +123,15 @@ def _views(path: Path) -> list[dict]:
     return list(found.values())
 
 
+def _map_refreshes(times) -> int:
+    """Flow-map refreshes of frames at ``times``: every MAP_EVERY seconds and the last."""
+    count, last = 0, -np.inf
+    for number, t in enumerate(times):
+        if t - last >= MAP_EVERY - 1e-9 or number == len(times) - 1:
+            count, last = count + 1, t
+    return count
+
+
 def _save_blueprint(blueprint, path: Path) -> Path:
     """A file with only ``blueprint``, to read it back with :func:`_views`."""
     import rerun as rr
@@ -182,15 +193,17 @@ def test_engine_recording_entities_timelines_and_rows(engine_rrd):
     for entity in (e.DOMAIN, e.TRUE_FLOW, e.AGENTS, e.ESTIMATE_FOCUS, e.COEF_RMSE,
                    e.ERROR_MAP, e.ERROR_SCALE_BAR, e.ERROR_SCALE_LABELS, *e.LOG10_ENTITIES):
         assert static[f"/{entity}"], entity
+    # one row per recorded step (every output.metrics_every steps, and the last)
     steps = len(result.series["t"])
-    assert steps == STEPS + 1
+    every = int(engine_rrd[1].output.metrics_every)
+    assert steps == STEPS // every + 1 + (STEPS % every > 0)
     for entity in (*e.FRAME_ENTITIES, e.CENTRE_ESTIMATES, e.COEF_RMSE, e.FLOW_RMSE,
                    e.FLOW_RMSE_PATH, *e.LOG10_ENTITIES,
                    *(f"metrics/{name}" for name in e.SCALAR_METRICS)):
         assert rows[f"/{entity}"] == steps, entity
-    # flow maps every half simulated second (t = 0, 0.5, ..., 3)
+    # flow maps every half simulated second (of the recorded steps) and at the end
     for entity in (e.ESTIMATE_FOCUS, e.ESTIMATE_MEAN, e.ERROR_MAP):
-        assert rows[f"/{entity}"] == 7, entity
+        assert rows[f"/{entity}"] == _map_refreshes(result.series["t"]), entity
     assert not any(name.startswith("/network") for name in rows)  # no network in-process
 
 
@@ -201,7 +214,7 @@ def test_engine_recording_values_match_the_run(engine_rrd):
     times = [t for t, _ in _column(store, "/swarm/agents", "Points2D:positions", True)]
     np.testing.assert_allclose(times, series["t"], atol=1e-6)
     logged = np.array(_column(store, "/swarm/agents", "Points2D:positions"))  # (T, N, 2)
-    assert logged.shape == (STEPS + 1, N, 2)
+    assert logged.shape == (len(series["t"]), N, 2)
     truth = series["positions"]
     np.testing.assert_allclose(logged[..., 0], truth.real, atol=1e-5)
     np.testing.assert_allclose(logged[..., 1], 10.0 - truth.imag, atol=1e-5)  # y flipped
@@ -325,6 +338,35 @@ def test_estimated_flow_arrows_are_clipped(tmp_path):
     # short arrows keep their length
     truth_logger_vectors = e.clip_speed(np.array([0.3 + 0.1j, 3.0 + 4.0j]), clip)
     np.testing.assert_allclose(truth_logger_vectors, [0.3 + 0.1j, clip * (0.6 + 0.8j)])
+
+
+def test_trails_are_the_curves_flown_between_coarse_frames(tmp_path):
+    """Frames every 5 steps (output.metrics_every = 5): the trails, at evenly spaced
+    times, follow the path flown (known here from a run recording every step)."""
+    import rerun as rr
+
+    from simworld.engine import run
+    from simworld.truth import build_flow
+    from viz import entities as e
+    from viz.engine_view import engine_observer
+
+    fine = run(_spec(duration=12.0, overrides=["output.metrics_every=1"])).series
+    spec = _spec(duration=12.0, overrides=["output.metrics_every=5"])
+    path = tmp_path / "trails.rrd"
+    recording = rr.RecordingStream("flowswarm", recording_id="trails")
+    recording.save(path)
+    logger = e.SwarmLogger(recording, spec, build_flow(spec), spec.focus_agent)
+    run(spec, observer=engine_observer(logger))
+    recording.disconnect()
+    _, _, _, store, _ = _read(path)
+    strips = np.array(_column(store, f"/{e.TRAILS}", "LineStrips2D:strips")[-1])
+    assert strips.shape == (N, logger.trail_points + 1, 2)
+    times = np.linspace(12.0 - logger.trail_seconds, 12.0, logger.trail_points + 1)
+    steps = np.rint(times / spec.dt).astype(int)
+    flown = fine["positions"][steps].T  # (N, points), complex
+    error = np.hypot(strips[..., 0] - flown.real, strips[..., 1] - (10.0 - flown.imag))
+    assert error[:, -1].max() < 1e-5  # the trail ends where the agent is
+    assert error.max() < 0.02, error.max()  # within 2 cm of the path, 0.5 s between frames
 
 
 def test_live_frames_get_path_flow_errors_from_the_positions_they_carry(tmp_path):
@@ -625,7 +667,7 @@ def test_serve_mode_binds_loopback_and_a_second_client_receives(tmp_path):
             assert b"<html" in page.read().lower()
         spec = _spec(duration=2.0)
         logger = SwarmLogger(sink.recording, spec, build_flow(spec), 5)
-        run(spec, observer=engine_observer(logger))
+        recorded = len(run(spec, observer=engine_observer(logger)).series["t"])
         got = tmp_path / "got.rrd"
         receiver = subprocess.Popen(
             [_rerun_cli(), "--connect", sink.grpc_url, "--bind", "127.0.0.1", "--port",
@@ -634,15 +676,15 @@ def test_serve_mode_binds_loopback_and_a_second_client_receives(tmp_path):
         )
         deadline = time.monotonic() + 20
         rows: dict = {}
-        while time.monotonic() < deadline and rows.get("/swarm/agents", 0) < 21:
+        while time.monotonic() < deadline and rows.get("/swarm/agents", 0) < recorded:
             time.sleep(0.3)
             if got.exists() and got.stat().st_size:
                 try:
                     rows = _read(got)[0]
                 except Exception:  # caught mid-write; try again
                     rows = {}
-        assert rows.get("/swarm/agents") == 21
-        assert rows.get("/metrics/log10_flow_rmse_path") == 21
+        assert rows.get("/swarm/agents") == recorded
+        assert rows.get("/metrics/log10_flow_rmse_path") == recorded
     finally:
         stop_process(receiver)
         sink.close()

@@ -312,7 +312,7 @@ class SwarmLogger:
     trail_seconds : float
         Simulated seconds of trajectory drawn behind each agent.
     trail_points : int
-        Points per trail (the trail is sampled every ``trail_seconds / trail_points``).
+        Points per trail, evenly spaced in time (see :meth:`_trail`).
     map_every : float
         Simulated seconds between refreshes of the estimated flow and the error map.
     batch : int
@@ -348,8 +348,10 @@ class SwarmLogger:
         self.radius = 1.0 / abs(spec.omega0)
         #: Longest estimated-flow arrow drawn (longer ones are shortened to it).
         self.arrow_clip = float(spec.estimator.clip)
-        self.trail: deque[tuple[float, np.ndarray]] = deque(maxlen=max(2, trail_points))
+        #: ``(t, positions, inertial velocities)`` of the frames of the last trail_seconds
+        self.trail: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
         self.trail_seconds = float(trail_seconds)
+        self.trail_points = max(2, int(trail_points))
         self.map_every = float(map_every)
         self.batch = max(1, int(batch))
         self.arrows = FlowGrid.build(spec.basis, flow, arrow_grid)
@@ -489,8 +491,9 @@ class SwarmLogger:
                 f"network/{counter}", rr.SeriesLines(names=names, colors=self.colours),
                 static=True,
             )
-        self.recording.log(NETWORK_TOTAL, rr.SeriesLines(names=list(TOTAL_COUNTERS)),
-                           static=True)
+        self.recording.log(NETWORK_TOTAL, rr.SeriesLines(
+            names=list(TOTAL_COUNTERS), colors=[MEDIAN, (255, 127, 14), WORST, (148, 103, 189)],
+            widths=2.0), static=True)
         self._network_styled = True
 
     # -- frames ----------------------------------------------------------------------
@@ -541,7 +544,9 @@ class SwarmLogger:
                   vectors=self.uv(0.35 * np.exp(1j * headings)))
         self._row(VELOCITY, rr.Arrows2D, t, step, origins=points,
                   vectors=self.uv(0.35 * (np.exp(1j * headings) + local_flow)))
-        self._row(TRAILS, rr.LineStrips2D, t, step, strips=self._trail(t, points))
+        inertial = np.exp(1j * headings) + local_flow
+        self._row(TRAILS, rr.LineStrips2D, t, step,
+                  strips=self._trail(t, positions, inertial))
         centres = np.asarray(centres, dtype=complex)
         self._row(CENTRES, rr.Points2D, t, step, positions=self.xy(centres))
         middle = centres.mean()
@@ -554,21 +559,38 @@ class SwarmLogger:
         self._row(FOLLOW, rr.Transform3D, t, step, translation=follow)
         self.path.add(t, positions)
 
-    def _trail(self, t: float, points: np.ndarray) -> np.ndarray:
-        """``(N, trail_points + 1, 2)`` strips: the sampled past and the current point."""
+    def _trail(self, t: float, positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """``(N, trail_points + 1, 2)`` strips: each agent's path over the last
+        ``trail_seconds``, at evenly spaced times up to now.
+
+        Between the frames it was given (every step, or every few when the run
+        records coarsely) the path is the cubic Hermite arc whose end tangents
+        are the inertial velocities ``e^{i theta} + f(r)``: the curve flown, not
+        a polygon. Before the first frame the trail waits at the first position.
+        """
         trail = self.trail
         if trail and trail[-1][0] > t:  # time went back: start afresh
             trail.clear()
-        while trail and trail[0][0] < t - self.trail_seconds:
+        if trail and trail[-1][0] == t:
+            trail.pop()
+        trail.append((t, positions, velocity))
+        while len(trail) > 1 and trail[1][0] <= t - self.trail_seconds:
             trail.popleft()
-        spacing = self.trail_seconds / trail.maxlen
-        if not trail or t - trail[-1][0] >= spacing - 1e-9:
-            trail.append((t, points))
-        history = [p for _, p in trail]
-        if trail[-1][0] != t:
-            history.append(points)
-        history = [history[0]] * (trail.maxlen + 1 - len(history)) + history
-        return np.ascontiguousarray(np.stack(history, axis=1))
+        times = np.array([entry[0] for entry in trail])
+        targets = np.maximum(np.linspace(t - self.trail_seconds, t, self.trail_points + 1),
+                             times[0])
+        if len(trail) == 1:
+            curve = np.broadcast_to(positions, (len(targets), len(positions)))
+        else:
+            where = np.stack([entry[1] for entry in trail])
+            speed = np.stack([entry[2] for entry in trail])
+            i = np.clip(np.searchsorted(times, targets, side="right") - 1, 0, len(times) - 2)
+            h = (times[i + 1] - times[i])[:, None]
+            u = np.clip((targets - times[i])[:, None] / h, 0.0, 1.0)
+            u2, u3 = u * u, u * u * u
+            curve = ((2 * u3 - 3 * u2 + 1) * where[i] + (u3 - 2 * u2 + u) * h * speed[i]
+                     + (-2 * u3 + 3 * u2) * where[i + 1] + (u3 - u2) * h * speed[i + 1])
+        return np.ascontiguousarray(self.xy(curve.T))
 
     def _path_metrics(self, frame: Frame) -> dict:
         """Path flow errors from the positions of the last orbit (the live viewer)."""

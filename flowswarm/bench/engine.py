@@ -1,80 +1,207 @@
 """``flowswarm bench engine``: speed and memory of the in-process engine.
 
-For the two presets (fig2: N=12, l=10; fig3: N=12, l=100; p=10, 1500 steps)
-it times the engine with both consensus kernels and the straightforward
-per-agent implementation (:mod:`simworld.reference`, timed on a shorter run
-and scaled per step), and measures peak traced memory of one engine run.
+For the two presets (fig2: N = 12, l = 10; fig3: N = 12, l = 100; p = 10,
+1500 steps) it runs the engine with both consensus kernels
+(``engine.kernel = messages | operator``) and reports, best of ``--repeat``:
+
+- the run's own ``wall_time_s`` (``summary.json``'s: the step loop, set-up
+  excluded) and its CPU time (``time.process_time`` around the run, set-up
+  included), steps per second and microseconds per agent-step;
+- the same figures of the straightforward per-agent implementation
+  (:mod:`flowswarm.bench.reference`, a plain loop over agents calling the core
+  step functions), timed in the same benchmark run on a shorter run and scaled
+  to the whole run, and the engine's speed-up over it (wall and CPU ratios);
+  with the largest difference between the two on that shorter run;
+- the targets ``wall_time_s <= 0.30`` (fig2) and ``<= 5.5`` (fig3), met or missed
+  by each kernel (``--quick`` projects its short runs to the whole run);
+- peak traced Python memory of one run (``tracemalloc``).
+
+Then the peak resident memory of one sweep worker on fig3: one fig3 engine run
+in a fresh ``python -c`` process, its maximum RSS as the kernel counts it for
+that child (``os.wait4``, the per-child figure behind ``RUSAGE_CHILDREN``),
+against the 300 MB bound (MB = 10^6 bytes).
 """
 
 from __future__ import annotations
 
 import os
-import platform
+import subprocess
+import sys
+import tempfile
 import time
 import tracemalloc
+from pathlib import Path
 
-from agent.runconfig import load
-from simworld.reference import run_reference
-from simworld.scenario import build_scenario
+import numpy as np
 
+from agent.spec import RunSpec, load_spec
+from flowswarm.bench.common import machine, rounded, to_json, verdict
+from flowswarm.bench.reference import run_reference
 from simworld.engine import run
+from simworld.progress import CaseProgress
+
+PRESETS = ("fig2", "fig3")
+KERNELS = ("messages", "operator")
+#: Largest ``wall_time_s`` of one whole run, per preset.
+TARGETS = {"fig2": 0.30, "fig3": 5.5}
+#: Largest resident memory of one sweep worker running fig3, MB (10^6 bytes).
+RSS_BOUND_MB = 300.0
+
+_WORKER = (
+    "import sys\n"
+    "from agent.spec import load_spec\n"
+    "from simworld.engine import run\n"
+    "duration = float(sys.argv[1]) if sys.argv[1] else None\n"
+    "run(load_spec('fig3', duration=duration))\n"
+)
 
 
-def _best_time(function, repeat: int) -> float:
-    best = float("inf")
+def _timed(spec: RunSpec, repeat: int) -> dict:
+    """Best of ``repeat`` runs: the run's own wall time, its CPU, and wall with set-up."""
+    walls, cpus, outer = [], [], []
     for _ in range(repeat):
-        started = time.process_time()
-        function()
-        best = min(best, time.process_time() - started)
-    return best
+        started, cpu = time.perf_counter(), time.process_time()
+        result = run(spec)
+        cpus.append(time.process_time() - cpu)
+        outer.append(time.perf_counter() - started)
+        walls.append(float(result.summary["wall_time_s"]))
+    return {"wall_time_s": min(walls), "cpu_s": min(cpus), "wall_s_with_setup": min(outer)}
+
+
+def _kernel_case(spec: RunSpec, full: RunSpec, repeat: int, target: float) -> dict:
+    timed = _timed(spec, repeat)
+    executed = spec.steps + 1  # step 0 included
+    wall, cpu = timed["wall_time_s"], timed["cpu_s"]
+    projected = wall * (full.steps + 1) / executed
+    return {
+        "steps": spec.steps,
+        "wall_time_s": rounded(wall),
+        "cpu_s": rounded(cpu),
+        "wall_s_with_setup": rounded(timed["wall_s_with_setup"]),
+        "steps_per_s": rounded(executed / wall),
+        "us_per_agent_step": rounded(1e6 * wall / (executed * spec.agents)),
+        "cpu_us_per_agent_step": rounded(1e6 * cpu / (executed * spec.agents)),
+        "target": {
+            "wall_time_s_at_most": target,
+            "wall_time_s_of_whole_run": rounded(projected),
+            "projected_from_a_shorter_run": spec.steps != full.steps,
+            "verdict": verdict(projected, target),
+        },
+    }
+
+
+def _straightforward(spec: RunSpec, full: RunSpec, steps: int) -> tuple[dict, dict]:
+    """The per-agent loop on ``steps`` steps, scaled to the whole run; and its difference
+    from the engine on the same steps."""
+    reference = run_reference(spec, steps)
+    executed = steps + 1
+    wall, cpu = reference["wall_s"] / executed, reference["cpu_s"] / executed
+    whole = full.steps + 1
+    engine = run(spec.replace(["engine.kernel=messages"], duration=steps * spec.dt))
+    difference = {
+        "steps": steps,
+        "estimates": float(np.max(np.abs(reference["estimates"][-1]
+                                         - engine.series["estimates"][-1]))),
+        "commands": float(np.max(np.abs(reference["commands"][-1]
+                                        - engine.series["commands"][-1]))),
+    }
+    return {
+        "steps_timed": steps,
+        "wall_s_per_step": rounded(wall),
+        "cpu_s_per_step": rounded(cpu),
+        "wall_s_scaled_to_run": rounded(wall * whole),
+        "cpu_s_scaled_to_run": rounded(cpu * whole),
+        "us_per_agent_step": rounded(1e6 * wall / spec.agents),
+    }, difference
+
+
+def _traced_peak(spec: RunSpec) -> float:
+    tracemalloc.start()
+    try:
+        run(spec)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return peak / 2**20
+
+
+def sweep_worker_rss(duration: float | None) -> dict:
+    """Peak RSS of a fresh process that runs one fig3 engine run (``None``: the whole run)."""
+    with tempfile.TemporaryDirectory(prefix="flowswarm-bench-rss-") as scratch:
+        log = Path(scratch) / "worker.log"
+        with open(log, "wb") as handle:
+            started = time.perf_counter()
+            process = subprocess.Popen(
+                [sys.executable, "-c", _WORKER, "" if duration is None else repr(duration)],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=handle,
+            )
+            _, status, usage = os.wait4(process.pid, 0)
+            process.returncode = os.waitstatus_to_exitcode(status)
+            elapsed = time.perf_counter() - started
+        if process.returncode != 0:
+            raise RuntimeError(f"the fig3 worker failed ({process.returncode}): "
+                               f"{log.read_text(errors='replace')[-1500:]}")
+    rss_mb = usage.ru_maxrss * 1024 / 1e6  # Linux counts ru_maxrss in KiB
+    return {
+        "scenario": "fig3",
+        "duration": duration if duration is not None else load_spec("fig3").run.duration,
+        "peak_rss_mb": round(rss_mb, 1),
+        "bound_mb": RSS_BOUND_MB,
+        "verdict": verdict(rss_mb, RSS_BOUND_MB),
+        "wall_s_of_worker": round(elapsed, 2),
+        "unit": "MB = 10^6 bytes; os.wait4 ru_maxrss of the worker",
+    }
 
 
 def bench_engine(repeat: int = 3, quick: bool = False) -> dict:
-    """Figures for fig2 and fig3; CPU seconds (``time.process_time``), best of ``repeat``."""
+    """The figures of the module docstring, as a dict."""
+    duration = 5.0 if quick else None
     report: dict = {
-        "machine": {
-            "python": platform.python_version(),
-            "cpus": os.cpu_count(),
-            "processor": platform.machine(),
-        },
+        "machine": machine(),
+        "repeat": repeat,
+        "quick": quick,
+        "targets_wall_time_s": TARGETS,
         "cases": {},
     }
-    for preset in ("fig2", "fig3"):
-        duration = 5.0 if quick else None
-        case: dict = {}
-        for kernel in ("messages", "operator"):
-            config = load(preset, [f"engine.kernel={kernel}"], duration=duration)
-            scenario = build_scenario(config)
-            seconds = _best_time(lambda s=scenario: run(s), repeat)
-            steps = config.steps
-            case[kernel] = {
-                "steps": steps,
-                "cpu_s": round(seconds, 4),
-                "steps_per_s": round(steps / seconds, 1),
-                "us_per_agent_step": round(1e6 * seconds / (steps * config.agents), 2),
-            }
-        config = load(preset, duration=duration)
-        scenario = build_scenario(config)
-        reference_steps = min(config.steps, 20 if quick else 150)
-        seconds = _best_time(
-            lambda s=scenario, n=reference_steps: run_reference(s, n), 1
-        )
-        per_step = seconds / reference_steps
-        case["straightforward"] = {
-            "steps_timed": reference_steps,
-            "cpu_s_per_step": round(per_step, 6),
-            "cpu_s_scaled_to_run": round(per_step * config.steps, 3),
+    announce = CaseProgress("bench engine", len(PRESETS) * (len(KERNELS) + 2) + 1)
+    for preset in PRESETS:
+        full = load_spec(preset)
+        spec = load_spec(preset, duration=duration)
+        case: dict = {
+            "agents": spec.agents,
+            "basis_size": spec.basis.size,
+            "channels": spec.channels,
+            "rounds": spec.rounds,
+            "messages_per_step": spec.method.messages_per_step(spec.graph),
         }
+        for kernel in KERNELS:
+            announce(f"{preset}, {kernel} kernel, {spec.steps} steps, best of {repeat}")
+            case[kernel] = _kernel_case(spec.replace([f"engine.kernel={kernel}"]), full,
+                                        repeat, TARGETS[preset])
+        steps = min(spec.steps, 10 if quick else 150)
+        announce(f"{preset}, straightforward per-agent loop, {steps} steps")
+        straightforward, difference = _straightforward(spec, full, steps)
+        case["straightforward"] = straightforward
+        case["straightforward_vs_engine_max_abs_difference"] = difference
+        scale = (spec.steps + 1) / (full.steps + 1)  # both at this run's length
         case["speedup_vs_straightforward"] = {
-            kernel: round(per_step * config.steps / case[kernel]["cpu_s"], 1)
-            for kernel in ("messages", "operator")
+            kernel: {
+                "wall": rounded(straightforward["wall_s_scaled_to_run"] * scale
+                                / case[kernel]["wall_time_s"], 3),
+                "cpu": rounded(straightforward["cpu_s_scaled_to_run"] * scale
+                               / case[kernel]["cpu_s"], 3),
+            }
+            for kernel in KERNELS
         }
-        tracemalloc.start()
-        run(scenario)
-        _, peak = tracemalloc.get_traced_memory()
-        tracemalloc.stop()
-        case["peak_traced_memory_mib"] = round(peak / 2**20, 2)
-        case["agents"], case["basis_size"] = config.agents, scenario.params.basis.size
-        case["channels"] = scenario.params.channels
+        announce(f"{preset}, peak traced memory of one run")
+        case["peak_traced_memory_mib"] = round(_traced_peak(spec), 2)
         report["cases"][preset] = case
+    announce(f"fig3 sweep worker in a fresh process ({'5 s' if quick else 'whole run'}), "
+             "peak RSS")
+    report["sweep_worker_fig3"] = sweep_worker_rss(duration)
     return report
+
+
+def bench(repeat: int = 3, quick: bool = False) -> str:
+    """``flowswarm bench engine``: the report as JSON."""
+    return to_json(bench_engine(repeat=repeat, quick=quick))

@@ -1,25 +1,32 @@
 """``flowswarm bench runtime``: the Zenoh runtime on this machine, in lockstep.
 
-For N = 6, 12, 24 agents (fig2, p = 10) it launches the world and the agents as
-separate processes (:func:`simworld.demo.run_demo`) twice, for a short and a
-longer run, and reports from the difference (so start-up is left out):
+Cases (fig2 ring): 12 agents with pi (p = 10) and with finite_time (its rounds
+come from the graph: 4 on the ring of 12), 6 and 24 agents with pi. Each case
+launches the world and the agents as separate processes
+(:func:`simworld.launcher.run_demo`, 15 s of sim time) and measures the run
+between 20 % and 95 % of its steps (:func:`run_sampled`: start-up and the first
+steps left out):
 
 - world steps per second and consensus rounds per second;
 - CPU seconds per agent-round, over all processes (world included);
 - bytes of one edge message;
 
-the round-trip time of a bare Zenoh ping-pong between two Python processes on
-127.0.0.1 — the floor that one consensus round cannot beat — and the CPU that
-Zenoh costs per message, sending and receiving (:func:`message_cost`) — the
-floor under the CPU of an agent-round, 4 messages out and 4 in.
+and, in the same benchmark run, the floor under those figures: the bare Zenoh
+loop of :func:`flowswarm.bench.floor.bare_loop` with the same number of
+processes, the same graph (``spec.graph.out_neighbours``), the same rounds and the
+same message sizes, and flowswarm's steps per second as a fraction of it.
+
+Then the round trip of a bare Zenoh ping-pong between two processes (the floor
+of one consensus round) and the CPU Zenoh costs per message, sending and
+receiving (:func:`flowswarm.bench.floor.message_cost`: the floor under the CPU
+of an agent-round, 4 messages out and 4 in). Last, the targets: 12 agents
+>= 30 steps/s with pi and >= 60 with finite_time, 24 agents >= 12 (pi).
 """
 
 from __future__ import annotations
 
 import json
-import resource
-import statistics
-import subprocess
+import socket
 import sys
 import tempfile
 import threading
@@ -27,188 +34,190 @@ import time
 from pathlib import Path
 
 import numpy as np
-from agent.plan import plan_swarm
-from agent.runconfig import load
-from simworld.demo import free_port, run_demo
 
 from agent import codec
+from agent.codec import CommandMessage, EdgeMessage, FixMessage
+from agent.keys import Keys, default_prefix
+from agent.spec import RunSpec, load_spec
 from agent.transport import Endpoints, Inbox, open_session
+from flowswarm.bench.common import descendants, machine, process_cpu, rounded, to_json, verdict
+from flowswarm.bench.floor import bare_loop, message_cost, ping_pong
+from simworld.launcher import newest_truth, run_demo
+from simworld.processes import free_port
 from simworld.progress import CaseProgress
 
-
-def _children_cpu() -> float:
-    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return usage.ru_utime + usage.ru_stime
-
-
-def _run(agents: int, duration: float, out: Path) -> tuple[float, float, dict]:
-    config = load("fig2", agents=agents, duration=duration)
-    cpu = _children_cpu()
-    status = run_demo(config, out, progress=False, report=False)
-    if status != 0:
-        raise RuntimeError(f"the {agents}-agent run failed with status {status} (see {out})")
-    summary = json.loads((out / "summary.json").read_text())
-    return summary["wall_time_s"], _children_cpu() - cpu, summary
+#: ``(agents, consensus method)`` of every case.
+CASES = ((12, "pi"), (12, "finite_time"), (6, "pi"), (24, "pi"))
+QUICK_CASES = ((6, "pi"), (6, "finite_time"))
+#: Least world steps per second of a case.
+TARGETS = {(12, "pi"): 30.0, (12, "finite_time"): 60.0, (24, "pi"): 12.0}
+#: The part of a run measured: from this fraction of its steps to that one.
+WINDOW = (0.2, 0.95)
 
 
-def _edge_bytes(agents: int) -> int:
-    params = plan_swarm(load("fig2", agents=agents)).params
-    tau = np.random.default_rng(0).normal(size=params.channels)
-    return len(codec.encode("edge", 0, 1234, round=9, tau=tau, eta=tau, centre=5 + 5j))
+def case_name(agents: int, method: str) -> str:
+    return f"{agents} agents, {method}"
 
 
-def ping_pong(rounds: int = 1000, size: int = 600) -> dict:
-    """Median and p90 round trip of ``size``-byte messages between two processes."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    pong = subprocess.Popen(
-        [sys.executable, "-m", "simworld.bench_runtime", "pong", endpoint],
-        stdout=subprocess.PIPE, text=True,
-    )
-    try:
-        assert pong.stdout is not None
-        if pong.stdout.readline().strip() != "ready":
-            raise RuntimeError("the pong process did not start")
-        inbox = Inbox()
-        with open_session(Endpoints(connect=(endpoint,))) as session:
-            subscriber = session.declare_subscriber("flowswarm-bench/pong", inbox.callback)
-            publisher = session.declare_publisher("flowswarm-bench/ping", express=True)
-            deadline = time.monotonic() + 10
-            while not publisher.matching_status.matching and time.monotonic() < deadline:
-                time.sleep(0.01)
-            payload = bytes(size)
-            times = []
-            for index in range(rounds + 100):
-                started = time.perf_counter()
-                publisher.put(payload)
-                if inbox.get(2.0) is None:
-                    raise RuntimeError("ping-pong lost a message")
-                if index >= 100:  # warm-up
-                    times.append(time.perf_counter() - started)
-            subscriber.undeclare()
-    finally:
-        pong.terminate()
-        pong.wait(10)
-    times_us = sorted(1e6 * t for t in times)
-    return {
-        "bytes": size,
-        "rounds": rounds,
-        "median_us": round(statistics.median(times_us), 1),
-        "p90_us": round(times_us[int(0.9 * len(times_us))], 1),
-    }
+def message_sizes(spec: RunSpec) -> dict[str, int]:
+    """Bytes of one edge message, fix and command of this run, as the processes encode them."""
+    rng = np.random.default_rng(0)
+    values = {name: rng.normal(size=spec.channels) if vector else float(rng.normal())
+              for name, vector in spec.method.fields.items()}
+    step = spec.steps // 2
+    edge = EdgeMessage(0, step, spec.rounds - 1, 0x12345678, 5 + 5j, values).encode()
+    fix = FixMessage(step, step * spec.dt, 5.1 + 4.9j, 1.234, 5.0 + 5.0j, 1.2,
+                     no_fix=frozenset()).encode()
+    command = CommandMessage(0, step, 0.987654321).encode()
+    return {"edge": len(edge), "fix": len(fix), "cmd": len(command)}
 
 
-def message_cost(count: int = 8000, rate: float = 4000.0, size: int = 1323) -> dict:
-    """CPU per message that Zenoh itself costs here, send side and receive side.
+def _wait_listening(port: int, stop: threading.Event, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not stop.is_set() and time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+                return
+        except OSError:
+            time.sleep(0.05)
 
-    One process puts ``count`` messages of ``size`` bytes at ``rate`` per second;
-    another receives them with a callback that only counts. The CPU time of each
-    process (all its threads) per message is the floor under every edge message
-    of a consensus round, whatever the agent does with it.
+
+def run_sampled(spec: RunSpec, out: Path, window: tuple[float, float] = WINDOW) -> dict:
+    """Run the demo and measure it between two steps inside the run.
+
+    A thread of this process follows ``world/truth`` (as the launcher does) and,
+    when the world reaches ``window[0]`` and then ``window[1]`` of its steps, notes
+    the time and the CPU so far of every process under this one (world and agents,
+    from ``/proc``); the figures come from the difference, so start-up, the first
+    steps and the writing of the outputs are left out.
     """
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    sink = subprocess.Popen(
-        [sys.executable, "-m", "simworld.bench_runtime", "sink", endpoint, str(count)],
-        stdout=subprocess.PIPE, text=True,
-    )
+    port = free_port()
+    listen = f"tcp/127.0.0.1:{port}"
+    spec = spec.replace([f"runtime.run_id=bench-{port}-{int(time.time())}"])
+    marks_at = [max(1, int(fraction * spec.steps)) for fraction in window]
+    marks: list[tuple[int, float, float]] = []
+    stop, errors = threading.Event(), []
+
+    def follow() -> None:
+        try:
+            keys, shapes, inbox = Keys(default_prefix(spec.runtime.run_id)), \
+                codec.Shapes.of(spec), Inbox(capacity=64)
+            # Zenoh retries a refused connection after 1, 2, 4 s: connect once the world
+            # listens, so that this peer is in the mesh before the run starts
+            _wait_listening(port, stop)
+            with open_session(Endpoints(connect=(listen,))) as session:
+                subscriber = session.declare_subscriber(keys.truth, inbox.callback)
+                while not stop.is_set() and len(marks) < len(marks_at):
+                    message = newest_truth(inbox, shapes)
+                    if message is not None and message.step >= marks_at[len(marks)]:
+                        marks.append((message.step, time.perf_counter(),
+                                      process_cpu(descendants())))
+                subscriber.undeclare()
+        except Exception as error:  # reported below, the run goes on
+            errors.append(error)
+
+    thread = threading.Thread(target=follow, daemon=True)
+    thread.start()
     try:
-        assert sink.stdout is not None
-        if sink.stdout.readline().strip() != "ready":
-            raise RuntimeError("the sink process did not start")
-        with open_session(Endpoints(connect=(endpoint,))) as session:
-            publisher = session.declare_publisher("flowswarm-bench/sink", express=True)
-            deadline = time.monotonic() + 10
-            while not publisher.matching_status.matching and time.monotonic() < deadline:
-                time.sleep(0.01)
-            time.sleep(0.2)
-            payload, burst = bytes(size), 4  # an agent-round puts 4 at once
-            started_cpu, next_burst = time.process_time(), time.monotonic()
-            for index in range(count):
-                publisher.put(payload)
-                if index % burst == burst - 1:
-                    next_burst += burst / rate
-                    time.sleep(max(0.0, next_burst - time.monotonic()))
-            send_cpu = time.process_time() - started_cpu
-            received = json.loads(sink.stdout.readline())
+        status = run_demo(spec, out, listen=listen, progress=False, report=False)
     finally:
-        sink.terminate()
-        sink.wait(10)
-    if received["messages"] < count // 2:
-        raise RuntimeError(f"the sink received {received['messages']} of {count} messages")
-    send_us, receive_us = 1e6 * send_cpu / count, received["cpu_us_per_message"]
-    return {
-        "bytes": size, "messages": count, "rate_per_s": rate,
-        "send_cpu_us": round(send_us, 1), "receive_cpu_us": round(receive_us, 1),
-        "cpu_us_per_message": round(send_us + receive_us, 1),
+        stop.set()
+        thread.join(15)
+    if status != 0:
+        raise RuntimeError(f"the {spec.agents}-agent run failed with status {status} "
+                           f"(see {out})")
+    summary = json.loads((out / "summary.json").read_text())
+    figures = {"summary": summary, "steps": None, "wall_s": None, "cpu_s": None}
+    if len(marks) == len(marks_at):
+        (step_a, time_a, cpu_a), (step_b, time_b, cpu_b) = marks
+        figures.update(steps=step_b - step_a, wall_s=time_b - time_a, cpu_s=cpu_b - cpu_a,
+                       from_step=step_a, to_step=step_b)
+    else:
+        print(f"bench runtime: could not follow the {spec.agents}-agent run inside "
+              f"({errors[0] if errors else 'it ended first'}); figures of the whole run",
+              file=sys.stderr)
+    return figures
+
+
+def _case(agents: int, method: str, duration: float, floor_steps: int, floor_warmup: int,
+          scratch: Path) -> dict:
+    spec = load_spec("fig2", [f"consensus.method={method}"], agents=agents, duration=duration)
+    rounds = spec.rounds
+    measured = run_sampled(spec, scratch / f"{agents}-{method}")
+    summary = measured["summary"]
+    whole = (spec.steps + 1) / float(summary["wall_time_s"])
+    steps, wall, cpu = measured["steps"], measured["wall_s"], measured["cpu_s"]
+    steps_per_s = whole if steps is None else steps / wall
+    sizes = message_sizes(spec)
+    floor = bare_loop(spec.graph.out_neighbours, rounds, sizes["edge"], sizes["fix"],
+                      sizes["cmd"], steps=floor_steps, warmup=floor_warmup)
+    case = {
+        "agents": agents,
+        "consensus": method,
+        "rounds_per_step": rounds,
+        "duration_s": duration,
+        "steps_measured": None if steps is None else [measured["from_step"],
+                                                      measured["to_step"]],
+        "world_steps_per_s": rounded(steps_per_s),
+        "world_steps_per_s_whole_run": rounded(whole),
+        "consensus_rounds_per_s": rounded(steps_per_s * rounds),
+        "cpu_ms_per_agent_round": None if cpu is None else rounded(
+            1e3 * cpu / (steps * rounds * agents)),
+        "cpu_s_per_step_all_processes": None if cpu is None else rounded(cpu / steps),
+        "edge_message_bytes": sizes["edge"],
+        "fix_message_bytes": sizes["fix"],
+        "command_message_bytes": sizes["cmd"],
+        "edge_messages_per_step": spec.method.messages_per_step(spec.graph),
+        "messages_sent": summary["network"]["sent"],
+        "late": summary["network"]["late"],
+        "center_spread_at_end": rounded(summary["final"]["center_spread"]),
+        "floor": {key: rounded(value) if isinstance(value, float) else value
+                  for key, value in floor.items()},
+        "fraction_of_floor_steps_per_s": rounded(steps_per_s / floor["steps_per_s"], 3),
     }
+    if case["cpu_ms_per_agent_round"] and floor["cpu_ms_per_agent_round"]:
+        case["cpu_per_agent_round_over_floor"] = rounded(
+            case["cpu_ms_per_agent_round"] / floor["cpu_ms_per_agent_round"], 3)
+    return case
 
 
-def _sink(endpoint: str, count: int) -> None:
-    state = {"messages": 0, "first": 0.0, "last": 0.0}
-    done = threading.Event()
-
-    def count_only(_sample) -> None:
-        state["messages"] += 1
-        if state["messages"] == 1:
-            state["first"] = time.process_time()
-        state["last"] = time.process_time()
-        if state["messages"] >= count:
-            done.set()
-
-    with open_session(Endpoints(listen=(endpoint,))) as session:
-        subscriber = session.declare_subscriber("flowswarm-bench/sink", count_only)
-        print("ready", flush=True)
-        done.wait(max(30.0, 4 * count / 1000))
-        subscriber.undeclare()
-    messages = state["messages"]
-    cpu = (state["last"] - state["first"]) / max(1, messages - 1)
-    print(json.dumps({"messages": messages, "cpu_us_per_message": 1e6 * cpu}), flush=True)
-
-
-def _pong(endpoint: str) -> None:
-    inbox = Inbox()
-    with open_session(Endpoints(listen=(endpoint,))) as session:
-        subscriber = session.declare_subscriber("flowswarm-bench/ping", inbox.callback)
-        publisher = session.declare_publisher("flowswarm-bench/pong", express=True)
-        print("ready", flush=True)
-        while True:
-            item = inbox.get(30.0)
-            if item is None:
-                break
-            publisher.put(item[1])
-        subscriber.undeclare()
-
-
-def bench_runtime(quick: bool = False, sizes: tuple[int, ...] = (6, 12, 24)) -> dict:
+def bench_runtime(quick: bool = False, cases: tuple[tuple[int, str], ...] | None = None) -> dict:
     """The figures described in the module docstring, as a dict."""
-    short, long = (1.0, 3.0) if quick else (2.0, 12.0)
-    rounds = load("fig2")["consensus"]["rounds"]
-    report: dict = {"clock": "lockstep", "scenario": "fig2", "rounds_per_step": rounds,
-                    "cases": {}}
-    announce = CaseProgress("bench runtime", len(sizes) + 1)
+    cases = cases or (QUICK_CASES if quick else CASES)
+    duration = 3.0 if quick else 15.0
+    floor_steps, floor_warmup = (30, 5) if quick else (300, 20)
+    report: dict = {
+        "machine": machine(), "clock": "lockstep", "scenario": "fig2", "quick": quick,
+        "floor": "bare Zenoh loop, same processes, graph, rounds and message sizes "
+                 "(flowswarm.bench.floor)",
+        "cases": {},
+    }
+    announce = CaseProgress("bench runtime", len(cases) + 1)
     with tempfile.TemporaryDirectory(prefix="flowswarm-bench-") as scratch:
-        for agents in sizes:
-            announce(f"{agents} agents in lockstep, {short:g} s and {long:g} s")
-            wall_a, cpu_a, _ = _run(agents, short, Path(scratch) / f"{agents}-a")
-            wall_b, cpu_b, summary = _run(agents, long, Path(scratch) / f"{agents}-b")
-            steps = round((long - short) / 0.1)
-            wall, cpu = wall_b - wall_a, cpu_b - cpu_a
-            report["cases"][str(agents)] = {
-                "world_steps_per_s": round(steps / wall, 2),
-                "consensus_rounds_per_s": round(steps * rounds / wall, 1),
-                "cpu_ms_per_agent_round": round(1e3 * cpu / (steps * rounds * agents), 3),
-                "cpu_s_per_step_all_processes": round(cpu / steps, 4),
-                "edge_message_bytes": _edge_bytes(agents),
-                "messages_sent_in_long_run": summary["network"]["sent"],
-                "center_spread_at_end": summary["final"]["center_spread"],
-            }
+        for agents, method in cases:
+            announce(f"{case_name(agents, method)} in lockstep, {duration:g} s, then the "
+                     f"bare Zenoh loop ({floor_steps} steps)")
+            report["cases"][case_name(agents, method)] = _case(
+                agents, method, duration, floor_steps, floor_warmup, Path(scratch))
     announce("Zenoh ping-pong and message cost between two processes")
-    report["zenoh_ping_pong"] = ping_pong(rounds=300 if quick else 1000)
-    report["zenoh_message_cost"] = message_cost(count=2000 if quick else 8000)
+    edge = message_sizes(load_spec("fig2"))["edge"]
+    report["zenoh_ping_pong"] = ping_pong(rounds=300 if quick else 1000, size=edge)
+    report["zenoh_message_cost"] = message_cost(count=2000 if quick else 8000, size=edge)
+    report["targets"] = []
+    for (agents, method), least in TARGETS.items():
+        case = report["cases"].get(case_name(agents, method))
+        measured = None if case is None else case["world_steps_per_s"]
+        report["targets"].append({
+            "case": case_name(agents, method),
+            "world_steps_per_s_at_least": least,
+            "world_steps_per_s": measured,
+            "fraction_of_floor": None if case is None else case["fraction_of_floor_steps_per_s"],
+            "verdict": verdict(measured, least, at_most=False),
+        })
     return report
 
 
-if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "pong":
-        _pong(sys.argv[2])
-    elif len(sys.argv) == 4 and sys.argv[1] == "sink":
-        _sink(sys.argv[2], int(sys.argv[3]))
+def bench(repeat: int = 3, quick: bool = False) -> str:
+    """``flowswarm bench runtime``: the report as JSON (each case is one long run, so
+    ``repeat`` is not used)."""
+    return to_json(bench_runtime(quick=quick))
