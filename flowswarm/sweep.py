@@ -726,7 +726,7 @@ def summary_columns(grid_keys: Sequence[str]) -> list[str]:
     return columns
 
 
-def _g(value: float | None, digits: int = 4) -> str:
+def _g(value: float | None, digits: int = 5) -> str:
     return "n/a" if value is None else f"{value:.{digits}g}"
 
 

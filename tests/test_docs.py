@@ -4,7 +4,6 @@ file the repository does not hold, and the README stays short and in step with t
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 from agent.spec import SECTIONS
 from tests.helpers import REPO

@@ -272,7 +272,8 @@ def test_exact_methods_equal_the_centralized_filter(method: str) -> None:
 
 @pytest.mark.parametrize("method", ["pi", "ratio", "finite_time"])
 def test_a_single_agent_runs(method: str) -> None:
-    result = run(load_spec("fig2", [*EVERY_STEP, f"consensus.method={method}"], agents=1, duration=1.0))
+    result = run(load_spec("fig2", [*EVERY_STEP, f"consensus.method={method}"], agents=1,
+                           duration=1.0))
     assert result.series["positions"].shape == (11, 1)
     assert result.summary["messages_per_step"] == 0
     assert result.summary["edge_messages_delivered"] == 0

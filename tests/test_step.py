@@ -87,7 +87,8 @@ def test_step_zero_measures_nothing() -> None:
 
 
 def test_ratio_with_many_rounds_approaches_the_centralized_filter() -> None:
-    spec = load_spec("fig2", [*EVERY_STEP, "consensus.method=ratio", "consensus.rounds=200"], duration=1.0)
+    spec = load_spec("fig2", [*EVERY_STEP, "consensus.method=ratio", "consensus.rounds=200"],
+                     duration=1.0)
     for step, _, result, central in drive(spec, 4):
         if step > 0:
             for k in range(spec.agents):
