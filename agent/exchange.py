@@ -62,6 +62,7 @@ class Received:
     values : dict
         Field -> ``(A, slots, c)`` or ``(A, slots)``: this round's value where it
         arrived, else the newest known, else the stand-in; zeros in padding slots.
+        Read them before the next round (they may be the memory's own arrays).
         ``"centre"`` -> ``(A, slots)`` complex.
     arrived : bool array (A, slots)
         This round's message came.
@@ -115,6 +116,7 @@ class NeighbourMemory:
     _restarted: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
+        self._all_valid = bool(self.valid.all())
         self._heard = np.zeros(self.valid.shape, dtype=bool)
         self._reported = np.zeros(self.valid.shape, dtype=bool)
         self._restarted = np.zeros(self.valid.shape, dtype=bool)
@@ -173,6 +175,9 @@ class NeighbourMemory:
             key = CENTRE if name == "centre" else outgoing.key
             known = self._known.get((key, name))
             key_stamp = self._stamp.get(key)
+            if known is not None and self._all_valid and key_stamp.min() >= 0:
+                values[name] = known  # heard from every slot: nothing to fill in
+                continue
             present = np.zeros(self.valid.shape, bool) if key_stamp is None else key_stamp >= 0
             filler = np.broadcast_to(stand_in, self.valid.shape + stand_in.shape[2:])
             chosen = filler if known is None else np.where(

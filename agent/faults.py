@@ -364,6 +364,10 @@ class LinkSet:
         self.position = np.full(len(links), -1, dtype=np.int64)  # last message decided
         self.counts = {"injected_loss": 0, "injected_duplicate": 0, "injected_delay": 0,
                        "injected_reorder": 0}
+        count = len(links)
+        # the decisions of a link set without faults: every message sent once, at once
+        self._clear = Decisions(np.ones(count, np.int64), np.zeros(count),
+                                np.zeros(count, bool))
 
     def _faults_of(self, link: tuple[int, int]) -> LinkFaults:
         if self.stream == EDGE:
@@ -380,10 +384,13 @@ class LinkSet:
         ``count`` adds them to :attr:`counts` (the sender counts; a receiver
         evaluating the same decisions does not).
         """
+        if not self.active:
+            if which is None:
+                return self._clear
+            n = len(np.asarray(which))
+            return Decisions(np.ones(n, np.int64), np.zeros(n), np.zeros(n, bool))
         index = np.arange(len(self)) if which is None else np.asarray(which, dtype=np.intp)
         n = len(index)
-        if not self.active:
-            return Decisions(np.ones(n, np.int64), np.zeros(n), np.zeros(n, bool))
         draws = uniforms(self.plan.seed, self.stream, self.source[index],
                          self.destination[index], step, rnd)
         loss = self.loss[index].copy()

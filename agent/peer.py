@@ -51,6 +51,7 @@ class Peer:
 
     def __post_init__(self) -> None:
         self.reject = Rejections(self.counters, self.logger, self.who)
+        self._parsed: dict[str, tuple] = {}  # a process hears the same few keys again
 
     def on(self, kind: str, handler: Handler, allowed: frozenset[int] | None = None) -> None:
         """Call ``handler`` for every valid message of ``kind``."""
@@ -60,7 +61,11 @@ class Peer:
 
     def handle(self, key: str, payload: bytes) -> None:
         """Decode one sample and dispatch it, or count why it was dropped."""
-        parsed = self.keys.parse(key)
+        parsed = self._parsed.get(key)
+        if parsed is None:
+            parsed = self.keys.parse(key)
+            if parsed is not None and len(self._parsed) < 10_000:  # a flood of odd keys
+                self._parsed[key] = parsed                         # must not grow it
         if parsed is None or parsed[0] not in self.handlers:
             self.reject("key", f"unexpected key {key}")
             return

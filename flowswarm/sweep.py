@@ -916,16 +916,18 @@ def add_sweep_parser(commands) -> None:
     sweep.add_argument("--set", dest="overrides", action="append", default=[],
                        metavar="SECTION.KEY=VALUE",
                        help="override a run-file value for every run (repeatable)")
-    sweep.add_argument("--agents", type=int, help="number of agents N (run.agents)")
-    sweep.add_argument("--duration", type=float, help="simulated seconds (run.duration)")
-    sweep.add_argument("--out", type=Path, required=True, help="sweep directory")
+    sweep.add_argument("--agents", type=int, metavar="N", help="number of agents (run.agents)")
+    sweep.add_argument("--duration", type=float, metavar="T",
+                       help="simulated seconds (run.duration)")
+    sweep.add_argument("--out", type=Path, required=True, metavar="DIR",
+                       help="sweep directory (a rerun into it skips what is done)")
     sweep.add_argument("--executor", choices=["local", "dask"],
                        help="local process pool (default) or a Dask cluster (default with "
                        "--scheduler; needs the cluster extra: pip install -e '.[cluster]')")
     sweep.add_argument("--scheduler", metavar="ADDRESS",
                        help="Dask scheduler, e.g. tcp://10.0.0.5:8786 (default with "
                        "--executor dask: a local cluster of --workers processes on 127.0.0.1)")
-    sweep.add_argument("--workers", type=int,
+    sweep.add_argument("--workers", type=int, metavar="N",
                        help="worker processes (local: default the CPU count; dask local "
                        "cluster: default 2)")
     sweep.add_argument("--quiet", action="store_true", help="no progress display")

@@ -315,8 +315,9 @@ def test_engine_runs_every_method(method: str) -> None:
     assert np.all(np.isfinite(result.series["commands"]))
     if method in ("finite_time", "centralized"):
         assert summary["final"]["estimate_gap"] < 1e-9
+    # the centralized architecture: neighbours' centres, and every input to the centre and back
     assert summary["edge_messages_delivered"] == (48 * spec.rounds * 21 if method != "centralized"
-                                                  else 48 * 21)
+                                                  else (48 + 2 * 12) * 21)
 
 
 @pytest.mark.parametrize(

@@ -40,7 +40,15 @@ from agent.codec import CommandMessage, EdgeMessage, FixMessage
 from agent.keys import Keys, default_prefix
 from agent.spec import RunSpec, load_spec
 from agent.transport import Endpoints, Inbox, open_session
-from flowswarm.bench.common import descendants, machine, process_cpu, rounded, to_json, verdict
+from flowswarm.bench.common import (
+    children_cpu,
+    descendants,
+    machine,
+    process_cpu,
+    rounded,
+    to_json,
+    verdict,
+)
 from flowswarm.bench.floor import bare_loop, message_cost, ping_pong
 from simworld.launcher import newest_truth, run_demo
 from simworld.processes import free_port
@@ -109,7 +117,8 @@ def run_sampled(spec: RunSpec, out: Path, window: tuple[float, float] = WINDOW) 
                 subscriber = session.declare_subscriber(keys.truth, inbox.callback)
                 while not stop.is_set() and len(marks) < len(marks_at):
                     message = newest_truth(inbox, shapes)
-                    if message is not None and message.step >= marks_at[len(marks)]:
+                    if message is not None and message.step >= marks_at[len(marks)] and (
+                            not marks or message.step > marks[-1][0]):
                         marks.append((message.step, time.perf_counter(),
                                       process_cpu(descendants())))
                 subscriber.undeclare()
@@ -118,25 +127,27 @@ def run_sampled(spec: RunSpec, out: Path, window: tuple[float, float] = WINDOW) 
 
     thread = threading.Thread(target=follow, daemon=True)
     thread.start()
+    whole_cpu = children_cpu()
     try:
         status = run_demo(spec, out, listen=listen, progress=False, report=False)
     finally:
         stop.set()
         thread.join(15)
+    whole_cpu = children_cpu() - whole_cpu
     if status != 0:
         raise RuntimeError(f"the {spec.agents}-agent run failed with status {status} "
                            f"(see {out})")
     summary = json.loads((out / "summary.json").read_text())
-    figures = {"summary": summary, "steps": None, "wall_s": None, "cpu_s": None}
     if len(marks) == len(marks_at):
         (step_a, time_a, cpu_a), (step_b, time_b, cpu_b) = marks
-        figures.update(steps=step_b - step_a, wall_s=time_b - time_a, cpu_s=cpu_b - cpu_a,
-                       from_step=step_a, to_step=step_b)
-    else:
-        print(f"bench runtime: could not follow the {spec.agents}-agent run inside "
-              f"({errors[0] if errors else 'it ended first'}); figures of the whole run",
-              file=sys.stderr)
-    return figures
+        return {"summary": summary, "steps": step_b - step_a, "wall_s": time_b - time_a,
+                "cpu_s": cpu_b - cpu_a, "from_step": step_a, "to_step": step_b,
+                "whole_run": False}
+    print(f"bench runtime: could not follow the {spec.agents}-agent run inside "
+          f"({errors[0] if errors else 'it ended first'}); figures of the whole run, "
+          "start-up CPU included", file=sys.stderr)
+    return {"summary": summary, "steps": spec.steps + 1, "wall_s": summary["wall_time_s"],
+            "cpu_s": whole_cpu, "from_step": 0, "to_step": spec.steps, "whole_run": True}
 
 
 def _case(agents: int, method: str, duration: float, floor_steps: int, floor_warmup: int,
@@ -147,7 +158,7 @@ def _case(agents: int, method: str, duration: float, floor_steps: int, floor_war
     summary = measured["summary"]
     whole = (spec.steps + 1) / float(summary["wall_time_s"])
     steps, wall, cpu = measured["steps"], measured["wall_s"], measured["cpu_s"]
-    steps_per_s = whole if steps is None else steps / wall
+    steps_per_s = steps / wall
     sizes = message_sizes(spec)
     floor = bare_loop(spec.graph.out_neighbours, rounds, sizes["edge"], sizes["fix"],
                       sizes["cmd"], steps=floor_steps, warmup=floor_warmup)
@@ -156,14 +167,13 @@ def _case(agents: int, method: str, duration: float, floor_steps: int, floor_war
         "consensus": method,
         "rounds_per_step": rounds,
         "duration_s": duration,
-        "steps_measured": None if steps is None else [measured["from_step"],
-                                                      measured["to_step"]],
+        "steps_measured": [measured["from_step"], measured["to_step"]],
+        "measured_over_the_whole_run": measured["whole_run"],
         "world_steps_per_s": rounded(steps_per_s),
         "world_steps_per_s_whole_run": rounded(whole),
         "consensus_rounds_per_s": rounded(steps_per_s * rounds),
-        "cpu_ms_per_agent_round": None if cpu is None else rounded(
-            1e3 * cpu / (steps * rounds * agents)),
-        "cpu_s_per_step_all_processes": None if cpu is None else rounded(cpu / steps),
+        "cpu_ms_per_agent_round": rounded(1e3 * cpu / (steps * rounds * agents)),
+        "cpu_s_per_step_all_processes": rounded(cpu / steps),
         "edge_message_bytes": sizes["edge"],
         "fix_message_bytes": sizes["fix"],
         "command_message_bytes": sizes["cmd"],
