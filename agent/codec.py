@@ -152,11 +152,21 @@ def _array(
     expected = math.prod(shape) * _DTYPES[dtype].itemsize
     if not isinstance(data, bytes) or len(data) != expected:
         raise WireError("shape", f"{name} must carry {expected} bytes")
-    array = np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape)
-    # one pass: NaN fails every comparison, inf fails the bound
-    if array.size and not np.abs(array).max() <= bound:
+    array = np.frombuffer(data, dtype=_DTYPES[dtype])
+    if len(shape) != 1:
+        array = array.reshape(shape)
+    # NaN fails every comparison, inf fails the bound; no temporary array on the way
+    if array.size and not (-bound <= _low(array) and _high(array) <= bound):
         raise WireError("nonfinite", f"{name} has non-finite values or values beyond {bound:g}")
     return array
+
+
+def _low(array: np.ndarray) -> float:
+    return array.min() if array.dtype.kind == "f" else -np.abs(array).max()
+
+
+def _high(array: np.ndarray) -> float:
+    return array.max() if array.dtype.kind == "f" else np.abs(array).max()
 
 
 def _optional_array(message: dict, name: str, dtype: str, shape: tuple[int, ...],

@@ -173,9 +173,9 @@ def _add_router(commands) -> None:
 
 
 def _add_report(commands) -> None:
-    report = commands.add_parser("report", help="PNG figures of a run directory")
+    report = commands.add_parser("report", help="PNG figures of a run or sweep directory")
     report.add_argument("run_dir", type=Path, metavar="RUN_DIR",
-                        help="a directory written by flowswarm sim / world")
+                        help="a directory written by flowswarm sim / world / sweep")
     report.add_argument("--out", type=Path, help="where to write the PNGs (default: RUN_DIR)")
     report.add_argument("--focus-agent", type=int,
                         help="agent of Fig. 2b (default: the run's focus agent)")
@@ -309,10 +309,12 @@ def _cmd_router(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from viz.report import ReportDependencyError, make_report
+    # matplotlib is imported only when figures are drawn
+    from viz.report import ReportDependencyError
+    from viz.sweep_report import report_directory
 
     try:
-        written = make_report(args.run_dir, args.out, focus_agent=args.focus_agent)
+        written = report_directory(args.run_dir, args.out, focus_agent=args.focus_agent)
     except ReportDependencyError as error:
         print(f"flowswarm report: error: {error}", file=sys.stderr)
         return EXIT_USAGE

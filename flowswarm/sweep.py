@@ -52,6 +52,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -59,7 +60,7 @@ from agent import __version__
 from agent.errors import ConfigError, UnstableConsensusError
 from agent.spec import RunSpec, load_spec, parse_override
 from simworld.metrics import SERIES
-from simworld.recorder import _ratios
+from simworld.recorder import RATIO_FIGURES
 from viz.sweep_report import MAIN_FIGURES
 
 #: Environment of every worker: one BLAS/OpenMP thread, so a run's arithmetic (and its
@@ -164,14 +165,29 @@ def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
 # -- the plan: every run's description, checked before anything runs --------------------
 
 
-def run_key(spec: RunSpec) -> str:
-    """What identifies a run's result: the complete description and the flowswarm version.
+@lru_cache(maxsize=1)
+def code_hash() -> str:
+    """A hash of the code that computes a run (the four packages' Python files): a result
+    computed by other code, even of the same version, is never taken for this code's."""
+    digest = hashlib.sha256()
+    root = Path(__file__).resolve().parent.parent
+    for package in ("topologies", "agent", "simworld"):
+        for path in sorted((root / package).glob("*.py")):
+            digest.update(path.name.encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
 
-    A hash of ``spec.to_dict()`` as canonical JSON, so a changed default, a changed
-    ``--set`` or a new version never reuses an old row.
+
+def run_key(spec: RunSpec) -> str:
+    """What identifies a run's result: the complete description, the flowswarm version and
+    the code.
+
+    A hash of ``spec.to_dict()`` as canonical JSON with the version and
+    :func:`code_hash`, so a changed default, a changed ``--set``, a new version
+    or changed code never reuses an old row.
     """
-    text = json.dumps({"flowswarm": __version__, "run": spec.to_dict()}, sort_keys=True,
-                      separators=(",", ":"), default=str)
+    text = json.dumps({"flowswarm": __version__, "code": code_hash(), "run": spec.to_dict()},
+                      sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -417,7 +433,7 @@ def figure_columns() -> list[str]:
     columns = []
     for name in SERIES:
         columns += [f"{name}_worst", f"{name}_median"] if name in PER_AGENT else [name]
-    columns += [f"ratio_{name}" for name in _ratios({})]
+    columns += [f"ratio_{name}_worst" for name in RATIO_FIGURES]
     return [*columns, "consensus_rounds", "wall_s"]
 
 

@@ -188,10 +188,13 @@ def _worst_ratio(final: dict, name: str) -> float | None:
     return max(values) / centralized
 
 
+#: Figures of ``final`` reported as worst agent / centralized in ``ratios``.
+RATIO_FIGURES = ("coef_rmse", "coef_rmse_observable", "flow_rmse_path", "flow_rmse")
+
+
 def _ratios(final: dict) -> dict:
     """Worst agent / centralized error ratios (1.0 is the limit)."""
-    return {f"{name}_worst": _worst_ratio(final, name)
-            for name in ("coef_rmse", "coef_rmse_observable", "flow_rmse_path", "flow_rmse")}
+    return {f"{name}_worst": _worst_ratio(final, name) for name in RATIO_FIGURES}
 
 
 def _jsonable(value):

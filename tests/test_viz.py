@@ -544,12 +544,17 @@ def test_live_viewer_logs_every_truth_it_can(live_run):
     rrd, summary, _, counters = live_run
     rows, _, _, store, _ = _read(rrd)
     truths = counters["truth"]
-    assert truths == summary["steps_done"] // 2 + 1  # nothing lost on the way
-    # what a viewer capped at 10 frames per wall second (bursts of 5) may log meanwhile
-    cap = 5 + 10 * summary["wall_time_s"]
-    if truths > cap:
+    # the viewer followed the run from its first step: nothing was lost on the way
+    assert truths == summary["steps_done"] // 2 + 1, (
+        f"the viewer got {truths} of the world's {summary['steps_done'] // 2 + 1} truths "
+        "(did it subscribe after the run had started?)")
+    # what the viewer may log meanwhile: --max-fps frames per wall second, on average
+    from flowswarm.cli import build_parser
+
+    max_fps = build_parser().parse_args(["viz"]).max_fps
+    if truths > max_fps * (summary["wall_time_s"] + 0.5):
         pytest.skip(f"{truths} truths in {summary['wall_time_s']:.1f} s of wall time: more "
-                    "than the viewer's --max-fps 10 lets it log")
+                    f"than the viewer's --max-fps {max_fps:g} lets it log")
     assert counters.get("frames_dropped", 0) == 0, counters
     times = [t for t, _ in _column(store, f"/{e.AGENTS}", "Points2D:positions", True)]
     assert rows[f"/{e.AGENTS}"] >= 5 * (times[-1] - times[0]) + 1, (times, counters)

@@ -1,7 +1,10 @@
 """``flowswarm bench TARGET``: speed and memory figures, printed (never asserted by tests).
 
 Each target is a module here with a ``bench(repeat, quick) -> str`` function
-whose text goes to standard output; progress goes to standard error.
+whose text goes to standard output; progress goes to standard error
+(:class:`simworld.progress.CaseProgress`). Beside the targets: :mod:`.common`
+(what they share), :mod:`.floor` (bare Zenoh: the runtime's floor, ping-pong,
+message cost) and :mod:`.reference` (the straightforward per-agent loop).
 """
 
 from __future__ import annotations

@@ -20,7 +20,9 @@ Then the round trip of a bare Zenoh ping-pong between two processes (the floor
 of one consensus round) and the CPU Zenoh costs per message, sending and
 receiving (:func:`flowswarm.bench.floor.message_cost`: the floor under the CPU
 of an agent-round, 4 messages out and 4 in). Last, the targets: 12 agents
->= 30 steps/s with pi and >= 60 with finite_time, 24 agents >= 12 (pi).
+>= 30 steps/s with pi and >= 60 with finite_time, 24 agents >= 12 (pi), met or
+missed. ``--quick`` runs 6 agents (pi, finite_time) for 3 s against a 30-step
+floor; its targets are then "not measured".
 """
 
 from __future__ import annotations
@@ -221,6 +223,7 @@ def bench_runtime(quick: bool = False, cases: tuple[tuple[int, str], ...] | None
             "case": case_name(agents, method),
             "world_steps_per_s_at_least": least,
             "world_steps_per_s": measured,
+            "floor_steps_per_s": None if case is None else case["floor"]["steps_per_s"],
             "fraction_of_floor": None if case is None else case["fraction_of_floor_steps_per_s"],
             "verdict": verdict(measured, least, at_most=False),
         })
