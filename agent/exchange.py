@@ -156,6 +156,14 @@ class NeighbourMemory:
         known_stamp[agent, slot] = stamp
         self._heard[agent, slot] = True
 
+    def newest_centres(self, own: np.ndarray) -> np.ndarray:
+        """Every slot's newest known circle centre ``(A, slots)``; ``own`` (A,) where none
+        was heard yet (it adds no disagreement), zeros in padding slots."""
+        known, stamp = self._known.get((CENTRE, "centre")), self._stamp.get(CENTRE)
+        filler = np.broadcast_to(own[:, None], self.valid.shape)
+        chosen = filler if known is None else np.where(stamp >= 0, known, filler)
+        return np.where(self.valid, chosen, 0)
+
     def forget(self, slots: np.ndarray) -> None:
         """A neighbour restarted (bool ``(A, slots)``): its old values mean nothing now."""
         for stamp in self._stamp.values():

@@ -156,16 +156,24 @@ class AgentLoop:
         if extra is not None:
             peer.counters["intervals_folded"] += len(skipped)
         self.exchange.begin(fix.step, fix.no_fix, started)
-        result = run_step(self.spec, self.state, fix.step, as_fix(fix), self.exchange, extra)
+        # realtime: the command goes out as soon as the fix is in (run_step's steer_first)
+        realtime = self.spec.runtime.clock == "realtime"
+        result = run_step(self.spec, self.state, fix.step, as_fix(fix), self.exchange, extra,
+                          steer_first=(lambda u: self.send_command(fix.step, u)) if realtime
+                          else None)
         self.state = result.state
-        decision = self.commands.decide(fix.step)
-        peer.counters["sent"] += peer.outbox.send(
-            self.joined.command_publisher,
-            CommandMessage(self.agent_id, fix.step, float(result.command[0])).encode(),
-            decision.copies(0, 0.0, self.spec.runtime.clock))
+        if not realtime:
+            self.send_command(fix.step, result.command)
         every = int(self.spec.output.metrics_every)
         if fix.step % every == 0 or fix.step >= self.spec.steps:
             self.publish_state(final=False)
+
+    def send_command(self, step: int, command: np.ndarray) -> None:
+        peer = self.joined.peer
+        peer.counters["sent"] += peer.outbox.send(
+            self.joined.command_publisher,
+            CommandMessage(self.agent_id, step, float(command[0])).encode(),
+            self.commands.decide(step).copies(0, 0.0, self.spec.runtime.clock))
 
     def note_first(self, fix: FixMessage) -> None:
         """A restarted process (the world says so) or a late start, noted once."""

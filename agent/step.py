@@ -24,6 +24,7 @@ known before the rounds; the steering law uses that same centre.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -275,15 +276,28 @@ def run_step(
     fix: Fix,
     exchange: Exchange,
     extra: np.ndarray | None = None,
+    steer_first: Callable[[np.ndarray], None] | None = None,
 ) -> StepResult:
     """The whole of Table 1 for the agents of ``state``: measure, ``p`` rounds, steer.
 
     The exchange may end the rounds early (``None``: a realtime agent out of
     time); a method that needs every round (finite time) then keeps its
     previous estimate for this step.
+
+    ``steer_first``: a realtime agent's order. The command is computed as soon as
+    the fix is in, from the estimate it has and its neighbours' newest centres
+    (:meth:`agent.zenoh_exchange.ZenohExchange.newest_centre_sum`), and handed to
+    ``steer_first`` before the rounds begin; the rounds then update the estimate
+    for the next step. The command is never held up by a slow round, and an
+    agent that falls behind still steers on its last good estimate.
     """
     method: ConsensusMethod = spec.method
     state = begin_step(spec, state, step, fix, extra)
+    early = None
+    if steer_first is not None:
+        early = _command(spec, state, method.average(state.consensus),
+                         exchange.newest_centre_sum(state.centre), exchange.in_degree)
+        steer_first(early)
     consensus, centre_sum, done, missing = state.consensus, None, 0, 0
     for rnd in range(method.rounds):
         consensus, values = method.send(consensus, rnd, exchange.out_degree)
@@ -299,8 +313,8 @@ def run_step(
         centre_sum = np.zeros(state.count, dtype=complex)
     complete = done == method.rounds or not method.needs_every_round
     state, command = finish_step(spec, evolve(state, consensus=consensus), centre_sum,
-                                 exchange.in_degree, complete)
-    return StepResult(state, command, done, missing)
+                                 exchange.in_degree, complete, steer=early is None)
+    return StepResult(state, command if early is None else early, done, missing)
 
 
 def finish_step(
@@ -309,7 +323,8 @@ def finish_step(
     neighbour_centre_sum: np.ndarray,
     in_degree: np.ndarray,
     complete: bool = True,
-) -> tuple[AgentState, np.ndarray]:
+    steer: bool = True,
+) -> tuple[AgentState, np.ndarray | None]:
     """Table 1, items 5-7: filter update, flow estimate and turn-rate command.
 
     A cumulative method's average is of the running totals, so
@@ -321,8 +336,8 @@ def finish_step(
     Returns
     -------
     state : AgentState
-    command : float array (A,)
-        Turn rate ``u_k`` to hold over the next step.
+    command : float array (A,) or None
+        Turn rate ``u_k`` to hold over the next step (``None`` when not ``steer``).
     """
     method, layout = spec.method, spec.layout
     average = method.average(state.consensus)
@@ -342,6 +357,8 @@ def finish_step(
                         estimate=estimate, solve_failures=state.solve_failures + failures)
     else:
         state = evolve(state, held=state.held + 1)
+    if not steer:  # the command went out before the rounds (``run_step``'s steer_first)
+        return state, None
     return state, _command(spec, state, average, neighbour_centre_sum, in_degree)
 
 

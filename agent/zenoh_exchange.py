@@ -28,6 +28,7 @@ from collections import Counter
 import numpy as np
 
 from agent.codec import EdgeMessage
+from agent.consensus import sum_in_slot_order
 from agent.exchange import CENTRE, NeighbourMemory, Outgoing, Received, stamp_of
 from agent.faults import EDGE, LinkSet
 from agent.peer import Peer
@@ -118,6 +119,25 @@ class ZenohExchange:
         awaited = self._awaited(step, rnd)
         self.peer.pump(deadline, lambda: awaited <= self.buffer.get((step, rnd), {}).keys())
         return self._received(step, rnd, outgoing)
+
+    def newest_centre_sum(self, own: np.ndarray) -> np.ndarray:
+        """The sum of the in-neighbours' newest known centres (for steering first)."""
+        self._take_in_what_came()
+        centres = self.memory.newest_centres(own)
+        return sum_in_slot_order(centres[..., None])[..., 0]
+
+    def _take_in_what_came(self) -> None:
+        """Offer the buffered messages of earlier steps to the memory (realtime: late ones
+        still tell where a neighbour's centre is); this step's wait for their rounds."""
+        if self.lockstep:
+            return
+        for key in sorted(k for k in self.buffer if k[0] < self.step):
+            for src, message in self.buffer.pop(key).items():
+                stamp = stamp_of(message.step, message.round)
+                self.memory.offer_slot(self.memory_key(message.round), 0, self.slot[src],
+                                       message.values, stamp)
+                self.memory.offer_slot(CENTRE, 0, self.slot[src], {"centre": message.centre},
+                                       stamp)
 
     # -- sending -------------------------------------------------------------------------
     def _send(self, step: int, rnd: int, outgoing: Outgoing) -> None:

@@ -42,6 +42,7 @@ from simworld.progress import ProgressLine
 from simworld.rundir import prepare_run_dir, write_atomically
 from simworld.summary_text import behind_line, distributed_text
 from simworld.truth import build_flow
+from simworld.world import ENDPOINTS_FILE
 
 #: Seconds the viewer peer gets to finish after the run, and more when it saves a file.
 VIEWER_GRACE = 15.0
@@ -90,27 +91,16 @@ def run_demo(spec: RunSpec, out: Path, listen: str | None = None, progress: bool
     note = prepare_run_dir(out, spec.runtime.run_id)
     if note:
         print(f"flowswarm demo: {note}", file=sys.stderr)
-    listen = listen or f"tcp/127.0.0.1:{free_port()}"
-    host = host_and_port(listen)[0]
+    # without a fixed endpoint the world takes a free port itself and says which (a port
+    # picked here could be taken by another process before the world binds it)
+    host = host_and_port(listen)[0] if listen else "127.0.0.1"
     run_file = out / "run.toml"
     write_atomically(run_file, dump(spec))
     children: list[Child] = []
     with _Signals() as signals:
         try:
-            children.append(spawn("world", flowswarm_argv(
-                "world", "--scenario", str(run_file), "--out", str(out), "--listen", listen,
-                "--quiet"), out / "world.log"))
-            for k in range(spec.agents):
-                children.append(spawn(f"agent {k}", flowswarm_argv(
-                    "agent", "--id", str(k), "--scenario", str(run_file),
-                    "--listen", f"tcp/{host}:0", "--connect", listen), out / f"agent-{k}.log"))
-            if viewer is not None:
-                children.append(_start_viewer(viewer, run_file, out, host, listen))
-            status, reason = _follow(spec, children, listen, progress, lambda: signals.seen)
-            if status == 130:
-                _let_world_finish(children[0])
-            elif viewer is not None and status == 0:  # after a failure, stop everything now
-                _wait_for_viewer(children[-1], viewer, out)
+            status, reason = _launch_and_follow(spec, out, run_file, listen, host, viewer,
+                                                progress, children, lambda: signals.seen)
         finally:
             stop_all(children)
     if status != 0:
@@ -123,6 +113,49 @@ def run_demo(spec: RunSpec, out: Path, listen: str | None = None, progress: bool
     if report and summary_path.exists():
         print(distributed_text(json.loads(summary_path.read_text()), out))
     return 0
+
+
+def _launch_and_follow(spec: RunSpec, out: Path, run_file: Path, listen: str | None,
+                       host: str, viewer: Viewer | None, progress: bool, children: list[Child],
+                       interrupted) -> tuple[int, str]:
+    """Start the world, then the agents and the viewer once it listens; follow the run."""
+    children.append(spawn("world", flowswarm_argv(
+        "world", "--scenario", str(run_file), "--out", str(out),
+        "--listen", listen or f"tcp/{host}:0", "--quiet"), out / "world.log"))
+    try:
+        listen = listen or _world_endpoint(children[0], out, host, interrupted)
+    except RuntimeError as error:
+        return (130, "interrupted") if interrupted() else (1, str(error))
+    for k in range(spec.agents):
+        children.append(spawn(f"agent {k}", flowswarm_argv(
+            "agent", "--id", str(k), "--scenario", str(run_file),
+            "--listen", f"tcp/{host}:0", "--connect", listen), out / f"agent-{k}.log"))
+    if viewer is not None:
+        children.append(_start_viewer(viewer, run_file, out, host, listen))
+    status, reason = _follow(spec, children, listen, progress, interrupted)
+    if status == 130:
+        _let_world_finish(children[0])
+    elif viewer is not None and status == 0:  # after a failure, stop everything now
+        _wait_for_viewer(children[-1], viewer, out)
+    return status, reason
+
+
+def _world_endpoint(world: Child, out: Path, host: str, interrupted) -> str:
+    """The endpoint the world listens on, once it has written it (``world.endpoints``)."""
+    path = out / ENDPOINTS_FILE
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        if interrupted():
+            raise RuntimeError("interrupted")
+        if path.exists():
+            found = [e for e in json.loads(path.read_text()) if e.startswith(f"tcp/{host}:")]
+            if found:
+                return found[0]
+        if world.process.poll() is not None:
+            raise RuntimeError(f"the world exited with status {world.process.poll()} before it "
+                               f"listened: {world.tail()}")
+        time.sleep(0.05)
+    raise RuntimeError(f"the world did not say where it listens within 60 s: {world.tail()}")
 
 
 def _start_viewer(viewer: Viewer, run_file: Path, out: Path, host: str, listen: str) -> Child:

@@ -18,7 +18,8 @@ from pathlib import Path
 from agent.errors import ConfigError
 
 #: Names a flowswarm run writes; a directory holding only these is a run directory.
-RUN_FILES = ("summary.json", "timeseries.npz", "run.toml", "recording.rrd", ".flowswarm-run")
+RUN_FILES = ("summary.json", "timeseries.npz", "run.toml", "recording.rrd", ".flowswarm-run",
+             "world.endpoints")
 MARKER = ".flowswarm-run"
 
 

@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import threading
@@ -50,6 +51,8 @@ from simworld.world_state import WorldState
 
 log = logging.getLogger("flowswarm.world")
 
+#: The file of its run directory where the world writes the endpoints it listens on.
+ENDPOINTS_FILE = "world.endpoints"
 #: Exit statuses: done / agents missing or run aborted / interrupted.
 EXIT_DONE, EXIT_ABORTED, EXIT_INTERRUPTED = 0, 3, 130
 
@@ -236,6 +239,8 @@ def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = T
     with open_session(endpoints) as session:
         peer = WorldPeer(session, spec, keys, state)
         log.info("world of run %s %s", spec.runtime.run_id, _where(session, endpoints))
+        # where it really listens (a port 0 was picked by the system), for a launcher
+        write_atomically(out / ENDPOINTS_FILE, json.dumps(listening_on(session)) + "\n")
         try:
             wait_for_agents(peer, spec, interrupted)
             log.info("all %d agents are up; running %d steps (%s)", spec.agents, spec.steps,

@@ -509,6 +509,11 @@ def _labels(runs: Sequence[RunData]) -> list[str]:
             else run.method for run in runs]
 
 
+def _style(run: RunData) -> str:
+    """Dashed for the centralized baseline, so that a method equal to it shows beneath."""
+    return "--" if run.method == "centralized" else "-"
+
+
 def _excess(run: RunData) -> tuple[np.ndarray, str] | None:
     """``|worst agent / centralized - 1|`` over time, by coefficients or else on the path."""
     for name, what in (("coef_rmse", "coefficient RMSE"), ("flow_rmse_path", "path flow error")):
@@ -532,7 +537,7 @@ def draw_methods(runs: Sequence[RunData]):
     for run, label, colour in zip(runs, labels, colours, strict=True):
         gap, gap_label = run.estimate_gap()
         final = gap[np.isfinite(gap)][-1] if np.isfinite(gap).any() else np.nan
-        gap_ax.plot(run.t, _floor(gap), color=colour, lw=1.3,
+        gap_ax.plot(run.t, _floor(gap), color=colour, lw=1.3, ls=_style(run),
                     label=f"{label}: {run.rounds} round{'s' if run.rounds != 1 else ''}/step, "
                     f"final {final:.2g}")
     gap_ax.set_yscale("log")
@@ -560,7 +565,8 @@ def draw_methods(runs: Sequence[RunData]):
         excess = _excess(run)
         if excess is not None:
             values, what = excess
-            excess_ax.plot(run.t, _floor(values), color=colour, lw=1.1, label=label)
+            excess_ax.plot(run.t, _floor(values), color=colour, lw=1.1, ls=_style(run),
+                           label=label)
     excess_ax.set_yscale("log")
     excess_ax.set_xlabel("t (s)")
     excess_ax.set_ylabel("|worst / centralized - 1|")
