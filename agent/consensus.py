@@ -305,9 +305,11 @@ class RatioConsensus:
 
     The input of a cumulative method is the running total of the filter
     inputs (and the current centre), so ``y`` gains each step's change of it.
+    ``fallback`` says why another method asked for runs this one instead.
     """
 
     rounds: int
+    fallback: str | None = None
     name: str = "ratio"
     cumulative: bool = True
     needs_every_round: bool = False
@@ -564,6 +566,16 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
                 "rounds per step are the distinct nonzero Laplacian eigenvalues of the "
                 "graph, which every agent computes; remove consensus.rounds"
             )
+        faults = spec.faults
+        if faults.edges_active and _loses_messages(faults):
+            # exact only when every message arrives: one lost value spoils that step's
+            # average (measured on fig2, 10-50 % loss: gap 0.02-0.05 against 0.01-0.02 for
+            # ratio consensus, running sums or not), so a plan that loses messages runs the
+            # loss-robust method, and the run says so
+            return RatioConsensus(10, fallback=(
+                "finite_time falls back to ratio consensus (10 rounds per step): the fault "
+                "plan loses consensus messages, and a finite-time average is exact only when "
+                "every message arrives"))
         return FiniteTimeConsensus(finite_time_schedule(spec.graph))
     if name == "centralized":
         return CentralizedConsensus(spec.agents)
@@ -575,6 +587,14 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
                     h=spec.dt / rounds)
     check_stability(spec.graph, gains.k_p, gains.k_i, gains.xi, gains.h, dt=spec.dt)
     return PIConsensus(gains, rounds)
+
+
+def _loses_messages(faults) -> bool:
+    """Whether a fault plan can keep a consensus message from its round (lost, cut off or
+    reordered; a duplicate or a delay alone loses nothing in lockstep)."""
+    links = [faults.edges, *faults.per_edge.values()]
+    return bool(faults.partitions) or any(
+        link.loss > 0 or link.bursty or link.reorder > 0 for link in links)
 
 
 def spectral_radius(spec: RunSpec) -> float | None:

@@ -162,6 +162,9 @@ class AgentLoop:
                           steer_first=(lambda u: self.send_command(fix.step, u)) if realtime
                           else None)
         self.state = result.state
+        if result.missing and self.spec.method.needs_every_round:
+            # a finite-time average with a value missing is not exact: counted, and said
+            peer.counters["inexact_average_steps"] += 1
         if not realtime:
             self.send_command(fix.step, result.command)
         every = int(self.spec.output.metrics_every)

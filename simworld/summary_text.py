@@ -36,6 +36,8 @@ def figures_text(summary: dict) -> str:
         f"  centre spread {_fmt(final['center_spread'])}, radius error "
         f"{_fmt(final['radius_error'])}, estimate gap {_fmt(final.get('estimate_gap'))}, "
         f"consensus {summary.get('consensus')} ({summary.get('consensus_rounds')} rounds/step)")
+    if summary.get("consensus_fallback"):
+        lines.append(f"  note: {summary['consensus_fallback']}")
     return "\n".join(lines)
 
 
@@ -76,6 +78,10 @@ def behind_line(summary: dict) -> str:
     held = network.get("estimate_held")
     if held:
         line += f"; {held} agent-steps kept their previous estimate"
+    inexact = network.get("inexact_average_steps")
+    if inexact:
+        line += (f"; {inexact} agent-steps had a neighbour's value missing, so their "
+                 "finite-time average was not exact")
     if skipped > 0.05 or done < 0.5 * (summary.get("consensus_rounds") or 1):
         line += "; this machine does not keep up with this speed: lower --speed"
         if summary.get("consensus") == "pi":

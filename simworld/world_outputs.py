@@ -156,6 +156,7 @@ def network_summary(spec: RunSpec, state: WorldState, incomplete: int) -> dict:
         "intervals_folded": int(totals["intervals_folded"]),
         "rounds_cut": int(totals["rounds_cut"]),
         "estimate_held": int(totals["estimate_held"]),
+        "inexact_average_steps": int(totals["inexact_average_steps"]),
         "fixes_dropped": int(totals["fixes_dropped"]),
         "skipped_step_fraction": round(totals["skipped_steps"] / agent_steps, 4),
         "rounds_done_per_step": round(spec.rounds - totals["rounds_cut"] / ran, 3),

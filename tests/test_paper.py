@@ -86,3 +86,19 @@ def test_finite_time_is_exact_on_other_sizes_and_balanced_digraphs(overrides):
     summary = run(spec).summary
     assert summary["final"]["estimate_gap"] <= 1e-6, spec.graph.name
     assert summary["final"]["consensus_disagreement"] <= 1e-9
+
+
+@pytest.mark.parametrize("faults", [["faults.loss=0.1"], ["faults.reorder=0.2"],
+                                    ["faults.partitions=[{start = 1.0, end = 2.0}]"]])
+def test_finite_time_under_message_loss_falls_back_to_ratio_consensus_and_says_so(faults):
+    """A finite-time average is exact only when every message arrives; with a fault plan
+    that loses messages the run is the ratio consensus' run, and its summary says why."""
+    summary = run(load_spec("fig2", ["consensus.method=finite_time", *faults],
+                            duration=5.0)).summary
+    ratio = run(load_spec("fig2", ["consensus.method=ratio", *faults], duration=5.0)).summary
+    assert summary["consensus"] == "finite_time" and summary["consensus_rounds"] == 10
+    assert "falls back to ratio consensus" in summary["consensus_fallback"]
+    assert summary["final"] == ratio["final"]
+    clean = run(load_spec("fig2", ["consensus.method=finite_time", "faults.duplicate=0.2"],
+                          duration=2.0)).summary
+    assert clean["consensus_fallback"] is None and clean["consensus_rounds"] == 4

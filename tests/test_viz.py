@@ -493,6 +493,9 @@ def test_live_viewer_shows_a_real_distributed_run_with_centralized_metrics(live_
     from viz import entities as e
 
     rrd, summary, frames, counters = live_run
+    assert counters.get("truth", 0) > 0, (
+        f"the viewer peer saw no truth ({counters}): it subscribed after the run ended "
+        "(the world starts without waiting for it)")
     verify = subprocess.run([_rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True,
                             text=True, timeout=60)
     assert verify.returncode == 0, verify.stderr
@@ -543,7 +546,7 @@ def test_live_viewer_logs_every_truth_it_can(live_run):
 
     rrd, summary, _, counters = live_run
     rows, _, _, store, _ = _read(rrd)
-    truths = counters["truth"]
+    truths = counters.get("truth", 0)
     # the viewer followed the run from its first step: nothing was lost on the way
     assert truths == summary["steps_done"] // 2 + 1, (
         f"the viewer got {truths} of the world's {summary['steps_done'] // 2 + 1} truths "
