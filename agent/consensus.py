@@ -567,15 +567,15 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
                 "graph, which every agent computes; remove consensus.rounds"
             )
         faults = spec.faults
-        if faults.edges_active and _loses_messages(faults):
+        if _loses_messages(faults):
             # exact only when every message arrives: one lost value spoils that step's
             # average (measured on fig2, 10-50 % loss: gap 0.02-0.05 against 0.01-0.02 for
             # ratio consensus, running sums or not), so a plan that loses messages runs the
             # loss-robust method, and the run says so
             return RatioConsensus(10, fallback=(
                 "finite_time falls back to ratio consensus (10 rounds per step): the fault "
-                "plan loses consensus messages, and a finite-time average is exact only when "
-                "every message arrives"))
+                "plan loses consensus messages (or fixes), and a finite-time average is exact "
+                "only when every message arrives"))
         return FiniteTimeConsensus(finite_time_schedule(spec.graph))
     if name == "centralized":
         return CentralizedConsensus(spec.agents)
@@ -590,10 +590,11 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
 
 
 def _loses_messages(faults) -> bool:
-    """Whether a fault plan can keep a consensus message from its round (lost, cut off or
-    reordered; a duplicate or a delay alone loses nothing in lockstep)."""
+    """Whether a fault plan can keep a consensus message from its round (lost, cut off,
+    reordered, or never sent by an agent whose fix was lost; a duplicate or a delay alone
+    loses nothing in lockstep)."""
     links = [faults.edges, *faults.per_edge.values()]
-    return bool(faults.partitions) or any(
+    return bool(faults.partitions) or faults.fixes.active or any(
         link.loss > 0 or link.bursty or link.reorder > 0 for link in links)
 
 
