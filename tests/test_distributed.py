@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import threading
 import time
@@ -33,10 +34,17 @@ DURATION = 4.0
 COMPARED = ("estimates", "positions", "headings", "commands", "estimate_centralized")
 
 
-@pytest.fixture(scope="module", params=["pi", "ratio", "finite_time"])
+#: (consensus method, more settings): every method the processes run, and the note's direct
+#: flow sensor with a different GPS noise on every vehicle (the fixes carry the reading)
+RUNS = [("pi", ()), ("ratio", ()), ("finite_time", ()),
+        ("pi", ("estimator.measurement=direct",
+                "world.sigma=[0.01, 0.02, 0.01, 0.03, 0.01, 0.02]"))]
+
+
+@pytest.fixture(scope="module", params=RUNS, ids=["pi", "ratio", "finite_time", "direct"])
 def distributed_run(tmp_path_factory, request):
-    """One lockstep demo run per consensus method, with an outside peer on every key."""
-    method = request.param
+    """One lockstep demo run per case, with an outside peer on every key."""
+    method, settings = request.param
     out = tmp_path_factory.mktemp(f"distributed-{method}")
     port = free_port()
     run_id = f"test-{port}"
@@ -45,8 +53,10 @@ def distributed_run(tmp_path_factory, request):
         "demo", "--scenario", "fig2", "--agents", str(AGENTS), "--duration", str(DURATION),
         "--seed", "3", "--out", str(out / "dist"), "--listen", listen, "--quiet",
         "--set", f"runtime.run_id={run_id}", "--set", f"consensus.method={method}",
+        "--set", "output.metrics_every=1",  # every step compared
+        *[item for setting in settings for item in ("--set", setting)],
         # the launcher's default viewer (no display: it saves a recording) once is enough
-        *([] if method == "pi" else ["--rerun", "off"]),
+        *([] if method == "pi" and not settings else ["--rerun", "off"]),
     )
     inbox = Inbox(capacity=1_000_000)
     keys = Keys(f"flowswarm/{run_id}")
@@ -54,8 +64,15 @@ def distributed_run(tmp_path_factory, request):
     ready = threading.Event()
 
     def listener() -> None:
-        # start after the world listens; retry until it does
+        # open the session once the world's port accepts connections: Zenoh waits 1, 2,
+        # then 4 s before it tries a refused endpoint again, and the run could be over
         deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not stop.is_set():
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.02)
         while time.monotonic() < deadline and not stop.is_set():
             try:
                 with open_session(Endpoints(connect=(listen,))) as session:
@@ -79,7 +96,7 @@ def distributed_run(tmp_path_factory, request):
     )
     assert sim.returncode == 0, sim.stderr
     return {"out": out, "inbox": inbox, "keys": keys, "ready": ready.is_set(), "stdout": stdout,
-            "method": method}
+            "method": method, "viewer": method == "pi" and not settings}
 
 
 def test_distributed_lockstep_equals_in_process_engine(distributed_run):
@@ -104,17 +121,17 @@ def test_distributed_lockstep_equals_in_process_engine(distributed_run):
     assert network["agents_reporting"] == AGENTS
     # one log per process, and the launcher's default viewer recorded the run (no display)
     logs = sorted(p.name for p in (out / "dist").glob("*.log"))
-    viewer = ["viz.log"] if distributed_run["method"] == "pi" else []
+    viewer = ["viz.log"] if distributed_run["viewer"] else []
     assert logs == sorted(["world.log", *viewer, *[f"agent-{k}.log" for k in range(AGENTS)]])
     if viewer:
         assert (out / "dist" / "recording.rrd").stat().st_size > 10_000
 
 
 def test_outside_peer_sees_consensus_only_on_topology_edges(distributed_run):
-    if distributed_run["method"] != "pi":
+    if not distributed_run["viewer"]:
         # the key layout does not depend on the method, and the faster methods' runs can
         # end before the outside peer has subscribed
-        pytest.skip("checked on the PI run")
+        pytest.skip("checked on the first PI run")
     assert distributed_run["ready"], "the outside peer never connected"
     keys: Keys = distributed_run["keys"]
     spec = load_spec(str(distributed_run["out"] / "dist" / "run.toml"))
