@@ -123,6 +123,9 @@ def _add_world(commands) -> None:
     _add_clock_options(world)
     world.add_argument("--run-id", help="runtime.run_id (the key prefix is flowswarm/<run-id>)")
     world.add_argument("--quiet", action="store_true", help="no progress display")
+    world.add_argument("--wait-for-viewer", type=float, default=0.0, metavar="SECONDS",
+                       help="once the agents are up, wait up to SECONDS for a viewer peer "
+                       "(flowswarm viz) before the first step")
     add_endpoint_options(world)
     add_log_options(world)
     world.set_defaults(handler=_cmd_world)
@@ -158,8 +161,9 @@ def _add_viz(commands) -> None:
     viz.add_argument("--out", type=Path, default=Path("."),
                      help="directory of the default recording.rrd (default: .)")
     viz.add_argument("--focus-agent", type=int, help="agent whose estimate is shown (default 5)")
-    viz.add_argument("--max-fps", type=float, default=10.0,
-                     help="most frames logged per second of wall time (default 10)")
+    viz.add_argument("--max-fps", type=float, default=30.0,
+                     help="most frames logged per second of wall time, on average (default "
+                     "30; a lockstep run can publish its truth faster than real time)")
     add_endpoint_options(viz)
     add_log_options(viz)
     viz.set_defaults(handler=_cmd_viz)
@@ -174,9 +178,12 @@ def _add_router(commands) -> None:
 
 def _add_report(commands) -> None:
     report = commands.add_parser("report", help="PNG figures of a run or sweep directory")
-    report.add_argument("run_dir", type=Path, metavar="RUN_DIR",
-                        help="a directory written by flowswarm sim / world / sweep")
-    report.add_argument("--out", type=Path, help="where to write the PNGs (default: RUN_DIR)")
+    report.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR",
+                        help="a directory written by flowswarm sim / world / sweep; several "
+                        "run directories (one scenario, N and seed, different "
+                        "consensus.method): fig_methods.png comparing them, into --out")
+    report.add_argument("--out", type=Path, help="where to write the PNGs (default: RUN_DIR; "
+                        "required with several)")
     report.add_argument("--focus-agent", type=int,
                         help="agent of Fig. 2b (default: the run's focus agent)")
     report.set_defaults(handler=_cmd_report)
@@ -262,7 +269,7 @@ def _cmd_world(args: argparse.Namespace) -> int:
     setup_logging(args.log, args.log_level, args.log_format)
     spec = _runtime_spec(args)
     return run_world(spec, for_run(endpoints_from_args(args), spec), args.out,
-                     progress=not args.quiet)
+                     progress=not args.quiet, wait_viewer=args.wait_for_viewer)
 
 
 def _cmd_agents(args: argparse.Namespace) -> int:
@@ -310,11 +317,15 @@ def _cmd_router(args: argparse.Namespace) -> int:
 
 def _cmd_report(args: argparse.Namespace) -> int:
     # matplotlib is imported only when figures are drawn
-    from viz.report import ReportDependencyError
+    from viz.report import ReportDependencyError, report_command
     from viz.sweep_report import report_directory
 
     try:
-        written = report_directory(args.run_dir, args.out, focus_agent=args.focus_agent)
+        if len(args.run_dirs) == 1:
+            written = report_directory(args.run_dirs[0], args.out,
+                                       focus_agent=args.focus_agent)
+        else:
+            written = report_command(args.run_dirs, args.out, focus_agent=args.focus_agent)
     except ReportDependencyError as error:
         print(f"flowswarm report: error: {error}", file=sys.stderr)
         return EXIT_USAGE

@@ -119,9 +119,10 @@ def _launch_and_follow(spec: RunSpec, out: Path, run_file: Path, listen: str | N
                        host: str, viewer: Viewer | None, progress: bool, children: list[Child],
                        interrupted) -> tuple[int, str]:
     """Start the world, then the agents and the viewer once it listens; follow the run."""
+    wait = ["--wait-for-viewer", str(VIEWER_GRACE)] if viewer is not None else []
     children.append(spawn("world", flowswarm_argv(
         "world", "--scenario", str(run_file), "--out", str(out),
-        "--listen", listen or f"tcp/{host}:0", "--quiet"), out / "world.log"))
+        "--listen", listen or f"tcp/{host}:0", "--quiet", *wait), out / "world.log"))
     try:
         listen = listen or _world_endpoint(children[0], out, host, interrupted)
     except RuntimeError as error:

@@ -124,6 +124,17 @@ def wait_for_agents(peer: WorldPeer, spec: RunSpec, interrupted: threading.Event
     raise RunAbortedError("; ".join(parts))
 
 
+def wait_for_viewer(peer: WorldPeer, timeout: float, interrupted: threading.Event) -> bool:
+    """Until a viewer peer (``flowswarm viz``) holds its token, at most ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not interrupted.is_set():
+        if _tokens(peer.session, peer.keys.alive_role("viz")):
+            return True
+        time.sleep(0.1)
+    log.warning("no viewer after %.0f s; running without it", timeout)
+    return False
+
+
 def _tokens(session, pattern: str) -> list[str]:
     return [str(r.ok.key_expr) for r in session.liveliness().get(pattern, timeout=2.0)
             if r.ok is not None]
@@ -219,7 +230,8 @@ def _where(session, endpoints: Endpoints) -> str:
     return f"listening on {', '.join(listening_on(session, mode)) or '(no listener)'}"
 
 
-def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = True) -> int:
+def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = True,
+              wait_viewer: float = 0.0) -> int:
     """Run the world until the last step, then write the outputs; returns an exit status."""
     flow = build_flow(spec)  # refuse a flow the vehicles cannot fly in before anything
     note = prepare_run_dir(out, spec.runtime.run_id)
@@ -245,6 +257,8 @@ def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = T
         write_atomically(out / ENDPOINTS_FILE, json.dumps(listening_on(session)) + "\n")
         try:
             wait_for_agents(peer, spec, interrupted)
+            if wait_viewer > 0:
+                wait_for_viewer(peer, wait_viewer, interrupted)
             log.info("all %d agents are up; running %d steps (%s)", spec.agents, spec.steps,
                      spec.runtime.clock)
             state.start()

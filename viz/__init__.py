@@ -6,5 +6,7 @@
 - :mod:`viz.sinks`     where a recording goes: save, serve, connect, spawn, off
 - :mod:`viz.node`      ``flowswarm viz``: a subscribe-only Zenoh peer
 - :mod:`viz.report`    ``flowswarm report``: PNG figures (needs the ``report`` extra)
-- :mod:`viz.cli`       the subcommands and the engine observer
+- :mod:`viz.engine_view` Rerun logging of in-process runs (``flowswarm sim --rerun``)
+- :mod:`viz.modes`   the ``--rerun`` option, checked without importing Rerun
+- :mod:`viz.sweep_report` ``flowswarm report`` of a sweep directory
 """

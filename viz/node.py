@@ -90,6 +90,10 @@ class LiveRun:
         else:
             self.stop_reason = message.reason or "stop"
 
+    def is_truth(self, key: str) -> bool:
+        parsed = self.keys.parse(key)
+        return parsed is not None and parsed[0] == "truth"
+
     def frame(self, final: bool = False) -> Frame | None:
         """The newest true state with the newest estimates; ``None`` before any truth.
 
@@ -158,6 +162,10 @@ class _Follow:
                             for key in (keys.truth, keys.control, keys.all_states)]
         self.subscribers.append(session.liveliness().declare_subscriber(
             keys.alive_role("world"), self._on_world, history=True))
+        # declared after the subscribers: a world that sees it gets them too
+        # (flowswarm world --wait-for-viewer waits for it before its first step)
+        self.subscribers.append(session.liveliness().declare_token(
+            keys.alive("viz", 0, int(time.time()) & 0xFFFFFFFF)))
 
     def _on_world(self, sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -169,7 +177,7 @@ class _Follow:
 
 
 def run_viz(spec: RunSpec, endpoints: Endpoints, sink_mode: str, sink_target: str | None,
-            focus_agent: int, *, max_fps: float = 10.0, linger: float = 0.5,
+            focus_agent: int, *, max_fps: float = 30.0, linger: float = 0.5,
             stop: threading.Event | None = None) -> int:
     """Follow the run of ``spec`` over Zenoh and log it to Rerun until it stops.
 
@@ -194,12 +202,24 @@ def run_viz(spec: RunSpec, endpoints: Endpoints, sink_mode: str, sink_target: st
             follow = _Follow(session, keys, inbox)
             log.info("viz following %s (%d agents) -> rerun %s", keys.prefix, live.agents,
                      sink_mode)
-            started = last = time.monotonic()
+            started = tick = time.monotonic()
             stop_at, hinted = None, False
+            # a token bucket: at most max_fps frames per wall second on average, in bursts
+            # of up to max_fps / 2, so that truths arriving unevenly are all logged
+            burst = max(2.0, max_fps / 2.0)
+            budget = burst
             while not stop.is_set():
                 for key, payload in inbox.take(0.05):
+                    if (logger is not None and live.fresh and budget >= 1.0
+                            and live.is_truth(key)):
+                        # a newer truth is about to replace one not logged yet: log it first
+                        budget -= 1.0
+                        logger.log(live.frame())
+                        logged += 1
                     live.handle(key, payload)
                 now = time.monotonic()
+                budget = min(burst, budget + (now - tick) * max_fps)
+                tick = now
                 if not hinted and live.truth is None and now - started > 10.0:
                     hinted = True
                     log.warning("viz: nothing on %s after 10 s; check --run-id and --connect",
@@ -211,8 +231,8 @@ def run_viz(spec: RunSpec, endpoints: Endpoints, sink_mode: str, sink_target: st
                     stop_at = now + linger
                 if stop_at is not None and now >= stop_at:
                     break
-                if live.fresh and now - last >= 1.0 / max_fps and logger is not None:
-                    last = now
+                if live.fresh and budget >= 1.0 and logger is not None:
+                    budget -= 1.0
                     frame = live.frame()
                     if frame is not None:
                         logger.log(frame)
