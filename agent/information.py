@@ -19,7 +19,7 @@ none), so the in-process engine and one agent process run the same code.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 from scipy.linalg import lapack
@@ -194,22 +194,27 @@ class CentralizedFilter:
     ``I <- I + sum_k C_k``, ``i <- i + sum_k y_k``, ``ahat = I^{-1} i``: the accuracy
     limit the decentralized estimates are judged against (it attains the
     Cramer-Rao bound of this linear-Gaussian model). Pure: :meth:`update`
-    returns a new filter.
+    returns a new filter; its :attr:`estimate` is solved when first read (the
+    engine reads it only where it records metrics).
     """
 
     layout: ChannelLayout
     information: np.ndarray
     vector: np.ndarray
-    estimate: np.ndarray
 
     @classmethod
     def start(cls, layout: ChannelLayout, prior_information: float) -> CentralizedFilter:
         information, vector = prior(layout.size, prior_information)
-        return cls(layout, information, vector, np.zeros(layout.size, dtype=complex))
+        return cls(layout, information, vector)
+
+    @cached_property
+    def estimate(self) -> np.ndarray:
+        """``ahat = I^{-1} i`` (complex, shape ``(l,)``)."""
+        return solve(self.information, self.vector)
 
     def update(self, inputs: np.ndarray) -> CentralizedFilter:
         """Add the filter channels of every agent's input (``(A, d)`` or more channels)."""
         matrix, vector = split_channels(inputs[:, : self.layout.channels].sum(axis=0),
                                         self.layout)
         information, vector = accumulate(self.information, self.vector, matrix, vector)
-        return CentralizedFilter(self.layout, information, vector, solve(information, vector))
+        return CentralizedFilter(self.layout, information, vector)

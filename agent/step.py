@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -345,8 +346,8 @@ def finish_step(
         mean_information, mean_vector = information.split_channels(
             average[:, : layout.channels], layout)
         if method.cumulative:
-            base_matrix, base_vector = information.prior(
-                spec.basis.size, spec.prior_information, (state.count,))
+            base_matrix, base_vector = _prior(spec.basis.size, spec.prior_information,
+                                              state.count)
         else:
             base_matrix, base_vector = state.information, state.vector
         agents = float(spec.agents)
@@ -360,6 +361,14 @@ def finish_step(
     if not steer:  # the command went out before the rounds (``run_step``'s steer_first)
         return state, None
     return state, _command(spec, state, average, neighbour_centre_sum, in_degree)
+
+
+@lru_cache(maxsize=8)
+def _prior(size: int, value: float, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The prior of ``count`` agents, made once (read-only: every use makes new arrays)."""
+    matrix, vector = information.prior(size, value, (count,))
+    matrix.flags.writeable = vector.flags.writeable = False
+    return matrix, vector
 
 
 def _command(spec: RunSpec, state: AgentState, average: np.ndarray,

@@ -99,7 +99,8 @@ def step_vehicles(
     )
     half = 0.5 * dt
     e_half = heading_displacement(theta, u, half)
-    e_full = heading_displacement(theta, u, dt)
+    # the second half-step turns the first one by u dt / 2: E(dt) = E(dt/2) (1 + e^{i u dt/2})
+    e_full = e_half * (1.0 + np.exp(1j * (u * half)))
     k1 = flow.velocity(r)
     k2 = flow.velocity(r + e_half + half * k1)
     k3 = flow.velocity(r + e_half + half * k2)

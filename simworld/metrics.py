@@ -20,6 +20,7 @@ and the centralized counterparts of the estimation metrics.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -61,7 +62,9 @@ def combine(coefficients: np.ndarray, basis_rows: np.ndarray) -> np.ndarray:
 
 def rms(values: np.ndarray, axis: int = -1) -> np.ndarray:
     """Root mean square of ``|values|`` along ``axis``."""
-    return np.sqrt(np.mean(np.abs(values) ** 2, axis=axis))
+    if np.iscomplexobj(values):  # |z|^2 without the square root and square of abs
+        return np.sqrt(np.mean(values.real ** 2 + values.imag ** 2, axis=axis))
+    return np.sqrt(np.mean(values ** 2, axis=axis))
 
 
 @dataclass(frozen=True)
@@ -87,7 +90,7 @@ class FlowGrid:
     def flow_rmse(self, coefficients: np.ndarray) -> np.ndarray:
         return rms(self.estimate(coefficients) - self.truth)
 
-    @property
+    @cached_property
     def zero_rmse(self) -> float:
         """RMS of ``|f|`` on the grid: the error of the estimate "no flow"."""
         return float(rms(self.truth))
