@@ -26,6 +26,7 @@ from typing import Protocol
 
 import numpy as np
 
+from agent.consensus import sum_in_slot_order
 from agent.faults import EDGE, FaultPlan, LinkSet
 from topologies.graph import Digraph
 
@@ -88,14 +89,17 @@ class Received:
 class Exchange(Protocol):
     """One round of messages: send ``outgoing``, return what the in-neighbours sent.
 
-    ``None`` means the round could not be held in time (a realtime agent out
-    of its share of the tick); the driver then stops the step's rounds there.
+    :meth:`round_allowed` says, before the round, whether it can still be held
+    (a realtime agent out of its share of the tick cannot); the driver then
+    stops the step's rounds there.
     """
 
     in_degree: np.ndarray
     out_degree: np.ndarray
 
-    def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received | None: ...
+    def round_allowed(self, step: int, rnd: int) -> bool: ...
+    def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received: ...
+    def newest_centre_sum(self, own: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass
@@ -241,6 +245,13 @@ class InMemoryExchange:
         self.memory = NeighbourMemory(self.valid)
         self.sending = np.ones(n, dtype=bool)  # agents that take part in this step
         self.delivered = 0
+
+    def round_allowed(self, step: int, rnd: int) -> bool:
+        return True  # the engine holds every round
+
+    def newest_centre_sum(self, own: np.ndarray) -> np.ndarray:
+        centres = self.memory.newest_centres(own) if self.lossy else self.gather(own)
+        return sum_in_slot_order(centres[..., None])[..., 0]
 
     def gather(self, values: np.ndarray) -> np.ndarray:
         """Each agent's in-neighbour values in slot order (zeros in padding slots)."""

@@ -281,9 +281,9 @@ def run_step(
 ) -> StepResult:
     """The whole of Table 1 for the agents of ``state``: measure, ``p`` rounds, steer.
 
-    The exchange may end the rounds early (``None``: a realtime agent out of
-    time); a method that needs every round (finite time) then keeps its
-    previous estimate for this step.
+    The exchange may end the rounds early (:meth:`Exchange.round_allowed`: a
+    realtime agent out of time); a method that needs every round (finite time)
+    then keeps its previous estimate for this step.
 
     ``steer_first``: a realtime agent's order. The command is computed as soon as
     the fix is in, from the estimate it has and its neighbours' newest centres
@@ -301,11 +301,13 @@ def run_step(
         steer_first(early)
     consensus, centre_sum, done, missing = state.consensus, None, 0, 0
     for rnd in range(method.rounds):
+        # asked before the method gives anything away: a round given but never held would
+        # create mass (ratio consensus' running sums)
+        if not exchange.round_allowed(step, rnd):
+            break
         consensus, values = method.send(consensus, rnd, exchange.out_degree)
         received = exchange.exchange(step, rnd, Outgoing(
             values, method.stand_in(consensus, rnd), state.centre, method.memory_key(rnd)))
-        if received is None:
-            break
         if rnd == 0:
             centre_sum = sum_in_slot_order(received.values["centre"][..., None])[..., 0]
         consensus = method.take(consensus, rnd, received)

@@ -108,11 +108,15 @@ class ZenohExchange:
         for key in [key for key in self.buffer if key[0] < oldest]:
             self.counters["unused_skipped_step"] += len(self.buffer.pop(key))
 
-    def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received | None:
-        now = time.monotonic()
-        if rnd > 0 and now >= self.started + self.share:
+    def round_allowed(self, step: int, rnd: int) -> bool:
+        """Round 0 always runs (it brings the centres); no later one starts past the share."""
+        if rnd > 0 and time.monotonic() >= self.started + self.share:
             self.counters["rounds_cut"] += self.rounds - rnd
-            return None
+            return False
+        return True
+
+    def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received:
+        now = time.monotonic()
         self._send(step, rnd, outgoing)
         slot_end = self.started + (rnd + 1) / self.rounds * self.share
         deadline = min(now + self.round_timeout, max(slot_end, now))

@@ -244,8 +244,28 @@ class CutExchange:
         self.in_degree, self.out_degree = inner.in_degree, inner.out_degree
         self.index = inner.index
 
+    def round_allowed(self, step, rnd):
+        return rnd < self.keep
+
     def exchange(self, step, rnd, outgoing):
-        return None if rnd >= self.keep else self.inner.exchange(step, rnd, outgoing)
+        assert rnd < self.keep, "a round was held after the exchange said it could not be"
+        return self.inner.exchange(step, rnd, outgoing)
+
+    def newest_centre_sum(self, own):
+        return self.inner.newest_centre_sum(own)
+
+
+def test_ratio_consensus_cut_short_creates_no_mass() -> None:
+    """A realtime agent out of time stops before a round, never between giving its share
+    and sending it: a share given but never sent would be mass created from nothing (it
+    once made a 12-agent ratio run at speed 10 fly apart: spread 14.6, estimate gap 70).
+    Every step of this swarm is cut after 3 of its 10 rounds; the weight it holds stays N."""
+    spec = load_spec("fig2", [*EVERY_STEP, "consensus.method=ratio"], duration=1.0)
+    cut = CutExchange(exchange_of(spec), keep=3)
+    for _, _, result, _ in drive(spec, 8, exchange=cut):
+        assert result.rounds == 3
+        # every share sent in a round was taken in that round: nothing is in flight
+        assert result.state.consensus.z.sum() == pytest.approx(spec.agents, rel=1e-12)
 
 
 def test_a_method_that_needs_every_round_keeps_its_estimate_when_cut_short() -> None:
