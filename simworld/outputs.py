@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,9 @@ def write_summary(directory: Path, summary: dict) -> Path:
     """Write ``summary.json`` (strict JSON: no NaN) and return its path."""
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / "summary.json"
-    path.write_text(json.dumps(_clean(summary), indent=2, allow_nan=False) + "\n")
+    temporary = directory / "summary.json.tmp"  # readers never see half a file
+    temporary.write_text(json.dumps(_clean(summary), indent=2, allow_nan=False) + "\n")
+    os.replace(temporary, path)
     return path
 
 

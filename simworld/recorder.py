@@ -106,6 +106,16 @@ class Recorder:
         self.maps.append((t, self.grid.percent_error(estimates[focus]),
                           self.grid.percent_error(centralized)))
 
+    def copy(self) -> Recorder:
+        """A copy whose lists no longer grow (for writing on another thread); the arrays in
+        them are never changed after they are recorded, so they are shared."""
+        copied = object.__new__(Recorder)
+        copied.__dict__.update(self.__dict__)
+        copied.rows = {name: list(values) for name, values in self.rows.items()}
+        copied.states = {name: list(values) for name, values in self.states.items()}
+        copied.maps = list(self.maps)
+        return copied
+
     def series(self) -> dict[str, np.ndarray]:
         out = {name: _stack(values) for name, values in self.rows.items()}
         out.update({name: _stack(values) for name, values in self.states.items()})

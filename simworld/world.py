@@ -199,6 +199,12 @@ class WorldLoop:
         spec, state, peer = self.spec, self.state, self.peer.peer
         if spec.runtime.clock == "realtime":
             self.next_tick += spec.tick
+            now = time.monotonic()
+            if self.next_tick < now - 2 * spec.tick:
+                # far behind (the machine was busy): tick on from now rather than catch up
+                # in a burst of steps nobody could answer in time
+                peer.counters["world_late_ticks"] += 1
+                self.next_tick = now
             peer.pump(self.next_tick, lambda: False)
             peer.counters["late"] += int(np.sum(state.command_step < step))
             return

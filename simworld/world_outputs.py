@@ -12,6 +12,7 @@ the last write is complete, or says which step the run reached.
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -59,6 +60,7 @@ class Outputs:
         self.estimates = np.zeros((n, size), dtype=complex)
         self.averages = np.zeros((n, channels))
         self.last_write = time.monotonic()
+        self._writer: threading.Thread | None = None
 
     def snapshot(self, step: int, truth: Truth, centralized: CentralizedFilter,
                  targets: np.ndarray, commands: np.ndarray) -> None:
@@ -73,9 +75,13 @@ class Outputs:
         if step in self.snapshots:
             self.snapshots[step].commands = commands.copy()
 
-    def settle(self, state: WorldState, final: bool) -> None:
-        """Record every snapshot, in order, whose agent states are in or no longer awaited."""
-        for step in sorted(s for s in self.snapshots if s > self.recorded):
+    def settle(self, state: WorldState, final: bool, limit: int | None = None) -> None:
+        """Record every snapshot, in order, whose agent states are in or no longer awaited
+        (at most ``limit`` of them: the realtime world records a few a step, never a burst
+        that would hold up its tick)."""
+        for count, step in enumerate(sorted(s for s in self.snapshots if s > self.recorded)):
+            if limit is not None and count >= limit:
+                return
             states = state.states.get(step, {})
             stale = step < state.current_step - SETTLE_STEPS * int(self.spec.output.metrics_every)
             if len(states) < self.spec.agents and not (final or stale):
@@ -100,21 +106,32 @@ class Outputs:
             self.recorded = step
 
     def write_partial_if_due(self, state: WorldState) -> None:
-        if time.monotonic() - self.last_write < PARTIAL_EVERY:
+        """Record what is settled (a little every step) and, every :data:`PARTIAL_EVERY` s,
+        write it out on a thread of its own, so that the world's tick is not held up."""
+        self.settle(state, final=False, limit=2)
+        if time.monotonic() - self.last_write < PARTIAL_EVERY or self.recorded < 0:
             return
+        if self._writer is not None and self._writer.is_alive():
+            return  # the last one is still writing
         self.last_write = time.monotonic()
-        self.settle(state, final=False)
-        if self.recorded >= 0:
-            self._write(state, 0.0, complete=False, compress=False)
+        summary = self._summary(state, 0.0, complete=False)
+        recorder = self.recorder.copy()  # stacked into arrays on the writer's thread
+        self._writer = threading.Thread(
+            target=lambda: self._write_files(summary, recorder.series(), compress=False),
+            daemon=True)
+        self._writer.start()
 
     def write(self, state: WorldState, elapsed: float, complete: bool) -> int:
         """Settle everything and write the outputs; returns the last step recorded."""
+        if self._writer is not None:
+            self._writer.join()
         self.settle(state, final=True)
         if self.recorded >= 0:
-            self._write(state, elapsed, complete=complete, compress=True)
+            self._write_files(self._summary(state, elapsed, complete), self.recorder.series(),
+                              compress=True)
         return self.recorded
 
-    def _write(self, state: WorldState, elapsed: float, complete: bool, compress: bool) -> None:
+    def _summary(self, state: WorldState, elapsed: float, complete: bool) -> dict:
         summary = build_summary(
             self.spec, self.recorder, elapsed, mode="distributed", complete=complete,
             clock=self.spec.runtime.clock, solve_failures=None,
@@ -122,8 +139,10 @@ class Outputs:
         )
         if not complete:
             summary["reached_step"] = self.recorded
+        return summary
+
+    def _write_files(self, summary: dict, series: dict, compress: bool) -> None:
         write_summary(self.out, summary)
-        series = self.recorder.series()
         if compress:
             write_timeseries(self.out, series)
         else:
@@ -156,6 +175,7 @@ def network_summary(spec: RunSpec, state: WorldState, incomplete: int) -> dict:
         "intervals_folded": int(totals["intervals_folded"]),
         "rounds_cut": int(totals["rounds_cut"]),
         "estimate_held": int(totals["estimate_held"]),
+        "world_late_ticks": int(world["world_late_ticks"]),
         "inexact_average_steps": int(totals["inexact_average_steps"]),
         "fixes_dropped": int(totals["fixes_dropped"]),
         "skipped_step_fraction": round(totals["skipped_steps"] / agent_steps, 4),

@@ -212,6 +212,8 @@ def test_an_interrupted_demo_keeps_what_it_measured_marked_incomplete(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is False and summary["reached_step"] > 10
     series = np.load(out / "timeseries.npz")
-    assert len(series["t"]) == summary["reached_step"] + 1
+    every = json.loads((out / "summary.json").read_text())["config"]["output"]["metrics_every"]
+    assert len(series["t"]) == summary["reached_step"] // every + 1
+    assert series["t"][-1] == pytest.approx(summary["reached_step"] * 0.1)
     assert np.all(np.isfinite(series["estimates"]))
     assert wait_gone(pids, 10) == []
