@@ -130,7 +130,8 @@ def _launch_and_follow(spec: RunSpec, out: Path, run_file: Path, listen: str | N
     for k in range(spec.agents):
         children.append(spawn(f"agent {k}", flowswarm_argv(
             "agent", "--id", str(k), "--scenario", str(run_file),
-            "--listen", f"tcp/{host}:0", "--connect", listen), out / f"agent-{k}.log"))
+            "--listen", f"tcp/{host}:0", "--connect", listen), out / f"agent-{k}.log",
+            role="agent"))
     if viewer is not None:
         children.append(_start_viewer(viewer, run_file, out, host, listen))
     status, reason = _follow(spec, children, listen, progress, interrupted)
@@ -162,7 +163,7 @@ def _world_endpoint(world: Child, out: Path, host: str, interrupted) -> str:
 def _start_viewer(viewer: Viewer, run_file: Path, out: Path, host: str, listen: str) -> Child:
     child = spawn("viz", flowswarm_argv(
         "viz", "--scenario", str(run_file), "--out", str(out), "--listen", f"tcp/{host}:0",
-        "--connect", listen, *viewer.arguments), out / "viz.log", background=True)
+        "--connect", listen, *viewer.arguments), out / "viz.log", role="viewer")
     print(f"flowswarm demo: Rerun viewer peer started ({viewer.where}); its log is "
           f"{out / 'viz.log'} (it runs at the lowest CPU priority and drops frames rather "
           "than slow the swarm)", file=sys.stderr)
@@ -284,6 +285,7 @@ def run_agents(ids: list[int], arguments: list[str], log_dir: Path) -> int:
     its log. Returns 0 when every agent ended because the world said stop.
     """
     log_dir.mkdir(parents=True, exist_ok=True)
+    # agents of their own host: nothing to yield to, they keep the launcher's priority
     children = [spawn(f"agent {k}", flowswarm_argv("agent", "--id", str(k), *arguments),
                       log_dir / f"agent-{k}.log") for k in ids]
     print(f"flowswarm agents: started agents {ids} (logs in {log_dir})", file=sys.stderr)

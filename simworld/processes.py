@@ -31,9 +31,19 @@ def die_with_parent() -> None:
         pass
 
 
-def _lowest_priority_dying_with_parent() -> None:  # the viewer: the swarm comes first
-    die_with_parent()
-    os.nice(19)
+#: Niceness of the launchers' children: the world is the simulation's clock and keeps the
+#: launcher's priority; the agents, when they share its machine, yield to it a little (a
+#: world starved of CPU ticks late and every agent's command with it); the viewer yields
+#: to everyone.
+NICENESS = {"world": 0, "agent": 2, "viewer": 19}
+
+
+def _dying_with_parent_at(niceness: int):
+    def prepare() -> None:  # runs in the child between fork and exec
+        die_with_parent()
+        if niceness:
+            os.nice(niceness)
+    return prepare
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -63,7 +73,7 @@ class Child:
     process: subprocess.Popen
     log: Path
     argv: list[str]
-    background: bool = False
+    role: str = "world"
     crashed: bool = False  # killed on purpose by a fault plan
 
     def tail(self, lines: int = 3) -> str:
@@ -71,20 +81,21 @@ class Child:
 
     def restart(self) -> Child:
         """The same command again, appending to the same log (one run, one log)."""
-        return spawn(self.name, self.argv, self.log, self.background, append=True)
+        return spawn(self.name, self.argv, self.log, self.role, append=True)
 
 
-def spawn(name: str, argv: list[str], log: Path, background: bool = False,
+def spawn(name: str, argv: list[str], log: Path, role: str = "world",
           append: bool = False) -> Child:
-    """Start a child with its output in ``log`` (a fresh file unless ``append``)."""
+    """Start a child with its output in ``log`` (a fresh file unless ``append``), at the
+    niceness of its ``role`` (:data:`NICENESS`)."""
     handle = open(log, "ab" if append else "wb")  # noqa: SIM115 - the child owns it
     process = subprocess.Popen(
         argv, stdin=subprocess.DEVNULL, stdout=handle, stderr=subprocess.STDOUT,
-        preexec_fn=_lowest_priority_dying_with_parent if background else die_with_parent,
+        preexec_fn=_dying_with_parent_at(NICENESS[role]),
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     handle.close()
-    return Child(name, process, log, argv, background)
+    return Child(name, process, log, argv, role)
 
 
 def exits_within(process: subprocess.Popen, seconds: float) -> bool:
