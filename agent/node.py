@@ -38,6 +38,9 @@ log = logging.getLogger("flowswarm.agent")
 
 #: Fixes kept for the next step (a realtime agent folds in those it skipped).
 MAX_PENDING_FIXES = 1000
+#: Most steps a realtime agent predicts its vehicle ahead (agent.prediction): further on,
+#: the command it assumes held is less and less what the world applied.
+MAX_LEAD = 3
 #: Exit statuses: the world said stop / bad input / could not join / world lost / signal.
 EXIT_DONE, EXIT_USAGE, EXIT_JOIN, EXIT_WORLD_LOST, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
@@ -118,6 +121,7 @@ class AgentLoop:
         self.commands = LinkSet(spec.faults, COMMAND, [(agent_id, -1)])
         self.state = initial_state(spec, np.array([agent_id]), len(self.exchange.in_neighbours))
         self.interrupted = threading.Event()
+        self.held: np.ndarray | None = None
 
     def run(self) -> int:
         """Step until the world says stop; returns the exit status."""
@@ -158,9 +162,13 @@ class AgentLoop:
         self.exchange.begin(fix.step, fix.no_fix, started)
         # realtime: the command goes out as soon as the fix is in (run_step's steer_first)
         realtime = self.spec.runtime.clock == "realtime"
+        # ticks the world is ahead of this fix: the command takes effect that much later
+        lead = int((time.monotonic() - started) / self.spec.tick) if realtime else 0
+        if lead:
+            peer.counters["steps_predicted"] += lead
         result = run_step(self.spec, self.state, fix.step, as_fix(fix), self.exchange, extra,
                           steer_first=(lambda u: self.send_command(fix.step, u)) if realtime
-                          else None)
+                          else None, lead=min(lead, MAX_LEAD), held=self.held)
         self.state = result.state
         if result.missing and self.spec.method.needs_every_round:
             # a finite-time average with a value missing is not exact: counted, and said
@@ -173,6 +181,7 @@ class AgentLoop:
 
     def send_command(self, step: int, command: np.ndarray) -> None:
         peer = self.joined.peer
+        self.held = np.array(command, dtype=float)  # what the world will hold until the next
         peer.counters["sent"] += peer.outbox.send(
             self.joined.command_publisher,
             CommandMessage(self.agent_id, step, float(command[0])).encode(),

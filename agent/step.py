@@ -37,6 +37,7 @@ from agent.errors import ShapeError
 from agent.evolve import evolve
 from agent.exchange import Exchange, Outgoing
 from agent.measurement import flow_measurement, measurement_variance
+from agent.prediction import predict_motion
 from agent.spec import RunSpec
 
 
@@ -278,6 +279,8 @@ def run_step(
     exchange: Exchange,
     extra: np.ndarray | None = None,
     steer_first: Callable[[np.ndarray], None] | None = None,
+    lead: int = 0,
+    held: np.ndarray | None = None,
 ) -> StepResult:
     """The whole of Table 1 for the agents of ``state``: measure, ``p`` rounds, steer.
 
@@ -290,13 +293,17 @@ def run_step(
     (:meth:`agent.zenoh_exchange.ZenohExchange.newest_centre_sum`), and handed to
     ``steer_first`` before the rounds begin; the rounds then update the estimate
     for the next step. The command is never held up by a slow round, and an
-    agent that falls behind still steers on its last good estimate.
+    agent that falls behind still steers on its last good estimate. ``lead`` > 0
+    (an agent ``lead`` ticks behind the world) steers from where the vehicle will be
+    when the command takes effect, the command ``held`` until then
+    (:mod:`agent.prediction`).
     """
     method: ConsensusMethod = spec.method
     state = begin_step(spec, state, step, fix, extra)
     early = None
     if steer_first is not None:
-        early = _command(spec, state, method.average(state.consensus),
+        ahead = _ahead(spec, state, lead, held)
+        early = _command(spec, ahead, method.average(state.consensus),
                          exchange.newest_centre_sum(state.centre), exchange.in_degree)
         steer_first(early)
     consensus, centre_sum, done, missing = state.consensus, None, 0, 0
@@ -363,6 +370,19 @@ def finish_step(
     if not steer:  # the command went out before the rounds (``run_step``'s steer_first)
         return state, None
     return state, _command(spec, state, average, neighbour_centre_sum, in_degree)
+
+
+def _ahead(spec: RunSpec, state: AgentState, lead: int,
+           held: np.ndarray | None) -> AgentState:
+    """The state as it will be ``lead`` steps on with ``held`` commands (its centre too)."""
+    if lead <= 0 or held is None:
+        return state
+    position, heading = predict_motion(
+        state.position, state.heading, held, lambda r: _flow_only(spec, state.estimate, r),
+        spec.dt, lead)
+    _, course_unit = steering.course(heading, _flow_only(spec, state.estimate, position))
+    return evolve(state, position=position, heading=heading,
+                  centre=steering.circle_centre(position, course_unit, spec.omega0))
 
 
 @lru_cache(maxsize=8)

@@ -28,7 +28,7 @@ def run(r, theta, u, dt, steps, flow):
 def test_zero_flow_circle(omega0: float) -> None:
     r0 = np.array([5 + 5j, 2 + 1j, 7 + 3j])
     th0 = np.array([0.0, 1.0, 4.0])
-    # centre c = r + (i / omega0) e^{i theta} (docs/method.md, section 3, gamma = theta in zero flow)
+    # centre c = r + (i / omega0) e^{i theta}; gamma = theta in zero flow (docs/method.md, 3)
     centre = r0 + 1j / omega0 * np.exp(1j * th0)
     r, theta = r0, th0
     for _ in range(100):

@@ -1,4 +1,4 @@
-"""Tests for agent.steering: circular-formation control in a known flow (docs/method.md, section 3)."""
+"""Tests for agent.steering: circular formation in a known flow (docs/method.md, section 3)."""
 
 from __future__ import annotations
 
