@@ -43,13 +43,20 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def add_log_options(parser: argparse.ArgumentParser) -> None:
-    """``--log --log-level --log-format``."""
-    parser.add_argument("--log", type=Path, help="log file (default: standard error)")
+def add_log_options(parser: argparse.ArgumentParser, file: bool = True) -> None:
+    """``--log --log-level --log-format`` (``--log`` only where ``file``: a launcher gives
+    each of its processes a log file of its own)."""
+    if file:
+        parser.add_argument("--log", type=Path, help="log file (default: standard error)")
     parser.add_argument("--log-level", default="info",
                         choices=["debug", "info", "warning", "error"], help="default: info")
     parser.add_argument("--log-format", default="text", choices=["text", "json"],
                         help="text lines, or one JSON object a line")
+
+
+def log_arguments(args: argparse.Namespace) -> list[str]:
+    """``--log-level`` and ``--log-format`` as given, to hand on to child processes."""
+    return ["--log-level", args.log_level, "--log-format", args.log_format]
 
 
 class JsonFormatter(logging.Formatter):

@@ -156,6 +156,8 @@ class AgentLoop:
         fix, skipped = self.intake.take()
         if first:
             self.note_first(fix)
+        else:
+            self.publish_skipped_states(fix.step)
         extra = folded_information(self.spec, self.state, skipped)
         if extra is not None:
             peer.counters["intervals_folded"] += len(skipped)
@@ -200,7 +202,17 @@ class AgentLoop:
             log.info("agent %d joins the run at step %d (it missed the first fixes)",
                      self.agent_id, fix.step)
 
-    def publish_state(self, final: bool) -> None:
+    def publish_skipped_states(self, step: int) -> None:
+        """The estimate held through the recorded steps this agent did not run (its fix
+        lost, or skipped to catch up), stamped with those steps: what the engine records
+        for an agent that sat a step out."""
+        every = int(self.spec.output.metrics_every)
+        last = int(self.state.step[0])
+        for skipped in range(last + 1, step):
+            if skipped % every == 0:
+                self.publish_state(final=False, step=skipped)
+
+    def publish_state(self, final: bool, step: int | None = None) -> None:
         peer, state = self.joined.peer, self.state
         peer.counters["sent"] += 1  # before the counters go out: the state counts itself
         peer.counters["dropped"] = peer.inbox.overflow
@@ -210,7 +222,8 @@ class AgentLoop:
             injected.update(links.counts)
         average = self.spec.method.average(state.consensus)[0, : self.spec.layout.channels]
         self.joined.state_publisher.put(StateMessage(
-            self.agent_id, max(int(state.step[0]), 0), state.estimate[0],
+            self.agent_id, max(int(state.step[0]), 0) if step is None else step,
+            state.estimate[0],
             complex(state.centre[0]), average, {**peer.counters, **injected}, final,
         ).encode())
 

@@ -31,6 +31,7 @@ from agent.cli import (
     add_agent_arguments,
     add_log_options,
     add_run_options,
+    log_arguments,
     run_agent_command,
     setup_logging,
     spec_from_args,
@@ -113,6 +114,7 @@ def _add_demo(commands) -> None:
                       help="shortcut for --set faults.delay=SECONDS (realtime only)")
     _add_rerun_option(demo, "spawn where a display exists, else save OUT/recording.rrd")
     demo.add_argument("--quiet", action="store_true", help="no progress display")
+    add_log_options(demo, file=False)
     demo.set_defaults(handler=_cmd_demo)
 
 
@@ -146,6 +148,7 @@ def _add_agents(commands) -> None:
                         help="every agent takes the run description from the world")
     agents.add_argument("--log-dir", type=Path, default=Path("agent-logs"),
                         help="one log per agent here (default: agent-logs)")
+    add_log_options(agents, file=False)
     add_endpoint_options(agents)
     agents.set_defaults(handler=_cmd_agents)
 
@@ -262,7 +265,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             where = viewer_url(target) or f"see {args.out / 'viz.log'} for the URL"
         viewer = Viewer(("--rerun", mode, *([target] if target else [])), mode == "save",
                         f"{mode}: {where}")
-    return run_demo(spec, args.out, listen=listen, progress=not args.quiet, viewer=viewer)
+    return run_demo(spec, args.out, listen=listen, progress=not args.quiet, viewer=viewer,
+                    log_options=log_arguments(args))
 
 
 def _cmd_world(args: argparse.Namespace) -> int:
@@ -288,7 +292,8 @@ def _cmd_agents(args: argparse.Namespace) -> int:
             *[item for value in listen for item in ("--listen", value)],
             *[item for value in args.connect for item in ("--connect", value)],
             *(["--zenoh-config", str(args.zenoh_config)] if args.zenoh_config else []),
-            *(["--multicast-scouting"] if args.multicast_scouting else [])]
+            *(["--multicast-scouting"] if args.multicast_scouting else []),
+            *log_arguments(args)]
     scenario = [] if args.run_from_world else ["--scenario", args.scenario]
     return run_agents(ids, [*scenario, *tail], args.log_dir)
 

@@ -18,6 +18,7 @@ import json
 import signal
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,8 +81,12 @@ class _Signals:
 
 
 def run_demo(spec: RunSpec, out: Path, listen: str | None = None, progress: bool = True,
-             report: bool = True, viewer: Viewer | None = None) -> int:
-    """Launch world + agents (+ the viewer peer), follow the run, return a status."""
+             report: bool = True, viewer: Viewer | None = None,
+             log_options: Sequence[str] = ()) -> int:
+    """Launch world + agents (+ the viewer peer), follow the run, return a status.
+
+    ``log_options`` (``--log-level``, ``--log-format``) go to every process.
+    """
     build_flow(spec)  # refuse a flow the vehicles cannot fly in before anything starts
     if spec.method.name == "centralized":
         raise ValueError("consensus.method = centralized is a baseline of flowswarm sim; "
@@ -100,7 +105,8 @@ def run_demo(spec: RunSpec, out: Path, listen: str | None = None, progress: bool
     with _Signals() as signals:
         try:
             status, reason = _launch_and_follow(spec, out, run_file, listen, host, viewer,
-                                                progress, children, lambda: signals.seen)
+                                                progress, children, lambda: signals.seen,
+                                                list(log_options))
         finally:
             stop_all(children)
     if status != 0:
@@ -117,12 +123,13 @@ def run_demo(spec: RunSpec, out: Path, listen: str | None = None, progress: bool
 
 def _launch_and_follow(spec: RunSpec, out: Path, run_file: Path, listen: str | None,
                        host: str, viewer: Viewer | None, progress: bool, children: list[Child],
-                       interrupted) -> tuple[int, str]:
+                       interrupted, log_options: list[str]) -> tuple[int, str]:
     """Start the world, then the agents and the viewer once it listens; follow the run."""
     wait = ["--wait-for-viewer", str(VIEWER_GRACE)] if viewer is not None else []
     children.append(spawn("world", flowswarm_argv(
         "world", "--scenario", str(run_file), "--out", str(out),
-        "--listen", listen or f"tcp/{host}:0", "--quiet", *wait), out / "world.log"))
+        "--listen", listen or f"tcp/{host}:0", "--quiet", *wait, *log_options),
+        out / "world.log"))
     try:
         listen = listen or _world_endpoint(children[0], out, host, interrupted)
     except RuntimeError as error:
@@ -130,10 +137,10 @@ def _launch_and_follow(spec: RunSpec, out: Path, run_file: Path, listen: str | N
     for k in range(spec.agents):
         children.append(spawn(f"agent {k}", flowswarm_argv(
             "agent", "--id", str(k), "--scenario", str(run_file),
-            "--listen", f"tcp/{host}:0", "--connect", listen), out / f"agent-{k}.log",
-            role="agent"))
+            "--listen", f"tcp/{host}:0", "--connect", listen, *log_options),
+            out / f"agent-{k}.log", role="agent"))
     if viewer is not None:
-        children.append(_start_viewer(viewer, run_file, out, host, listen))
+        children.append(_start_viewer(viewer, run_file, out, host, listen, log_options))
     status, reason = _follow(spec, children, listen, progress, interrupted)
     if status == 130:
         _let_world_finish(children[0])
@@ -160,10 +167,11 @@ def _world_endpoint(world: Child, out: Path, host: str, interrupted) -> str:
     raise RuntimeError(f"the world did not say where it listens within 60 s: {world.tail()}")
 
 
-def _start_viewer(viewer: Viewer, run_file: Path, out: Path, host: str, listen: str) -> Child:
+def _start_viewer(viewer: Viewer, run_file: Path, out: Path, host: str, listen: str,
+                  log_options: list[str]) -> Child:
     child = spawn("viz", flowswarm_argv(
         "viz", "--scenario", str(run_file), "--out", str(out), "--listen", f"tcp/{host}:0",
-        "--connect", listen, *viewer.arguments), out / "viz.log", role="viewer")
+        "--connect", listen, *viewer.arguments, *log_options), out / "viz.log", role="viewer")
     print(f"flowswarm demo: Rerun viewer peer started ({viewer.where}); its log is "
           f"{out / 'viz.log'} (it runs at the lowest CPU priority and drops frames rather "
           "than slow the swarm)", file=sys.stderr)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import subprocess
@@ -256,3 +257,20 @@ def test_the_launcher_says_when_the_viewer_did_not_finish(tmp_path, monkeypatch,
     (tmp_path / "viz.log").write_text("flowswarm viz: error: no display\n")
     launcher._wait_for_viewer(failed, serving, tmp_path)
     assert "the viewer exited with 3: flowswarm viz: error: no display" in capsys.readouterr().err
+
+
+def test_log_options_reach_every_process_of_the_demo(tmp_path):
+    out = tmp_path / "run"
+    result = subprocess.run(
+        flowswarm("demo", "--rerun", "off", "--agents", "3", "--duration", "1", "--quiet",
+                  "--log-format", "json", "--log-level", "debug", "--out", str(out)),
+        env=environment(), capture_output=True, text=True, timeout=120,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    text_line = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+ flowswarm")
+    for name in ("world.log", "agent-0.log", "agent-2.log"):
+        lines = (out / name).read_text().splitlines()
+        records = [json.loads(line) for line in lines if line.startswith("{")]
+        assert records, f"{name} has no JSON log line"
+        assert {"time", "logger", "level", "message"} <= set(records[0])
+        assert not [line for line in lines if text_line.match(line)], name

@@ -133,7 +133,7 @@ def test_a_partition_splits_the_ring_and_the_finite_time_average_heals_it(tmp_pa
     halves = np.sqrt(np.mean(np.abs(estimates[:, :3].mean(1) - estimates[:, 3:].mean(1)) ** 2,
                              axis=1))
     cut = (t >= 1.0) & (t <= 4.0)
-    assert halves[cut].max() > 1.5 * halves[t <= 1.0].max()  # they drifted apart
+    assert halves[cut].max() > 1.5 * halves[t < 1.0].max()  # they drifted apart
     assert halves[-1] < 1e-6 * halves[cut].max()  # and agree again
     disagreement = series["consensus_disagreement"]
     assert disagreement[t > 5.0].max() < 1e-6 < disagreement[(t > 3.0) & (t < 4.0)].mean()

@@ -257,7 +257,8 @@ def _run_and_compare(spaces: Namespaces, processes: Processes, tmp_path: Path,
     check the run against ``flowswarm sim`` on the same options; returns the summary."""
     run_id = f"mh-{os.getpid()}-{len(processes.started)}"
     options = ["--scenario", "fig2", "--agents", str(AGENTS), "--duration", str(DURATION),
-               "--seed", str(SEED), "--set", f"runtime.run_id={run_id}"]
+               "--seed", str(SEED), "--set", f"runtime.run_id={run_id}",
+               "--set", "output.metrics_every=1"]  # every step compared
     multi = tmp_path / "multi"
     logs = tmp_path / "logs"
     logs.mkdir(exist_ok=True)
