@@ -155,18 +155,14 @@ def _array(
     array = np.frombuffer(data, dtype=_DTYPES[dtype])
     if len(shape) != 1:
         array = array.reshape(shape)
-    # NaN fails every comparison, inf fails the bound; no temporary array on the way
-    if array.size and not (-bound <= _low(array) and _high(array) <= bound):
+    # the largest magnitude in one reduction: NaN fails the comparison, inf the bound
+    if array.size and not _largest_magnitude(array) <= bound:
         raise WireError("nonfinite", f"{name} has non-finite values or values beyond {bound:g}")
     return array
 
 
-def _low(array: np.ndarray) -> float:
-    return array.min() if array.dtype.kind == "f" else -np.abs(array).max()
-
-
-def _high(array: np.ndarray) -> float:
-    return array.max() if array.dtype.kind == "f" else np.abs(array).max()
+def _largest_magnitude(array: np.ndarray) -> float:
+    return np.maximum.reduce(np.abs(array), axis=None)
 
 
 def _optional_array(message: dict, name: str, dtype: str, shape: tuple[int, ...],

@@ -422,6 +422,10 @@ class RunSpec:
         spec._check_together(where)
         return spec
 
+    def __reduce__(self):
+        # the description alone: the cached derived objects are rebuilt where it lands
+        return (type(self), (self.values, self.base_dir))
+
     def __getattr__(self, name: str) -> Section:
         if name in SECTIONS:
             # read in every step: made once (the instance is frozen, its dict is not)
@@ -429,12 +433,12 @@ class RunSpec:
             return section
         raise AttributeError(name)
 
-    # -- derived values -------------------------------------------------------------
-    @property
+    # -- derived values (cached: read in every round of every step) ------------------
+    @cached_property
     def agents(self) -> int:
         return int(self.values["run"]["agents"])
 
-    @property
+    @cached_property
     def dt(self) -> float:
         return float(self.values["run"]["dt"])
 
@@ -446,28 +450,28 @@ class RunSpec:
     def scenario(self) -> str:
         return str(self.values["run"]["scenario"])
 
-    @property
+    @cached_property
     def steps(self) -> int:
         """World steps after step 0: ``round(duration / dt)``."""
         return int(round(self.values["run"]["duration"] / self.dt))
 
-    @property
+    @cached_property
     def rounds(self) -> int:
         """Rounds of messages per step, ``p``, as the consensus method runs them."""
         return self.method.rounds
 
-    @property
+    @cached_property
     def substep(self) -> float:
         """The PI consensus' Euler sub-step ``h = dt / p``."""
         return self.dt / self.method.rounds if self.method.rounds else self.dt
 
-    @property
+    @cached_property
     def tick(self) -> float:
         """Wall seconds between realtime world steps: ``1 / (rate * speed)``."""
         runtime = self.values["runtime"]
         return 1.0 / (float(runtime["rate"]) * float(runtime["speed"]))
 
-    @property
+    @cached_property
     def omega0(self) -> float:
         return float(self.values["formation"]["omega0"])
 
@@ -493,7 +497,7 @@ class RunSpec:
         """How ``C`` and ``y`` are packed into one consensus vector."""
         return ChannelLayout(self.basis.size)
 
-    @property
+    @cached_property
     def channels(self) -> int:
         """Length of a consensus vector: the filter's ``d``, plus the centre (consensus law)."""
         extra = 2 if self.values["formation"]["law"] == "consensus" else 0
@@ -644,6 +648,8 @@ class Section(Mapping):
     data: Mapping[str, Any]
 
     def __getattr__(self, key: str) -> Any:
+        if key.startswith("__") or key in ("name", "data"):  # copy and pickle probe these
+            raise AttributeError(key)
         try:
             return self.data[key]
         except KeyError:

@@ -39,6 +39,7 @@ def _wait_running(process: subprocess.Popen, tmp_path, agents: int = 4,
     pytest.fail("the swarm never started")
 
 
+@pytest.mark.slow
 def test_a_dying_agent_stops_every_process_and_says_why(tmp_path):
     process = _start_demo(tmp_path)
     try:
@@ -54,6 +55,7 @@ def test_a_dying_agent_stops_every_process_and_says_why(tmp_path):
     assert wait_gone(children, 10) == []
 
 
+@pytest.mark.slow
 def test_a_dying_agent_does_not_wait_for_the_viewer(tmp_path):
     """The viewer only stops when the world says stop; after a failure the launcher
     must stop everything at once, not give the viewer its grace (75 s in save mode)."""
@@ -181,6 +183,7 @@ def test_the_launcher_acts_on_the_newest_truth_it_has():
         subscriber.undeclare()
 
 
+@pytest.mark.slow
 def test_a_crashed_agent_is_restarted_and_rejoins(tmp_path):
     """faults.crashes: the launcher kills agent 2 at t=3 s and starts it again at t=5 s;
     the others stop waiting for it while it is gone, the run completes, and the
@@ -214,6 +217,7 @@ def test_a_crashed_agent_is_restarted_and_rejoins(tmp_path):
     assert distance[-1] < 0.5 * distance[after].max()
 
 
+@pytest.mark.slow
 def test_the_launcher_says_when_the_viewer_did_not_finish(tmp_path, monkeypatch, capsys):
     """A viewer peer starved of CPU (lowest priority, busy machine) gets more time when it
     writes the recording, and the launcher says when it had to stop it anyway."""

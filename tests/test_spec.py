@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -441,3 +443,13 @@ def test_schema_defaults_are_accepted_by_their_own_keys() -> None:
     spec = spec_from_dict({})
     assert spec.scenario == "custom"
     assert math.isclose(spec.run.duration, 150.0)
+
+
+def test_a_used_spec_pickles_and_copies_to_an_equal_spec():
+    """Sweep workers receive specs by pickle; one whose sections and derived objects were
+    already read must travel too (a Section once recursed forever when unpickled)."""
+    spec = load_spec("fig2", overrides=["consensus.k_p=7"])
+    assert spec.consensus.k_p == 7.0 and spec.method.rounds == 10 and spec.steps == 1500
+    for copied in (pickle.loads(pickle.dumps(spec)), copy.deepcopy(spec)):
+        assert copied == spec and copied.consensus.k_p == 7.0 and copied.steps == 1500
+    assert pickle.loads(pickle.dumps(spec.consensus)).k_p == 7.0
