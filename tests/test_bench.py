@@ -58,16 +58,31 @@ def test_bench_engine_quick_prints_every_figure():
             assert target["wall_time_s_of_whole_run"] > 0
             assert target["projected_from_a_shorter_run"] is True
             assert target["verdict"] in ("met", "missed")
+            # > 1 when the engine is faster than the vectorized implementation
             _positive(case["speedup_vs_straightforward"][kernel], "wall", "cpu")
-        _positive(case["straightforward"], "steps_timed", "wall_s_per_step", "cpu_s_per_step",
+            _positive(case["speedup_vs_per_agent_loop"][kernel], "wall", "cpu")
+            # the vectorized implementation computes the engine's run, every recorded step
+            difference = case["straightforward_vs_engine_max_abs_difference"][kernel]
+            assert difference["steps"] == figures["steps"] and difference["records"] > 1
+            assert difference["estimates"] <= 1e-9 and difference["commands"] <= 1e-9
+            assert difference["estimates_relative"] <= 1e-9
+            assert difference["engine_solve_failures"] == 0
+        # the straightforward figures: the vectorized implementation on the same run
+        straightforward = case["straightforward"]
+        assert straightforward["implementation"] == "flowswarm.bench.vectorized"
+        assert straightforward["steps"] == case["operator"]["steps"]
+        _positive(straightforward, "steps", "wall_time_s", "cpu_s", "wall_s_with_setup",
+                  "steps_per_s", "us_per_agent_step", "cpu_us_per_agent_step")
+        _positive(case["per_agent_loop"], "steps_timed", "wall_s_per_step", "cpu_s_per_step",
                   "wall_s_scaled_to_run", "cpu_s_scaled_to_run", "us_per_agent_step")
         # the per-agent loop and the batched engine compute the same run
-        difference = case["straightforward_vs_engine_max_abs_difference"]
+        difference = case["per_agent_loop_vs_engine_max_abs_difference"]
         assert difference["estimates"] <= 1e-9 and difference["commands"] <= 1e-9
     worker = report["sweep_worker_fig3"]
     assert worker["peak_rss_mb"] > 0 and worker["bound_mb"] == 300
     assert worker["verdict"] in ("met", "missed")
-    assert "bench engine [1/9] fig2, messages kernel" in result.stderr
+    assert "bench engine [1/11] fig2, messages kernel" in result.stderr
+    assert "fig3, straightforward vectorized implementation, 50 steps" in result.stderr
 
 
 @pytest.mark.slow

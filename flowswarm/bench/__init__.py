@@ -4,7 +4,9 @@ Each target is a module here with a ``bench(repeat, quick) -> str`` function
 whose text goes to standard output; progress goes to standard error
 (:class:`simworld.progress.CaseProgress`). Beside the targets: :mod:`.common`
 (what they share), :mod:`.floor` (bare Zenoh: the runtime's floor, ping-pong,
-message cost) and :mod:`.reference` (the straightforward per-agent loop).
+message cost), :mod:`.vectorized` (an independent plain-numpy implementation of
+the agents, vectorized over them: the engine's yardstick) and :mod:`.reference`
+(the per-agent loop over the core's step functions).
 """
 
 from __future__ import annotations
