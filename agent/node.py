@@ -20,7 +20,7 @@ import logging
 import signal
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -29,6 +29,7 @@ from agent.codec import CommandMessage, ControlMessage, FixMessage, StateMessage
 from agent.errors import ConfigError
 from agent.faults import COMMAND, LinkSet
 from agent.join import JoinedSession, join, rival_lives
+from agent.prediction import in_flight_turn_rates
 from agent.spec import RunSpec
 from agent.step import AgentState, Fix, initial_state, interval_information, run_step
 from agent.transport import Endpoints
@@ -38,9 +39,11 @@ log = logging.getLogger("flowswarm.agent")
 
 #: Fixes kept for the next step (a realtime agent folds in those it skipped).
 MAX_PENDING_FIXES = 1000
-#: Most steps a realtime agent predicts its vehicle ahead (agent.prediction): further on,
-#: the command it assumes held is less and less what the world applied.
-MAX_LEAD = 3
+#: Most steps a realtime agent predicts its vehicle ahead (agent.prediction; the engine
+#: held the formation with commands up to 8 steps late).
+MAX_LEAD = 8
+#: Commands remembered with their send times, for the prediction.
+SENT_KEPT = 32
 #: Exit statuses: the world said stop / bad input / could not join / world lost / signal.
 EXIT_DONE, EXIT_USAGE, EXIT_JOIN, EXIT_WORLD_LOST, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
@@ -121,7 +124,8 @@ class AgentLoop:
         self.commands = LinkSet(spec.faults, COMMAND, [(agent_id, -1)])
         self.state = initial_state(spec, np.array([agent_id]), len(self.exchange.in_neighbours))
         self.interrupted = threading.Event()
-        self.held: np.ndarray | None = None
+        self.sent: deque[tuple[float, float]] = deque(maxlen=SENT_KEPT)
+        self.step_begun, self.steer_time = 0.0, 0.0
 
     def run(self) -> int:
         """Step until the world says stop; returns the exit status."""
@@ -164,13 +168,17 @@ class AgentLoop:
         self.exchange.begin(fix.step, fix.no_fix, started)
         # realtime: the command goes out as soon as the fix is in (run_step's steer_first)
         realtime = self.spec.runtime.clock == "realtime"
-        # ticks the world is ahead of this fix: the command takes effect that much later
-        lead = int((time.monotonic() - started) / self.spec.tick) if realtime else 0
+        # ticks the world will be ahead of this fix when the command reaches it (it waited,
+        # and computing the command takes time too): the command takes effect that late
+        self.step_begun = time.monotonic()
+        lead = min(int((self.step_begun + self.steer_time - started) / self.spec.tick),
+                   MAX_LEAD) if realtime else 0
         if lead:
             peer.counters["steps_predicted"] += lead
         result = run_step(self.spec, self.state, fix.step, as_fix(fix), self.exchange, extra,
                           steer_first=(lambda u: self.send_command(fix.step, u)) if realtime
-                          else None, lead=min(lead, MAX_LEAD), held=self.held)
+                          else None, lead=lead,
+                          held=in_flight_turn_rates(self.sent, started, self.spec.tick, lead))
         self.state = result.state
         if result.missing and self.spec.method.needs_every_round:
             # a finite-time average with a value missing is not exact: counted, and said
@@ -183,11 +191,14 @@ class AgentLoop:
 
     def send_command(self, step: int, command: np.ndarray) -> None:
         peer = self.joined.peer
-        self.held = np.array(command, dtype=float)  # what the world will hold until the next
+        copies = self.commands.decide(step).copies(0, 0.0, self.spec.runtime.clock)
+        # a running mean of how long a command takes from the step's start to leaving
+        self.steer_time += 0.2 * (time.monotonic() - self.step_begun - self.steer_time)
+        if copies:  # when the world will have it (a lost command it never has)
+            self.sent.append((time.monotonic() + min(copies), float(command[0])))
         peer.counters["sent"] += peer.outbox.send(
             self.joined.command_publisher,
-            CommandMessage(self.agent_id, step, float(command[0])).encode(),
-            self.commands.decide(step).copies(0, 0.0, self.spec.runtime.clock))
+            CommandMessage(self.agent_id, step, float(command[0])).encode(), copies)
 
     def note_first(self, fix: FixMessage) -> None:
         """A restarted process (the world says so) or a late start, noted once."""

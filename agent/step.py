@@ -295,8 +295,9 @@ def run_step(
     for the next step. The command is never held up by a slow round, and an
     agent that falls behind still steers on its last good estimate. ``lead`` > 0
     (an agent ``lead`` ticks behind the world) steers from where the vehicle will be
-    when the command takes effect, the command ``held`` until then
-    (:mod:`agent.prediction`).
+    when the command takes effect; ``held`` are the turn rates the world applies
+    until then, ``(lead, A)`` (the commands in flight, oldest first) or ``(A,)`` (one
+    held) (:mod:`agent.prediction`).
     """
     method: ConsensusMethod = spec.method
     state = begin_step(spec, state, step, fix, extra)
@@ -374,7 +375,8 @@ def finish_step(
 
 def _ahead(spec: RunSpec, state: AgentState, lead: int,
            held: np.ndarray | None) -> AgentState:
-    """The state as it will be ``lead`` steps on with ``held`` commands (its centre too)."""
+    """The state as it will be ``lead`` steps on under the turn rates ``held`` (its centre
+    too)."""
     if lead <= 0 or held is None:
         return state
     position, heading = predict_motion(

@@ -75,6 +75,11 @@ def behind_line(summary: dict) -> str:
     line = (f"  behind: the agents skipped {100 * skipped:.1f} % of the steps (their fixes "
             f"folded in) and ran {done:.1f} of {summary.get('consensus_rounds')} consensus "
             "rounds per step on average")
+    age = network.get("command_age_steps")
+    if age and age["p90"] > 1:
+        line += (f"; their commands reached the world a median {age['median']} and at most "
+                 f"{age['max']} steps after the fix they answer (90 % within {age['p90']}; "
+                 "each agent steered from where its vehicle would be by then)")
     held = network.get("estimate_held")
     if held:
         line += f"; {held} agent-steps kept their previous estimate"

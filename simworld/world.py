@@ -207,6 +207,7 @@ class WorldLoop:
                 self.next_tick = now
             peer.pump(self.next_tick, lambda: False)
             peer.counters["late"] += int(np.sum(state.command_step < step))
+            state.note_command_age(step)
             return
         timeout = float(spec.runtime.step_timeout)
         if not peer.pump(time.monotonic() + timeout, lambda: bool(np.all(

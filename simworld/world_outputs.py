@@ -151,6 +151,17 @@ class Outputs:
             os.replace(temporary, self.out / "timeseries.npz")
 
 
+def _age_figures(histogram: np.ndarray) -> dict | None:
+    """Median, 90th percentile and largest of the command ages (``None``: none counted)."""
+    total = int(histogram.sum())
+    if total == 0:
+        return None
+    cumulative = np.cumsum(histogram)
+    return {"median": int(np.searchsorted(cumulative, 0.5 * total)),
+            "p90": int(np.searchsorted(cumulative, 0.9 * total)),
+            "max": int(np.flatnonzero(histogram)[-1])}
+
+
 def network_summary(spec: RunSpec, state: WorldState, incomplete: int) -> dict:
     """The ``network`` block of ``summary.json``: every process's counts, summed."""
     totals: Counter = Counter()
@@ -180,6 +191,8 @@ def network_summary(spec: RunSpec, state: WorldState, incomplete: int) -> dict:
         "fixes_dropped": int(totals["fixes_dropped"]),
         "skipped_step_fraction": round(totals["skipped_steps"] / agent_steps, 4),
         "rounds_done_per_step": round(spec.rounds - totals["rounds_cut"] / ran, 3),
+        "steps_predicted": int(totals["steps_predicted"]),
+        "command_age_steps": _age_figures(state.command_age),
         "agent_states_missing": incomplete,
         "agents_reporting": len(state.agent_counters),
     }

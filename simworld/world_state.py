@@ -13,6 +13,10 @@ from agent.spec import RunSpec
 log = logging.getLogger("flowswarm.world")
 
 
+#: Bins of :attr:`WorldState.command_age`.
+COMMAND_AGE_BINS = 64
+
+
 class WorldState:
     """The agents' side of the run as the world sees it.
 
@@ -38,6 +42,9 @@ class WorldState:
         self.final_states: set[int] = set()
         self.latest_states: dict[int, StateMessage] = {}
         self.states: dict[int, dict[int, StateMessage]] = {}
+        #: realtime: how many steps old the command the world applied was, counted per
+        #: agent and step (the last bin: that many or more)
+        self.command_age = np.zeros(COMMAND_AGE_BINS, dtype=np.int64)
 
     def _known(self, agent: int, kind: str) -> bool:
         if 0 <= agent < self.spec.agents:
@@ -74,6 +81,12 @@ class WorldState:
             self.final_states.add(agent)
         else:
             self.states.setdefault(message.step, {})[agent] = message
+
+    def note_command_age(self, step: int) -> None:
+        """Count how old each live agent's command is when the world applies it."""
+        have = (self.command_step >= 0) & self.live_agents()
+        ages = np.minimum(step - self.command_step[have], COMMAND_AGE_BINS - 1)
+        self.command_age += np.bincount(ages, minlength=COMMAND_AGE_BINS)
 
     def live_agents(self) -> np.ndarray:
         """Which agents hold a liveliness token now (bool per agent)."""

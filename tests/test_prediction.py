@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.prediction import predict_motion
+from agent.prediction import in_flight_turn_rates, predict_motion
 from simworld.dynamics import step_vehicles
 from simworld.flowfields import UniformFlow
 
@@ -32,12 +32,36 @@ def test_no_lead_is_no_prediction():
     assert same[0] is position and same[1] is heading
 
 
-@pytest.mark.parametrize("lead", [1, 2])
-def test_a_delayed_command_loop_holds_the_formation_only_with_prediction(lead):
-    """The engine's swarm with every command taking effect ``lead`` steps late (what a
-    realtime agent behind the world sees): steering on the old fix loses the formation's
-    precision (measured: spread 0.04 and 0.07 against 0.014 without delay); predicting
-    the vehicle ``lead`` steps ahead with the held command recovers it."""
+def test_the_commands_in_flight_are_the_newest_sent_before_each_step_ends():
+    """The world advances step s + j at about since + (j + 1) tick with the newest command
+    it has; a command sent later applies from the next step on."""
+    sent = [(0.0, 1.0), (0.95, 2.0), (1.05, 3.0), (2.5, 4.0)]
+    rates = in_flight_turn_rates(sent, since=1.0, tick=1.0, steps=3)
+    assert rates.shape == (3, 1)
+    assert rates[:, 0].tolist() == [3.0, 4.0, 4.0]
+    assert in_flight_turn_rates([], 1.0, 1.0, 2, before=0.5)[:, 0].tolist() == [0.5, 0.5]
+    assert in_flight_turn_rates(sent, 1.0, 1.0, 0).shape == (0, 1)
+
+
+def test_a_turn_rate_per_step_is_each_step_held_in_turn():
+    flow = UniformFlow(0.2 + 0.1j)
+    position, heading = np.array([2 + 3j]), np.array([0.4])
+    rates = np.array([[0.5], [-1.0], [0.2]])
+    predicted = predict_motion(position, heading, rates, flow.velocity, 0.1, 3)
+    r, theta = position, heading
+    for rate in rates:
+        r, theta = step_vehicles(r, theta, rate, 0.1, flow)
+    np.testing.assert_allclose(predicted[0], r, atol=1e-12)
+    np.testing.assert_allclose(predicted[1], theta, atol=1e-12)
+    with pytest.raises(ValueError, match="turn rates for 3 steps, 4 asked"):
+        predict_motion(position, heading, rates, flow.velocity, 0.1, 4)
+
+
+def _delayed_swarm_spread(lead: int, predict: str) -> float:
+    """The engine's swarm (fig2, 60 s) with every command taking effect ``lead`` steps
+    late, in order (what a realtime agent behind the world sees); the median centre
+    spread after t = 40 s. ``predict``: ``none``, ``held`` (the last command held over
+    the lead) or ``in_flight`` (the commands the world will apply, in turn)."""
     from collections import deque
 
     from agent.exchange import InMemoryExchange
@@ -46,28 +70,41 @@ def test_a_delayed_command_loop_holds_the_formation_only_with_prediction(lead):
     from simworld.metrics import formation_metrics
     from simworld.truth import Truth, build_flow
 
-    def run(predict: bool) -> float:
-        spec = load_spec("fig2", ["engine.kernel=messages", "consensus.method=finite_time"],
-                         duration=60.0)
-        flow = build_flow(spec)
-        truth = Truth(spec, flow)
-        exchange = InMemoryExchange(spec.graph, spec.faults, spec.rounds, spec.dt)
-        agents = initial_state(spec, np.arange(spec.agents), exchange.index.shape[1])
-        queue, applied, spreads = deque([np.zeros(spec.agents)] * lead), np.zeros(12), []
-        for step in range(spec.steps + 1):
-            sent: list = []
-            result = run_step(spec, agents, step, truth.fixes(), exchange,
-                              steer_first=sent.append, lead=lead if predict else 0,
-                              held=applied)
-            agents = result.state
-            queue.append(sent[0])
-            applied = queue.popleft()
-            if step * spec.dt > 40:
-                spreads.append(formation_metrics(truth.position, truth.heading, flow,
-                                                 spec.omega0)[0])
-            if step < spec.steps:
-                truth.advance(applied)
-        return float(np.median(spreads))
+    spec = load_spec("fig2", ["engine.kernel=messages", "consensus.method=finite_time"],
+                     duration=60.0)
+    flow = build_flow(spec)
+    truth = Truth(spec, flow)
+    exchange = InMemoryExchange(spec.graph, spec.faults, spec.rounds, spec.dt)
+    agents = initial_state(spec, np.arange(spec.agents), exchange.index.shape[1])
+    queue = deque([np.zeros(spec.agents)] * lead)  # applied over steps s .. s + lead - 1
+    spreads = []
+    for step in range(spec.steps + 1):
+        sent: list = []
+        held = np.array(queue) if predict == "in_flight" else queue[-1]
+        result = run_step(spec, agents, step, truth.fixes(), exchange,
+                          steer_first=sent.append, lead=0 if predict == "none" else lead,
+                          held=held)
+        agents = result.state
+        queue.append(sent[0])
+        applied = queue.popleft()
+        if step * spec.dt > 40:
+            spreads.append(formation_metrics(truth.position, truth.heading, flow,
+                                             spec.omega0)[0])
+        if step < spec.steps:
+            truth.advance(applied)
+    return float(np.median(spreads))
 
-    late, predicted = run(False), run(True)
-    assert predicted < 0.6 * late
+
+@pytest.mark.parametrize("lead", [1, 2])
+def test_a_delayed_command_loop_holds_the_formation_only_with_prediction(lead):
+    """Steering on the old fix loses the formation's precision (measured: spread 0.04
+    and 0.07 against 0.014 without delay); predicting the vehicle ahead recovers it."""
+    assert _delayed_swarm_spread(lead, "in_flight") < 0.6 * _delayed_swarm_spread(lead, "none")
+
+
+def test_a_long_delay_needs_the_commands_in_flight_not_the_last_one_held():
+    """Four steps late, assuming the last command held over the lead mispredicts the
+    vehicle enough to lose the formation; the commands in flight keep it."""
+    in_flight = _delayed_swarm_spread(4, "in_flight")
+    assert in_flight < 0.05
+    assert _delayed_swarm_spread(4, "held") > 3 * in_flight

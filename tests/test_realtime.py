@@ -244,6 +244,10 @@ def test_a_world_that_cannot_keep_up_still_applies_commands(tmp_path):
     assert network["rounds_cut"] > 0
     assert 0 < network["skipped_step_fraction"] < 1
     assert 1 <= network["rounds_done_per_step"] < 10
+    # how late the commands were, and that the agents predicted over it
+    age = network["command_age_steps"]
+    assert 0 <= age["median"] <= age["p90"] <= age["max"] and age["max"] >= 1
+    assert network["steps_predicted"] > 0
     assert "behind: the agents skipped" in result.stdout and "lower --speed" in result.stdout
     commands = series["commands"]
     # commands arrived and kept changing through the run, not only at the start
@@ -329,5 +333,8 @@ def test_the_demo_says_when_agents_fell_behind_and_what_to_do():
     assert "skipped 30.0 % of the steps" in line and "2.0 of 10 consensus rounds" in line
     assert "lower --speed" in line and "consensus.method=finite_time" in line
     assert "12 agent-steps kept their previous estimate" in line
+    assert "commands reached the world" not in line
+    behind["network"]["command_age_steps"] = {"median": 2, "p90": 5, "max": 20}
+    assert "a median 2 and at most 20 steps after the fix" in behind_line(behind)
     behind["consensus"] = "finite_time"
     assert "consensus.method=finite_time" not in behind_line(behind)
