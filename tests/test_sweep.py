@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pytest
 
+from agent import __version__
 from flowswarm.cli import main
 from flowswarm.sweep import (
     EXECUTOR_FAILURE,
@@ -189,7 +190,7 @@ def test_a_local_sweep_has_a_row_per_run_equal_to_flowswarm_sim(local_sweep, tmp
     assert list(rows[0]) == result_columns(["consensus.method"])
     assert {(r["seed"], r["consensus.method"]) for r in rows} == {
         (str(s), m) for s in range(4) for m in ("pi", "ratio")}
-    assert {r["status"] for r in rows} == {"ok"} and {r["flowswarm"] for r in rows} == {"0.1.0"}
+    assert {r["status"] for r in rows} == {"ok"} and {r["flowswarm"] for r in rows} == {__version__}
     # every worker ran with one BLAS thread
     described = _sweep_json(out)
     assert described["blas_threads"] == [1] and described["ran"] == 8

@@ -176,6 +176,59 @@ class _Follow:
             subscriber.undeclare()
 
 
+class _Frames:
+    """Frames to Rerun at most ``max_fps`` per wall second on average, in bursts of up to
+    ``max_fps / 2`` (a token bucket), so that truths arriving unevenly are all logged."""
+
+    def __init__(self, logger: SwarmLogger | None, max_fps: float) -> None:
+        self.logger, self.max_fps, self.logged = logger, max_fps, 0
+        self.burst = self.budget = max(2.0, max_fps / 2.0)
+        self.tick = time.monotonic()
+
+    def refill(self, now: float) -> None:
+        self.budget = min(self.burst, self.budget + (now - self.tick) * self.max_fps)
+        self.tick = now
+
+    def offer(self, live: LiveRun) -> None:
+        """Log the live run's newest frame if it is new and the budget allows."""
+        if self.logger is not None and live.fresh and self.budget >= 1.0:
+            frame = live.frame()
+            self.budget -= 1.0
+            if frame is not None:
+                self.log(frame)
+
+    def log(self, frame: Frame) -> None:
+        self.logger.log(frame)
+        self.logged += 1
+
+
+def _follow(live: LiveRun, inbox: Inbox, follow: _Follow, frames: _Frames,
+            stop: threading.Event, linger: float) -> str | None:
+    """Handle samples and log frames until the run stops (then ``linger`` s more) or
+    ``stop``; returns why the world left without a stop, if it did."""
+    started, stop_at, hinted, orphaned = time.monotonic(), None, False, None
+    while not stop.is_set():
+        for key, payload in inbox.take(0.05):
+            if live.is_truth(key):
+                frames.offer(live)  # a newer truth is about to replace one not logged yet
+            live.handle(key, payload)
+        now = time.monotonic()
+        frames.refill(now)
+        if not hinted and live.truth is None and now - started > 10.0:
+            hinted = True
+            log.warning("viz: nothing on %s after 10 s; check --run-id and --connect",
+                        live.keys.truth)
+        if follow.world_gone.is_set() and live.stop_reason is None:
+            live.stop_reason = orphaned = "the world left without a stop"
+            log.warning("viz: %s", orphaned)
+        if live.stop_reason is not None and stop_at is None:
+            stop_at = now + linger
+        if stop_at is not None and now >= stop_at:
+            break
+        frames.offer(live)
+    return orphaned
+
+
 def run_viz(spec: RunSpec, endpoints: Endpoints, sink_mode: str, sink_target: str | None,
             focus_agent: int, *, max_fps: float = 30.0, linger: float = 0.5,
             stop: threading.Event | None = None) -> int:
@@ -194,61 +247,26 @@ def run_viz(spec: RunSpec, endpoints: Endpoints, sink_mode: str, sink_target: st
                           f"{spec.scenario}-{spec.runtime.run_id}",
                           blueprint=for_run(spec, flow, focus_agent))
     live, inbox = LiveRun(spec, flow, keys), Inbox(capacity=4096)
-    logged, orphaned = 0, None
+    orphaned, frames = None, _Frames(None, max_fps)
     try:
-        logger = None if sink.recording is None else SwarmLogger(
-            sink.recording, spec, flow, focus_agent, batch=1)
+        if sink.recording is not None:
+            frames.logger = SwarmLogger(sink.recording, spec, flow, focus_agent, batch=1)
         with open_session(endpoints) as session:
             follow = _Follow(session, keys, inbox)
             log.info("viz following %s (%d agents) -> rerun %s", keys.prefix, live.agents,
                      sink_mode)
-            started = tick = time.monotonic()
-            stop_at, hinted = None, False
-            # a token bucket: at most max_fps frames per wall second on average, in bursts
-            # of up to max_fps / 2, so that truths arriving unevenly are all logged
-            burst = max(2.0, max_fps / 2.0)
-            budget = burst
-            while not stop.is_set():
-                for key, payload in inbox.take(0.05):
-                    if (logger is not None and live.fresh and budget >= 1.0
-                            and live.is_truth(key)):
-                        # a newer truth is about to replace one not logged yet: log it first
-                        budget -= 1.0
-                        logger.log(live.frame())
-                        logged += 1
-                    live.handle(key, payload)
-                now = time.monotonic()
-                budget = min(burst, budget + (now - tick) * max_fps)
-                tick = now
-                if not hinted and live.truth is None and now - started > 10.0:
-                    hinted = True
-                    log.warning("viz: nothing on %s after 10 s; check --run-id and --connect",
-                                keys.truth)
-                if follow.world_gone.is_set() and live.stop_reason is None:
-                    live.stop_reason = orphaned = "the world left without a stop"
-                    log.warning("viz: %s", orphaned)
-                if live.stop_reason is not None and stop_at is None:
-                    stop_at = now + linger
-                if stop_at is not None and now >= stop_at:
-                    break
-                if live.fresh and budget >= 1.0 and logger is not None:
-                    budget -= 1.0
-                    frame = live.frame()
-                    if frame is not None:
-                        logger.log(frame)
-                        logged += 1
+            orphaned = _follow(live, inbox, follow, frames, stop, linger)
             frame = live.frame(final=True) if live.dirty else None
-            if logger is not None:
+            if frames.logger is not None:
                 if frame is not None:
-                    logger.log(frame)
-                    logged += 1
-                logger.flush()
+                    frames.log(frame)
+                frames.logger.flush()
             follow.close()
     finally:
         sink.close()
     live.counters["inbox_overflow"] = inbox.overflow
-    log.info("viz done (%s): %d frames logged, %s", live.stop_reason or "interrupted", logged,
-             dict(live.counters))
+    log.info("viz done (%s): %d frames logged, %s", live.stop_reason or "interrupted",
+             frames.logged, dict(live.counters))
     if live.stop_reason is None:
         return 130
     return 3 if orphaned else 0
