@@ -6,4 +6,4 @@ Unknown Spatially Varying Flowfield" (AIAA JGCD engineering note), as written
 out in ``docs/method.md``.
 """
 
-__version__ = "0.2.0"
+__version__ = "0.2.1"

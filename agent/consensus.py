@@ -482,7 +482,8 @@ class CentralizedConsensus:
         return 0
 
     def messages_per_step(self, graph: Digraph) -> int:
-        return 2 * self.agents  # every input up to the centre, the mean back down
+        # the centres over the graph (steering), every input up to the centre, the mean back
+        return len(graph.edges) + 2 * self.agents
 
     def operator(self, graph: Digraph) -> StepOperator:
         return StepOperator.mean(graph.n)

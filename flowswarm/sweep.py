@@ -427,14 +427,24 @@ def pin_blas_threads() -> int | None:
 PER_AGENT = tuple(name for name in SERIES if f"{name}_centralized" in SERIES)
 
 
+#: A run's communication cost: ``(results.csv column, short title)``; the printed
+#: table and ``summary.csv`` give each cell's median.
+COST_FIGURES = (
+    ("consensus_rounds", "rounds/step"),
+    ("edge_messages_per_step", "msgs/step"),
+)
+
+
 def figure_columns() -> list[str]:
     """The columns of a run's figures: ``final`` (per-agent ones as worst and median),
-    ``ratios``, ``consensus_rounds`` and ``wall_s``."""
+    ``ratios``, the cost (``consensus_rounds``, ``messages_per_step``,
+    ``edge_messages_per_step``) and ``wall_s``."""
     columns = []
     for name in SERIES:
         columns += [f"{name}_worst", f"{name}_median"] if name in PER_AGENT else [name]
     columns += [f"ratio_{name}_worst" for name in RATIO_FIGURES]
-    return [*columns, "consensus_rounds", "wall_s"]
+    return [*columns, "consensus_rounds", "messages_per_step", "edge_messages_per_step",
+            "wall_s"]
 
 
 def result_columns(grid_keys: Sequence[str]) -> list[str]:
@@ -465,6 +475,8 @@ def figures_of(summary: Mapping[str, Any]) -> dict[str, Any]:
     for name, value in summary["ratios"].items():
         row[f"ratio_{name}"] = value
     row["consensus_rounds"] = summary.get("consensus_rounds")
+    row["messages_per_step"] = summary.get("messages_per_step")
+    row["edge_messages_per_step"] = summary.get("edge_messages_per_step")
     row["wall_s"] = summary.get("wall_time_s")
     return row
 
@@ -724,6 +736,9 @@ def summarize(plan: Plan, rows: Mapping[int, Mapping[str, Any]]) -> list[dict[st
         ok = [row for row in cell_rows if row.get("status") == "ok"]
         entry: dict[str, Any] = dict(labels)
         entry.update(runs=len(cell_rows), ok=len(ok), failed=len(cell_rows) - len(ok))
+        for column, _ in COST_FIGURES:
+            values = [v for v in (_number(row.get(column)) for row in ok) if v is not None]
+            entry[f"{column}_median"] = _quantiles(values)[1] if values else None
         for column, _ in MAIN_FIGURES:
             values = [v for v in (_number(row.get(column)) for row in ok) if v is not None]
             q25, median, q75 = _quantiles(values) if values else (None, None, None)
@@ -736,7 +751,8 @@ def summarize(plan: Plan, rows: Mapping[int, Mapping[str, Any]]) -> list[dict[st
 
 
 def summary_columns(grid_keys: Sequence[str]) -> list[str]:
-    columns = [*grid_keys, "runs", "ok", "failed"]
+    columns = [*grid_keys, "runs", "ok", "failed",
+               *(f"{column}_median" for column, _ in COST_FIGURES)]
     for column, _ in MAIN_FIGURES:
         columns += [f"{column}_{part}" for part in ("median", "q25", "q75", "iqr", "count")]
     return columns
@@ -747,21 +763,26 @@ def _g(value: float | None, digits: int = 5) -> str:
 
 
 def summary_table(plan: Plan, cells: Sequence[Mapping[str, Any]]) -> str:
-    """The table ``flowswarm sweep`` prints: per cell, ok/runs and each main figure's
-    median, interquartile range and count of defined values."""
+    """The table ``flowswarm sweep`` prints: per cell, ok/runs, the median cost
+    (rounds and edge messages delivered per step) and each main figure's median,
+    interquartile range and count of defined values."""
     keys = plan.grid_keys or ["cell"]
     label_rows = [[str(cell.get(key, "all runs")) for key in keys] for cell in cells]
     widths = [max(len(key), *(len(row[i]) for row in label_rows)) for i, key in enumerate(keys)]
     blocks = [max(len(title) + 2, 27) for _, title in MAIN_FIGURES]
     head = "  ".join(f"{key:<{w}}" for key, w in zip(keys, widths, strict=True)) + "  "
-    lines = [head + f"{'runs':<8}" + "".join(
+    cost = "".join(f"{title:<{len(title) + 2}}" for _, title in COST_FIGURES)
+    lines = [head + f"{'runs':<8}" + cost + "".join(
                  f"{title:<{block}}" for (_, title), block in zip(MAIN_FIGURES, blocks,
                                                                  strict=True)),
              " " * len(head) + f"{'ok/all':<8}" + "".join(
+                 f"{'median':<{len(title) + 2}}" for _, title in COST_FIGURES) + "".join(
                  f"{'median':<11}{'IQR':<11}{'n':<{block - 22}}" for block in blocks)]
     for labels, cell in zip(label_rows, cells, strict=True):
         text = "  ".join(f"{label:<{w}}" for label, w in zip(labels, widths, strict=True))
         text += "  " + f"{cell['ok']}/{cell['runs']}".ljust(8)
+        for column, title in COST_FIGURES:
+            text += f"{_g(cell.get(f'{column}_median'), 4):<{len(title) + 2}}"
         for (column, _), block in zip(MAIN_FIGURES, blocks, strict=True):
             text += (f"{_g(cell[f'{column}_median']):<11}{_g(cell[f'{column}_iqr'], 3):<11}"
                      f"{cell[f'{column}_count']:<{block - 22}}")

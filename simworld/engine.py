@@ -56,7 +56,7 @@ def _operator_step(spec: RunSpec, state: AgentState, step: int, fix: Fix,
     state = begin_step(spec, state, step, fix)
     consensus = operator(state.consensus)
     centres = sum_in_slot_order(exchange.gather(state.centre)[..., None])[..., 0]
-    exchange.delivered += len(exchange.slot_edges) * spec.rounds
+    exchange.delivered += spec.method.messages_per_step(spec.graph)  # nothing is lost
     state, command = finish_step(spec, evolve(state, consensus=consensus), centres,
                                  exchange.in_degree)
     return StepResult(state, command, spec.rounds, 0)
@@ -132,6 +132,7 @@ def run(spec: RunSpec, progress: Progress | None = None,
         spec, recorder, elapsed, solve_failures=int(agents.solve_failures.sum()),
         estimate_held=int(agents.held.sum()), engine_kernel=spec.kernel,
         edge_messages_delivered=exchange.delivered,
+        edge_messages_per_step=exchange.delivered / (steps + 1),  # steps 0..steps exchange
     )
     if spec.faults.active:
         injected = {}

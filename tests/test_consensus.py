@@ -292,7 +292,7 @@ def test_build_method_per_name() -> None:
     assert [pi.memory_key(r) for r in range(4)] == [0, 0, 0, 0]
     spec, central, _ = method_of("consensus.method=centralized")
     assert isinstance(central, CentralizedConsensus) and central.rounds == 1
-    assert central.messages_per_step(spec.graph) == 24
+    assert central.messages_per_step(spec.graph) == 48 + 24  # centres, inputs up, mean down
     assert finite.messages_per_step(spec.graph) == 48 * 4
 
 

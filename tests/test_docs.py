@@ -51,3 +51,17 @@ def test_every_docs_page_is_linked_from_the_readme():
     readme = (REPO / "README.md").read_text()
     for page in sorted((REPO / "docs").glob("*.md")):
         assert f"docs/{page.name}" in readme, f"README does not link docs/{page.name}"
+
+
+def test_the_readme_shows_what_flowswarm_sim_prints(tmp_path, capsys):
+    from flowswarm.cli import main
+
+    readme = (REPO / "README.md").read_text()
+    shown = re.search(r"```\n(fig2: N=12 .*?)\n```", readme, flags=re.DOTALL)
+    assert shown, "the README shows the output of flowswarm sim"
+    assert main(["sim", "--scenario", "fig2", "--out", str(tmp_path / "fig2")]) == 0
+    printed = capsys.readouterr().out.replace(str(tmp_path), "runs").splitlines()
+    expected = shown.group(1).splitlines()
+    # every figure as printed; only the wall time differs from machine to machine
+    assert [re.sub(r"wall=\S+", "", line) for line in printed[-len(expected):]] == [
+        re.sub(r"wall=\S+", "", line) for line in expected]

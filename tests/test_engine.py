@@ -108,7 +108,7 @@ def test_summary_describes_the_run(seed0_runs) -> None:
     assert "injected" not in summary  # no faults asked for
     central = load_spec("fig2", ["consensus.method=centralized"], duration=0.5)
     summary = run(central).summary
-    assert summary["messages_per_step"] == 24 and summary["consensus_spectral_radius"] is None
+    assert summary["messages_per_step"] == 48 + 24 and summary["consensus_spectral_radius"] is None
 
 
 def test_progress_and_observer_are_called() -> None:

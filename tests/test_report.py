@@ -199,7 +199,8 @@ def test_methods_are_compared(fig2_runs, tmp_path):
     heights = [patch.get_height() for patch in bars.patches]
     summaries = [json.loads((d / "summary.json").read_text()) for d in dirs]
     assert heights == [s["messages_per_step"] for s in summaries]
-    assert heights[3] == 2 * N  # centralized: up to a centre and back
+    # centralized: the centres over the edges, and every input up to a centre and back
+    assert heights[3] == heights[0] / 10 + 2 * N
     assert [t.get_text() for t in bars.get_xticklabels()] == ["pi", "ratio", "finite_time",
                                                              "centralized"]
     # the exact methods sit at rounding level, the iterative ones far above

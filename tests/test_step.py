@@ -338,6 +338,11 @@ def test_engine_runs_every_method(method: str) -> None:
     # the centralized architecture: neighbours' centres, and every input to the centre and back
     assert summary["edge_messages_delivered"] == (48 * spec.rounds * 21 if method != "centralized"
                                                   else (48 + 2 * 12) * 21)
+    assert summary["edge_messages_per_step"] == summary["messages_per_step"]
+    # the operator kernel counts the messages its map stands for, as the messages kernel does
+    fast = run(load_spec("fig2", [*EVERY_STEP, f"consensus.method={method}",
+                                  "engine.kernel=operator"], duration=2.0)).summary
+    assert fast["edge_messages_delivered"] == summary["edge_messages_delivered"]
 
 
 @pytest.mark.parametrize(

@@ -153,14 +153,19 @@ def test_a_missing_dask_says_how_to_install_it(tmp_path, capsys, monkeypatch):
 def test_a_per_agent_figure_gives_worst_and_median_and_undefined_stays_empty():
     summary = {"final": {"coef_rmse": [0.3, 0.1, 0.2, 0.4], "flow_rmse": [0.1, None],
                          "center_spread": 0.5, "estimate_gap": None},
-               "ratios": {"coef_rmse_worst": 2.0}, "consensus_rounds": 10, "wall_time_s": 1.5}
+               "ratios": {"coef_rmse_worst": 2.0}, "consensus_rounds": 10, "wall_time_s": 1.5,
+               "messages_per_step": 480, "edge_messages_per_step": 240.0}
     row = figures_of(summary)
     assert row["coef_rmse_worst"] == 0.4 and row["coef_rmse_median"] == 0.25
     assert row["flow_rmse_worst"] is None and row["flow_rmse_median"] is None
     assert row["center_spread"] == 0.5 and row["estimate_gap"] is None
     assert row["ratio_coef_rmse_worst"] == 2.0
     assert row["consensus_rounds"] == 10 and row["wall_s"] == 1.5
+    assert row["messages_per_step"] == 480 and row["edge_messages_per_step"] == 240
     assert set(row) <= set(result_columns([]))
+    # a summary without the delivered count (a process run) leaves the column empty
+    del summary["edge_messages_per_step"]
+    assert figures_of(summary)["edge_messages_per_step"] is None
 
 
 @pytest.mark.processes
@@ -197,7 +202,13 @@ def test_a_local_sweep_has_a_row_per_run_equal_to_flowswarm_sim(local_sweep, tmp
     # the progress display and the table
     assert "8/8 runs" in stderr and "failed 0" in stderr and "eta" in stderr
     assert "coef ratio worst/central" in stdout and "4/4" in stdout
+    assert "rounds/step" in stdout and "msgs/step" in stdout
     cells = _rows(out, "summary.csv")
+    # fault-free, every message the method sends (p rounds x the edges) arrives
+    sent = {r["messages_per_step"] for r in rows}
+    assert len(sent) == 1 and int(sent.pop()) % 10 == 0
+    assert {(float(c["consensus_rounds_median"]), float(c["edge_messages_per_step_median"]))
+            for c in cells} == {(10.0, float(rows[0]["messages_per_step"]))}
     assert [c["consensus.method"] for c in cells] == ["pi", "ratio"]
     assert {c["ok"] for c in cells} == {"4"} and {c["estimate_gap_count"] for c in cells} == {"4"}
 
@@ -217,6 +228,7 @@ def test_a_local_sweep_has_a_row_per_run_equal_to_flowswarm_sim(local_sweep, tmp
     for name, value in summary["ratios"].items():
         assert float(row[f"ratio_{name}"]) == value, name
     assert int(row["consensus_rounds"]) == summary["consensus_rounds"]
+    assert float(row["edge_messages_per_step"]) == summary["edge_messages_per_step"]
     assert compared == len(summary["final"]) >= 14
 
 

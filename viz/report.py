@@ -558,8 +558,8 @@ def draw_methods(runs: Sequence[RunData]):
     bars.set_xlim(-0.6, max(len(runs), 3) - 0.4)
     bars.set_ylabel("messages per step (whole swarm)")
     bars.set_ylim(0, 1.35 * max(messages))
-    bars.set_title("messages per step\n(centralized: each agent to a centre and back)",
-                   fontsize=9)
+    bars.set_title("messages per step\n(centralized: centres to neighbours,\n"
+                   "inputs to a centre and back)", fontsize=9)
     what = None
     for run, label, colour in zip(runs, labels, colours, strict=True):
         excess = _excess(run)
