@@ -54,7 +54,9 @@ class ReportDependencyError(RuntimeError):
     """matplotlib is missing."""
 
 
-def _figure(width: float, height: float):
+def new_figure(width: float, height: float):
+    """A matplotlib figure (Agg, constrained layout) of ``width`` x ``height`` inches;
+    :class:`ReportDependencyError` without matplotlib."""
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
@@ -159,7 +161,7 @@ def _quiver(ax, points, vectors, colour, scale: float, **kwargs) -> None:
 
 def draw_2a(run: RunData):
     """Trajectories over the true flow, with the final inertial velocities."""
-    figure = _figure(11.5, 5.6)
+    figure = new_figure(11.5, 5.6)
     whole, close = figure.subplots(1, 2)
     positions, headings = run.series["positions"], run.series["headings"]
     colours = _colours(run.agents)
@@ -301,7 +303,7 @@ def draw_2b(run: RunData, focus: int):
     truth = run.series["true_coefficients"]
     estimates = run.series["estimates"][:, focus]
     t = run.t
-    figure = _figure(12.0, 10.5)
+    figure = new_figure(12.0, 10.5)
     top, middle, bottom = figure.subplots(3, 1, sharex=True)
     basis = run.spec.basis
     first = basis.first_index
@@ -358,7 +360,7 @@ def figure_2b(run: RunData, focus: int, path: Path) -> Path:
 
 def draw_flow_rmse(run: RunData, focus: int):
     """Flow errors of every agent and of the centralized filter (flows not in the span)."""
-    figure = _figure(12.0, 7.5)
+    figure = new_figure(12.0, 7.5)
     upper, lower = figure.subplots(2, 1, sharex=True)
     path_errors = run.get("flow_rmse_path")
     if path_errors is not None:
@@ -453,7 +455,7 @@ def draw_3(run: RunData, focus: int, samples: int = 101):
     if "map_t" not in series:
         raise ConfigError("timeseries.npz has no flow-error maps (map_t)")
     map_t = series["map_t"]
-    figure = _figure(5.0 * (1 + len(map_t)) + 1.0, 5.8)
+    figure = new_figure(5.0 * (1 + len(map_t)) + 1.0, 5.8)
     axes = figure.subplots(1, 1 + len(map_t))
     clip = float(run.spec.estimator.clip)
     points, psi, truth = run.grid(15)
@@ -526,7 +528,7 @@ def _excess(run: RunData) -> tuple[np.ndarray, str] | None:
 
 def draw_methods(runs: Sequence[RunData]):
     """Consensus methods side by side: estimate gap, messages per step, excess error."""
-    figure = _figure(12.0, 8.0)
+    figure = new_figure(12.0, 8.0)
     grid = figure.add_gridspec(2, 2, height_ratios=[3, 2])
     gap_ax = figure.add_subplot(grid[0, :])
     bars = figure.add_subplot(grid[1, 0])
@@ -605,7 +607,7 @@ def make_comparison(run_dirs: Sequence[Path | str], out: Path | str) -> list[Pat
     ReportDependencyError
         matplotlib is not installed.
     """
-    _figure(1, 1)
+    new_figure(1, 1)
     if not run_dirs:
         raise ConfigError("no run directories to compare")
     runs = [RunData(Path(run_dir)) for run_dir in run_dirs]
@@ -627,7 +629,7 @@ def make_report(
     ReportDependencyError
         matplotlib is not installed.
     """
-    _figure(1, 1)  # fail first, and clearly, without matplotlib
+    new_figure(1, 1)  # fail first, and clearly, without matplotlib
     run = RunData(Path(run_dir))
     out = Path(run_dir) if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)

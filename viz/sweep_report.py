@@ -28,7 +28,7 @@ import math
 from pathlib import Path
 
 from agent.errors import ConfigError
-from viz.report import ReportDependencyError
+from viz.report import new_figure
 
 #: The figures a sweep summarizes: ``(results.csv column, short title)``.
 MAIN_FIGURES = (
@@ -51,20 +51,6 @@ PLOTS = {
 }
 #: Columns of results.csv that are not grid keys (the figures come between these).
 _NOT_GRID = ("seed",)
-
-
-def _figure(width: float, height: float):
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ImportError:
-        raise ReportDependencyError(
-            "flowswarm report needs matplotlib, an optional extra: "
-            "pip install 'flowswarm[report]' (or pip install matplotlib)"
-        ) from None
-    figure = Figure(figsize=(width, height), dpi=120, layout="constrained")
-    FigureCanvasAgg(figure)
-    return figure
 
 
 def is_sweep_dir(path: Path | str) -> bool:
@@ -141,7 +127,7 @@ def draw_cells(data: SweepData, column: str):
     _, axis_label, may_log = PLOTS[column]
     values = data.values(column)
     failed = data.failed()
-    figure = _figure(max(5.0, 1.4 * len(values) + 2.0), 4.6)
+    figure = new_figure(max(5.0, 1.4 * len(values) + 2.0), 4.6)
     ax = figure.subplots()
     positions = np.arange(1, len(values) + 1)
     shown = [v if v else [np.nan] for v in values]
@@ -186,7 +172,7 @@ def make_sweep_report(sweep_dir: Path | str, out: Path | str | None = None) -> l
     ReportDependencyError
         matplotlib is not installed.
     """
-    _figure(1, 1)  # fail first, and clearly, without matplotlib
+    new_figure(1, 1)  # fail first, and clearly, without matplotlib
     data = SweepData(Path(sweep_dir))
     if not any(row.get("status") == "ok" for row in data.rows):
         raise ConfigError(f"{sweep_dir}: no run of the sweep finished (status ok): nothing "
