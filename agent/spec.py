@@ -735,6 +735,27 @@ def schema_table() -> list[tuple[str, str, str, str]]:
     return rows
 
 
+def _range_text(key: Key) -> str:
+    parts = []
+    if key.low is not None:
+        parts.append(f"{'>' if key.low_open else '>='} {key.low:g}")
+    if key.high is not None:
+        parts.append(f"<= {key.high:g}")
+    return ", ".join(parts)
+
+
+def schema_markdown() -> str:
+    """The table of every key for ``docs/configuration.md`` (``flowswarm keys --markdown``)."""
+    ranges = {f"{section}.{key.name}": _range_text(key)
+              for section, keys in SECTIONS.items() for key in keys}
+    lines = ["| key | type | default | range | meaning |", "| --- | --- | --- | --- | --- |"]
+    for key, kind, default, meaning in schema_table():
+        meaning = meaning.replace(" (docs/configuration.md)", "")  # that page holds it
+        lines.append(f"| `{key}` | {kind} | `{default}` | {ranges.get(key, '')} | "
+                     f"{meaning.replace('|', chr(92) + '|')} |")
+    return "\n".join(lines)
+
+
 _TABLE_HELP = {
     "faults": "injected loss, duplication, reordering, delay, partitions, crashes "
     "(docs/configuration.md)",
@@ -743,5 +764,6 @@ _TABLE_HELP = {
 
 __all__ = [
     "CONSENSUS_METHODS", "PRESETS", "SECTIONS", "RunSpec", "Section", "defaults",
-    "differences", "dump", "load_spec", "parse_override", "schema_table", "spec_from_dict",
+    "differences", "dump", "load_spec", "parse_override", "schema_markdown", "schema_table",
+    "spec_from_dict",
 ]

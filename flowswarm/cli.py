@@ -37,7 +37,7 @@ from agent.cli import (
     spec_from_args,
 )
 from agent.router import run_router
-from agent.spec import RunSpec, dump, schema_table
+from agent.spec import RunSpec, dump, schema_markdown, schema_table
 from agent.transport import add_endpoint_options, endpoints_from_args, for_run
 from flowswarm.bench import run_bench
 from flowswarm.sweep import add_sweep_parser
@@ -194,6 +194,8 @@ def _add_report(commands) -> None:
 
 def _add_keys(commands) -> None:
     keys = commands.add_parser("keys", help="every run-file key with its default and meaning")
+    keys.add_argument("--markdown", action="store_true",
+                      help="as the table of docs/configuration.md")
     keys.set_defaults(handler=_cmd_keys)
 
 
@@ -340,10 +342,15 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_keys(args: argparse.Namespace) -> int:
+    if args.markdown:
+        print(schema_markdown())
+        return 0
     rows = schema_table()
     width = max(len(row[0]) for row in rows)
     for key, kind, default, meaning in rows:
         print(f"{key:<{width}}  {kind:<17} {default:<22} {meaning}")
+    print("\n[flow] and [topology] take more keys by their kind (e.g. flow.max_speed, "
+          "topology.degree): docs/configuration.md lists them")
     return 0
 
 

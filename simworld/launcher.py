@@ -93,7 +93,7 @@ def run_demo(spec: RunSpec, out: Path, listen: str | None = None, progress: bool
                          "the processes run pi, ratio or finite_time")
     if spec.runtime.run_id == "run":
         spec = spec.replace([f"runtime.run_id=demo-{free_port()}-{int(time.time())}"])
-    note = prepare_run_dir(out, spec.runtime.run_id)
+    note = prepare_run_dir(out, spec.runtime.run_id, for_world=True)
     if note:
         print(f"flowswarm demo: {note}", file=sys.stderr)
     # without a fixed endpoint the world takes a free port itself and says which (a port

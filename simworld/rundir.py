@@ -5,8 +5,9 @@ per process into its ``--out`` directory. A directory that already holds an
 earlier run is moved aside as a whole to ``OUT.previous`` (an older
 ``OUT.previous`` is removed), and the process says so; a directory that holds
 anything else is refused rather than mixed with. The launcher marks the
-directory it prepared for its world (:data:`MARKER`), so the world it starts
-writes into it as it is.
+directory it prepared for its world (:data:`MARKER`: the run id and "prepared"),
+so the world it starts writes into it as it is, and claims it; any other run
+into it later finds an earlier run there and moves it aside.
 """
 
 from __future__ import annotations
@@ -30,11 +31,17 @@ def _is_run_dir(path: Path) -> bool:
         for name in names)
 
 
-def prepare_run_dir(out: Path, run_id: str) -> str | None:
+#: The marker's second word while the directory waits for the world the launcher starts.
+PREPARED = "prepared"
+
+
+def prepare_run_dir(out: Path, run_id: str, *, for_world: bool = False) -> str | None:
     """Make ``out`` an empty run directory for run ``run_id``; returns what was done, if notable.
 
-    A directory the launcher prepared for this same run (its :data:`MARKER`
-    names ``run_id``) is used as it is.
+    ``for_world``: the launcher prepares the directory for the world it starts
+    (its logs go there first). A directory so prepared for this same run (its
+    :data:`MARKER` reads ``run_id prepared``) is used as it is, once: the world
+    claims it, so a later run into it moves this one aside.
 
     Raises
     ------
@@ -46,7 +53,9 @@ def prepare_run_dir(out: Path, run_id: str) -> str | None:
     note = None
     if out.is_dir() and any(out.iterdir()):
         marker = out / MARKER
-        if marker.exists() and marker.read_text().strip() == run_id:
+        if marker.exists() and marker.read_text().split() == [run_id, PREPARED]:
+            if not for_world:
+                marker.write_text(run_id + "\n")  # claimed: the next run moves this one aside
             return None
         if not _is_run_dir(out):
             raise ConfigError(
@@ -58,7 +67,7 @@ def prepare_run_dir(out: Path, run_id: str) -> str | None:
         out.rename(aside)
         note = f"moved the earlier run in {out} to {aside}"
     out.mkdir(parents=True, exist_ok=True)
-    (out / MARKER).write_text(run_id + "\n")
+    (out / MARKER).write_text(f"{run_id} {PREPARED}\n" if for_world else run_id + "\n")
     return note
 
 

@@ -62,7 +62,7 @@ def distributed_text(summary: dict, out: Path) -> str:
         f"late {network.get('late')}, missing {network.get('missing')}, "
         f"rejected {network.get('rejected')}, dropped {network.get('dropped')}\n"
         f"{behind_line(summary)}"
-        f"  run directory {out} (summary.json, timeseries.npz, one log per process)"
+        f"  run directory {out} (summary.json, timeseries.npz, run.toml, one log per process)"
     )
 
 

@@ -65,3 +65,14 @@ def test_the_readme_shows_what_flowswarm_sim_prints(tmp_path, capsys):
     # every figure as printed; only the wall time differs from machine to machine
     assert [re.sub(r"wall=\S+", "", line) for line in printed[-len(expected):]] == [
         re.sub(r"wall=\S+", "", line) for line in expected]
+
+
+def test_the_configuration_page_holds_the_schemas_table_of_every_key(capsys):
+    from agent.spec import schema_markdown
+    from flowswarm.cli import main
+
+    page = (REPO / "docs" / "configuration.md").read_text()
+    assert schema_markdown() in page, "regenerate the table: flowswarm keys --markdown"
+    assert main(["keys", "--markdown"]) == 0
+    assert capsys.readouterr().out.strip() == schema_markdown()
+    assert "| `engine.kernel` | string | `\"auto\"` |" in schema_markdown()

@@ -209,6 +209,19 @@ def test_methods_are_compared(fig2_runs, tmp_path):
     assert finals["pi"] > 1e-4
 
 
+def test_two_runs_of_one_method_are_drawn_apart(fig2_runs, tmp_path):
+    import shutil
+
+    from viz.report import RunData, draw_methods
+
+    again = tmp_path / "again"
+    shutil.copytree(fig2_runs["pi"], again)
+    figure = draw_methods([RunData(fig2_runs["pi"]), RunData(again)])
+    lines = figure.axes[0].get_lines()
+    assert len({line.get_color() for line in lines}) == 2
+    assert len({line.get_label() for line in lines}) == 2
+
+
 def test_report_command_one_or_several_directories(fig2_runs, tmp_path):
     from agent.errors import ConfigError
     from viz.report import report_command
@@ -234,6 +247,11 @@ def test_comparison_refuses_runs_that_differ_in_more_than_the_method(fig2_runs, 
         make_comparison([fig2_runs["pi"], other], tmp_path / "out")
     with pytest.raises(ConfigError, match="not a run directory"):
         make_comparison([fig2_runs["pi"], tmp_path], tmp_path / "out")
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "results.csv").write_text("seed\n")
+    with pytest.raises(ConfigError, match="it is a sweep directory: report it on its own"):
+        make_comparison([fig2_runs["pi"], sweep], tmp_path / "out")
 
 
 def test_report_cli_writes_the_figures(fig2_runs, tmp_path, capsys):
@@ -265,7 +283,7 @@ def test_report_without_matplotlib_says_what_to_install(monkeypatch, tmp_path):
 
     for name in ("matplotlib", "matplotlib.figure", "matplotlib.backends.backend_agg"):
         monkeypatch.setitem(sys.modules, name, None)  # import now fails, as if not installed
-    with pytest.raises(ReportDependencyError, match=r"pip install 'flowswarm\[report\]'"):
+    with pytest.raises(ReportDependencyError, match=r"pip install -e '\.\[report\]'"):
         make_report(tmp_path)
     with pytest.raises(ReportDependencyError):
         make_comparison([tmp_path, tmp_path], tmp_path)

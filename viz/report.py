@@ -25,7 +25,7 @@ comparing them: the estimate gap over time (log scale), the messages per step
 (bars) and the worst agent's error over the centralized filter's.
 :func:`report_command` is what ``flowswarm report`` runs.
 
-matplotlib is an optional extra (``pip install 'flowswarm[report]'``); it is
+matplotlib is an optional extra (``pip install -e '.[report]'``); it is
 used through its object API (no pyplot, no global backend change).
 """
 
@@ -63,7 +63,7 @@ def new_figure(width: float, height: float):
     except ImportError:
         raise ReportDependencyError(
             "flowswarm report needs matplotlib, an optional extra: "
-            "pip install 'flowswarm[report]' (or pip install matplotlib)"
+            "pip install -e '.[report]' in a checkout (or pip install matplotlib)"
         ) from None
     figure = Figure(figsize=(width, height), dpi=120, layout="constrained")
     FigureCanvasAgg(figure)
@@ -78,8 +78,10 @@ class RunData:
         missing = [name for name in ("summary.json", "timeseries.npz", "run.toml")
                    if not (run_dir / name).is_file()]
         if missing:
+            sweep = " (it is a sweep directory: report it on its own)" \
+                if (run_dir / "results.csv").is_file() else ""
             raise ConfigError(
-                f"{run_dir} is not a run directory: missing {', '.join(missing)} "
+                f"{run_dir} is not a run directory: missing {', '.join(missing)}{sweep} "
                 "(write one with flowswarm sim --out DIR)"
             )
         self.summary = json.loads((run_dir / "summary.json").read_text())
@@ -462,11 +464,12 @@ def draw_3(run: RunData, focus: int, samples: int = 101):
     end = run.index_at(map_t[-1])
     estimate = _clipped(psi @ series["estimates"][end, focus], clip)
     ax = axes[0]
-    _quiver(ax, points, truth, "0.55", 1.0, width=0.004, label="true f")
-    _quiver(ax, points, estimate, "#d99a00", 1.0, width=0.004,
+    # the estimate wide beneath, the truth thin on top: where they agree both still show
+    _quiver(ax, points, estimate, "#d99a00", 1.0, width=0.007,
             label=f"agent {focus}: fhat (|fhat| clipped at {clip:g})")
+    _quiver(ax, points, truth, "0.2", 1.0, width=0.0025, label="true f")
     _paths(ax, run, end, "C3", alpha=0.25)
-    _domain_axes(ax, run, f"{run.name}: true (grey) and estimated (gold) flow\n"
+    _domain_axes(ax, run, f"{run.name}: true (dark, thin) and estimated (gold) flow\n"
                  f"of agent {focus} at t = {map_t[-1]:g} s; red: paths flown")
     ax.legend(loc="upper right", fontsize=7)
     fine, fine_psi, fine_truth = run.grid(samples)
@@ -489,7 +492,7 @@ def draw_3(run: RunData, focus: int, samples: int = 101):
         label = f"\nmedian within 2 radii of the formation: {near[number]:.1f} %" \
             if number < len(near) else ""
         _domain_axes(ax, run, f"percent flow error of agent {focus} at t = {when:g} s{label}")
-        ax.text(0.01, 0.01, f"white: paths flown to t = {run.t[index]:g} s; red: positions",
+        ax.text(0.01, 0.01, f"faint white: paths flown to t = {run.t[index]:g} s; red: positions",
                 transform=ax.transAxes, fontsize=7, color="w", va="bottom")
     figure.colorbar(image, ax=list(axes[1:]), shrink=0.85, extend="both",
                     label=r"$100\,|\hat f - f| / |f|$ (%), log scale")
@@ -534,7 +537,10 @@ def draw_methods(runs: Sequence[RunData]):
     bars = figure.add_subplot(grid[1, 0])
     excess_ax = figure.add_subplot(grid[1, 1], sharex=gap_ax)
     labels = _labels(runs)
-    colours = [METHOD_COLOURS.get(run.method, f"C{4 + i}") for i, run in enumerate(runs)]
+    methods = [run.method for run in runs]
+    # a colour per method; where one repeats, a colour per run so the runs stay apart
+    colours = ([METHOD_COLOURS.get(m, f"C{4 + i}") for i, m in enumerate(methods)]
+               if len(set(methods)) == len(methods) else [f"C{i}" for i in range(len(runs))])
     gap_label = ""
     for run, label, colour in zip(runs, labels, colours, strict=True):
         gap, gap_label = run.estimate_gap()

@@ -16,7 +16,7 @@ A figure no run defines (the coefficient figures of a flow outside the span of
 the basis) is left out. :func:`report_directory` picks the sweep report or the
 run report (:func:`viz.report.make_report`) by what the directory holds.
 
-matplotlib is an optional extra (``pip install 'flowswarm[report]'``), imported
+matplotlib is an optional extra (``pip install -e '.[report]'``), imported
 only here, through its object API (no pyplot, no global backend change).
 """
 
