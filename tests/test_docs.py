@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import re
 
-from agent.spec import SECTIONS
+from agent.spec import SECTIONS, schema_markdown
+from flowswarm.cli import main
 from tests.helpers import REPO
 
 TEXT_FILES = [p for pattern in ("*.md", "*.py", "*.toml") for p in REPO.rglob(pattern)
@@ -54,8 +55,6 @@ def test_every_docs_page_is_linked_from_the_readme():
 
 
 def test_the_readme_shows_what_flowswarm_sim_prints(tmp_path, capsys):
-    from flowswarm.cli import main
-
     readme = (REPO / "README.md").read_text()
     shown = re.search(r"```\n(fig2: N=12 .*?)\n```", readme, flags=re.DOTALL)
     assert shown, "the README shows the output of flowswarm sim"
@@ -68,9 +67,6 @@ def test_the_readme_shows_what_flowswarm_sim_prints(tmp_path, capsys):
 
 
 def test_the_configuration_page_holds_the_schemas_table_of_every_key(capsys):
-    from agent.spec import schema_markdown
-    from flowswarm.cli import main
-
     page = (REPO / "docs" / "configuration.md").read_text()
     assert schema_markdown() in page, "regenerate the table: flowswarm keys --markdown"
     assert main(["keys", "--markdown"]) == 0

@@ -6,6 +6,7 @@ compared."""
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -210,8 +211,6 @@ def test_methods_are_compared(fig2_runs, tmp_path):
 
 
 def test_two_runs_of_one_method_are_drawn_apart(fig2_runs, tmp_path):
-    import shutil
-
     from viz.report import RunData, draw_methods
 
     again = tmp_path / "again"
