@@ -9,8 +9,10 @@
    carry the process's life), then wait until every edge and the command have
    a subscriber, so that no message of a lockstep run is lost, and announce
    this agent with its token. A second process that claims the index is
-   refused; if two claim it at the same moment, the one with the larger life
-   steps back as soon as it sees the other (:func:`rival_lives`).
+   refused. If two claim it at the same moment, or the claim check missed the
+   other (it asks only the peers this session reaches yet), the one that started
+   later steps back as soon as it sees the other (:func:`rival_lives`; lives are
+   start times).
 
 A link that gossip failed to open (seen with authentication, when two peers
 dial each other at once) is not retried by Zenoh, so after a while the
@@ -20,7 +22,6 @@ session is opened again.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -44,9 +45,24 @@ class WorldGoneError(RuntimeError):
     """The world left before this agent could join."""
 
 
+#: Lives are 32-bit: milliseconds of Unix time, modulo this.
+LIFE_MODULUS = 2**32
+
+
 def new_life() -> int:
-    """A random incarnation number for this process (32 bits)."""
-    return int.from_bytes(os.urandom(4), "little")
+    """This process's incarnation: its start in milliseconds of Unix time, mod 2^32.
+
+    Time-ordered, so that of two processes claiming one agent index the one
+    that started later can be told apart and steps back (:func:`started_before`);
+    a restart always gets a new life.
+    """
+    return int(time.time() * 1000) % LIFE_MODULUS
+
+
+def started_before(life: int, other: int) -> bool:
+    """Whether ``life`` started before ``other`` (serial-number order: lives wrap every
+    49.7 days, and two lives compared are at most a few weeks apart)."""
+    return life != other and (other - life) % LIFE_MODULUS < LIFE_MODULUS // 2
 
 
 def fetch_run(session, keys: Keys, deadline: float, interrupted: threading.Event

@@ -28,7 +28,7 @@ import numpy as np
 from agent.codec import CommandMessage, ControlMessage, FixMessage, StateMessage
 from agent.errors import ConfigError
 from agent.faults import COMMAND, LinkSet
-from agent.join import JoinedSession, join, rival_lives
+from agent.join import JoinedSession, join, rival_lives, started_before
 from agent.prediction import in_flight_turn_rates
 from agent.spec import RunSpec
 from agent.step import AgentState, Fix, initial_state, interval_information, run_step
@@ -132,9 +132,10 @@ class AgentLoop:
         peer, intake = self.joined.peer, self.intake
         while intake.stop_reason is None and not self.interrupted.is_set():
             rivals = rival_lives(self.joined, self.agent_id)
-            if rivals and self.joined.life > min(rivals):
-                log.error("agent %d: another process claimed this agent index at the same "
-                          "time; it goes on, this one stops", self.agent_id)
+            if any(started_before(rival, self.joined.life) for rival in rivals):
+                log.error("agent %d is refused: another process already runs agent %d "
+                          "(it started first and goes on; this one stops)", self.agent_id,
+                          self.agent_id)
                 return EXIT_USAGE
             if self.joined.world_lost():
                 log.error("agent %d: the world is gone (no liveliness token for %.0f s); "

@@ -22,6 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from agent.join import LIFE_MODULUS, new_life, started_before
 from agent.keys import Keys, default_prefix
 from agent.transport import Endpoints, open_session
 from tests.helpers import environment, flowswarm, free_port, kill_tree, wait_gone
@@ -217,3 +218,13 @@ def test_an_interrupted_demo_keeps_what_it_measured_marked_incomplete(tmp_path):
     assert series["t"][-1] == pytest.approx(summary["reached_step"] * 0.1)
     assert np.all(np.isfinite(series["estimates"]))
     assert wait_gone(pids, 10) == []
+
+
+def test_lives_are_start_times_so_the_later_of_two_claims_steps_back():
+    first = new_life()
+    time.sleep(0.01)
+    second = new_life()
+    assert started_before(first, second) and not started_before(second, first)
+    assert not started_before(first, first)
+    # across the wrap of 2^32 ms (every 49.7 days) the order holds
+    assert started_before(LIFE_MODULUS - 5, 3) and not started_before(3, LIFE_MODULUS - 5)
