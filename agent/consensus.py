@@ -568,7 +568,7 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
                 "graph, which every agent computes; remove consensus.rounds"
             )
         faults = spec.faults
-        if _loses_messages(faults):
+        if faults.loses_consensus_messages:
             # exact only when every message arrives: one lost value spoils that step's
             # average (measured on fig2, 10-50 % loss: gap 0.02-0.05 against 0.01-0.02 for
             # ratio consensus, running sums or not), so a plan that loses messages runs the
@@ -588,15 +588,6 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
                     h=spec.dt / rounds)
     check_stability(spec.graph, gains.k_p, gains.k_i, gains.xi, gains.h, dt=spec.dt)
     return PIConsensus(gains, rounds)
-
-
-def _loses_messages(faults) -> bool:
-    """Whether a fault plan can keep a consensus message from its round (lost, cut off,
-    reordered, or never sent by an agent whose fix was lost; a duplicate or a delay alone
-    loses nothing in lockstep)."""
-    links = [faults.edges, *faults.per_edge.values()]
-    return bool(faults.partitions) or faults.fixes.active or any(
-        link.loss > 0 or link.bursty or link.reorder > 0 for link in links)
 
 
 def spectral_radius(spec: RunSpec) -> float | None:

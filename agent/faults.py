@@ -131,6 +131,15 @@ class FaultPlan:
         )
 
     @property
+    def loses_consensus_messages(self) -> bool:
+        """Whether a consensus message can miss its round (lost, cut off, reordered, or
+        never sent by an agent whose fix was lost; a duplicate or a delay alone loses
+        nothing in lockstep)."""
+        links = [self.edges, *self.per_edge.values()]
+        return bool(self.partitions) or self.fixes.active or any(
+            link.loss > 0 or link.bursty or link.reorder > 0 for link in links)
+
+    @property
     def edges_active(self) -> bool:
         """Whether any consensus message may be lost, late or duplicated."""
         return bool(self.edges.active or self.per_edge or self.partitions)

@@ -126,6 +126,9 @@ class AgentLoop:
         self.interrupted = threading.Event()
         self.sent: deque[tuple[float, float]] = deque(maxlen=SENT_KEPT)
         self.step_begun, self.steer_time = 0.0, 0.0
+        # realtime: the command goes out as soon as the fix is in (run_step's steer_first)
+        self.realtime = spec.runtime.clock == "realtime"
+        self.metrics_every = int(spec.output.metrics_every)
 
     def run(self) -> int:
         """Step until the world says stop; returns the exit status."""
@@ -167,8 +170,7 @@ class AgentLoop:
         if extra is not None:
             peer.counters["intervals_folded"] += len(skipped)
         self.exchange.begin(fix.step, fix.no_fix, started)
-        # realtime: the command goes out as soon as the fix is in (run_step's steer_first)
-        realtime = self.spec.runtime.clock == "realtime"
+        realtime = self.realtime
         # ticks the world will be ahead of this fix when the command reaches it (it waited,
         # and computing the command takes time too): the command takes effect that late
         self.step_begun = time.monotonic()
@@ -179,15 +181,15 @@ class AgentLoop:
         result = run_step(self.spec, self.state, fix.step, as_fix(fix), self.exchange, extra,
                           steer_first=(lambda u: self.send_command(fix.step, u)) if realtime
                           else None, lead=lead,
-                          held=in_flight_turn_rates(self.sent, started, self.spec.tick, lead))
+                          held=in_flight_turn_rates(self.sent, started, self.spec.tick, lead)
+                          if lead else None)
         self.state = result.state
         if result.missing and self.spec.method.needs_every_round:
             # a finite-time average with a value missing is not exact: counted, and said
             peer.counters["inexact_average_steps"] += 1
         if not realtime:
             self.send_command(fix.step, result.command)
-        every = int(self.spec.output.metrics_every)
-        if fix.step % every == 0 or fix.step >= self.spec.steps:
+        if fix.step % self.metrics_every == 0 or fix.step >= self.spec.steps:
             self.publish_state(final=False)
 
     def send_command(self, step: int, command: np.ndarray) -> None:
@@ -218,10 +220,9 @@ class AgentLoop:
         """The estimate held through the recorded steps this agent did not run (its fix
         lost, or skipped to catch up), stamped with those steps: what the engine records
         for an agent that sat a step out."""
-        every = int(self.spec.output.metrics_every)
         last = int(self.state.step[0])
         for skipped in range(last + 1, step):
-            if skipped % every == 0:
+            if skipped % self.metrics_every == 0:
                 self.publish_state(final=False, step=skipped)
 
     def publish_state(self, final: bool, step: int | None = None) -> None:

@@ -242,9 +242,7 @@ def begin_step(
     fresh = ~state.started
     total = np.where(fresh[:, None], tau0, state.total + tau0)
 
-    previous_flow = _flow_only(spec, state.estimate, position)
-    _, course_unit = steering.course(heading, previous_flow)
-    centre = steering.circle_centre(position, course_unit, spec.omega0)
+    centre = _centre(spec, state.estimate, position, heading)
     target = total if spec.method.cumulative else tau0
     if spec.formation.law == "consensus":
         target = np.concatenate([target, centre.real[:, None], centre.imag[:, None]], axis=1)
@@ -316,11 +314,11 @@ def run_step(
         consensus, values = method.send(consensus, rnd, exchange.out_degree)
         received = exchange.exchange(step, rnd, Outgoing(
             values, method.stand_in(consensus, rnd), state.centre, method.memory_key(rnd)))
-        if rnd == 0:
+        if rnd == 0 and early is None:  # steering first used the newest centres already
             centre_sum = sum_in_slot_order(received.values["centre"][..., None])[..., 0]
         consensus = method.take(consensus, rnd, received)
         done, missing = done + 1, missing + received.missing
-    if centre_sum is None:
+    if centre_sum is None and early is None:
         centre_sum = np.zeros(state.count, dtype=complex)
     complete = done == method.rounds or not method.needs_every_round
     state, command = finish_step(spec, evolve(state, consensus=consensus), centre_sum,
@@ -331,7 +329,7 @@ def run_step(
 def finish_step(
     spec: RunSpec,
     state: AgentState,
-    neighbour_centre_sum: np.ndarray,
+    neighbour_centre_sum: np.ndarray | None,
     in_degree: np.ndarray,
     complete: bool = True,
     steer: bool = True,
@@ -382,9 +380,15 @@ def _ahead(spec: RunSpec, state: AgentState, lead: int,
     position, heading = predict_motion(
         state.position, state.heading, held, lambda r: _flow_only(spec, state.estimate, r),
         spec.dt, lead)
-    _, course_unit = steering.course(heading, _flow_only(spec, state.estimate, position))
     return evolve(state, position=position, heading=heading,
-                  centre=steering.circle_centre(position, course_unit, spec.omega0))
+                  centre=_centre(spec, state.estimate, position, heading))
+
+
+def _centre(spec: RunSpec, estimate: np.ndarray, position: np.ndarray,
+            heading: np.ndarray) -> np.ndarray:
+    """The circle centre (3.1) of the course over ground in the estimated flow."""
+    _, course_unit = steering.course(heading, _flow_only(spec, estimate, position))
+    return steering.circle_centre(position, course_unit, spec.omega0)
 
 
 @lru_cache(maxsize=8)

@@ -136,12 +136,15 @@ class ZenohExchange:
         if self.lockstep:
             return
         for key in sorted(k for k in self.buffer if k[0] < self.step):
-            for src, message in self.buffer.pop(key).items():
-                stamp = stamp_of(message.step, message.round)
-                self.memory.offer_slot(self.memory_key(message.round), 0, self.slot[src],
-                                       message.values, stamp)
-                self.memory.offer_slot(CENTRE, 0, self.slot[src], {"centre": message.centre},
-                                       stamp)
+            self._offer(self.buffer.pop(key))
+
+    def _offer(self, bucket: dict[int, EdgeMessage]) -> None:
+        """Offer a round's messages (values and centre) to the memory, by sender slot."""
+        for src, message in bucket.items():
+            slot, stamp = self.slot[src], stamp_of(message.step, message.round)
+            self.memory.offer_slot(self.memory_key(message.round), 0, slot, message.values,
+                                   stamp)
+            self.memory.offer_slot(CENTRE, 0, slot, {"centre": message.centre}, stamp)
 
     # -- sending -------------------------------------------------------------------------
     def _send(self, step: int, rnd: int, outgoing: Outgoing) -> None:
@@ -242,11 +245,7 @@ class ZenohExchange:
                 # it came after its round went on without it: as in the engine, unused
                 self.counters["late"] += len(bucket)
                 continue
-            for src, message in bucket.items():
-                slot, stamp = self.slot[src], stamp_of(message.step, message.round)
-                self.memory.offer_slot(self.memory_key(message.round), 0, slot,
-                                       message.values, stamp)
-                self.memory.offer_slot(CENTRE, 0, slot, {"centre": message.centre}, stamp)
+            self._offer(bucket)
         received = self.memory.received(outgoing, step, rnd, self.in_degree, self.out_degree)
         self.counters["missing"] += received.missing
         return received

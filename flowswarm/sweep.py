@@ -724,6 +724,11 @@ def _quantiles(values: list[float]) -> tuple[float, float, float]:
     return at(0.25), at(0.5), at(0.75)
 
 
+def _defined(rows: Sequence[Mapping[str, Any]], column: str) -> list[float]:
+    """The column's values that are numbers, in row order."""
+    return [v for v in (_number(row.get(column)) for row in rows) if v is not None]
+
+
 def summarize(plan: Plan, rows: Mapping[int, Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Per cell: its grid values, runs, ok, failed, and the median, quartiles,
     interquartile range and count (of defined values) of each main figure."""
@@ -737,10 +742,10 @@ def summarize(plan: Plan, rows: Mapping[int, Mapping[str, Any]]) -> list[dict[st
         entry: dict[str, Any] = dict(labels)
         entry.update(runs=len(cell_rows), ok=len(ok), failed=len(cell_rows) - len(ok))
         for column, _ in COST_FIGURES:
-            values = [v for v in (_number(row.get(column)) for row in ok) if v is not None]
+            values = _defined(ok, column)
             entry[f"{column}_median"] = _quantiles(values)[1] if values else None
         for column, _ in MAIN_FIGURES:
-            values = [v for v in (_number(row.get(column)) for row in ok) if v is not None]
+            values = _defined(ok, column)
             q25, median, q75 = _quantiles(values) if values else (None, None, None)
             entry.update({f"{column}_median": median, f"{column}_q25": q25,
                           f"{column}_q75": q75,

@@ -56,7 +56,6 @@ def _operator_step(spec: RunSpec, state: AgentState, step: int, fix: Fix,
     state = begin_step(spec, state, step, fix)
     consensus = operator(state.consensus)
     centres = sum_in_slot_order(exchange.gather(state.centre)[..., None])[..., 0]
-    exchange.delivered += spec.method.messages_per_step(spec.graph)  # nothing is lost
     state, command = finish_step(spec, evolve(state, consensus=consensus), centres,
                                  exchange.in_degree)
     return StepResult(state, command, spec.rounds, 0)
@@ -128,6 +127,8 @@ def run(spec: RunSpec, progress: Progress | None = None,
         if step < steps:
             truth.advance(commands)
     elapsed = time.perf_counter() - started
+    if operator is not None:  # its rounds are one map: every message counts, none is lost
+        exchange.delivered += spec.method.messages_per_step(spec.graph) * (steps + 1)
     summary = build_summary(
         spec, recorder, elapsed, solve_failures=int(agents.solve_failures.sum()),
         estimate_held=int(agents.held.sum()), engine_kernel=spec.kernel,

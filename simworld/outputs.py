@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from simworld.rundir import write_atomically
 
 
 def _clean(value: Any) -> Any:
@@ -32,9 +33,7 @@ def write_summary(directory: Path, summary: dict) -> Path:
     """Write ``summary.json`` (strict JSON: no NaN) and return its path."""
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / "summary.json"
-    temporary = directory / "summary.json.tmp"  # readers never see half a file
-    temporary.write_text(json.dumps(_clean(summary), indent=2, allow_nan=False) + "\n")
-    os.replace(temporary, path)
+    write_atomically(path, json.dumps(_clean(summary), indent=2, allow_nan=False) + "\n")
     return path
 
 

@@ -18,6 +18,7 @@ def _worst(values) -> float | None:
 def figures_text(summary: dict) -> str:
     """The headline figures: coefficients, flow where the swarm flew, formation."""
     final, ratios = summary["final"], summary["ratios"]
+    rounds = summary.get("consensus_rounds")
     lines = []
     if final.get("coef_rmse") is not None:
         lines.append(
@@ -35,7 +36,7 @@ def figures_text(summary: dict) -> str:
     lines.append(
         f"  centre spread {_fmt(final['center_spread'])}, radius error "
         f"{_fmt(final['radius_error'])}, estimate gap {_fmt(final.get('estimate_gap'))}, "
-        f"consensus {summary.get('consensus')} ({summary.get('consensus_rounds')} rounds/step)")
+        f"consensus {summary.get('consensus')} ({rounds} round{'' if rounds == 1 else 's'}/step)")
     if summary.get("consensus_fallback"):
         lines.append(f"  note: {summary['consensus_fallback']}")
     return "\n".join(lines)

@@ -27,6 +27,7 @@ from agent.step import (
     run_step,
 )
 from simworld.engine import run
+from simworld.summary_text import figures_text
 from simworld.truth import Truth, build_flow
 
 #: Every step recorded, every round run as the processes run them.
@@ -339,6 +340,9 @@ def test_engine_runs_every_method(method: str) -> None:
     assert summary["edge_messages_delivered"] == (48 * spec.rounds * 21 if method != "centralized"
                                                   else (48 + 2 * 12) * 21)
     assert summary["edge_messages_per_step"] == summary["messages_per_step"]
+    printed = figures_text(summary)
+    assert (f"consensus {method} (1 round/step)" in printed if spec.rounds == 1
+            else f"consensus {method} ({spec.rounds} rounds/step)" in printed)
     # the operator kernel counts the messages its map stands for, as the messages kernel does
     fast = run(load_spec("fig2", [*EVERY_STEP, f"consensus.method={method}",
                                   "engine.kernel=operator"], duration=2.0)).summary
