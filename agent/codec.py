@@ -24,9 +24,12 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
+from agent.flooding import MAX_ITEMS_PER_MESSAGE, Packet, item_dtype
+
 #: Protocol version: 2 added the run query, the fix's direct flow reading, the truth's
-#: centralized estimate, the method-named edge fields and liveliness tokens per life.
-VERSION = 2
+#: centralized estimate, the method-named edge fields and liveliness tokens per life;
+#: 3 the flooding edge fields (``items``, ``mark``, ``beyond``).
+VERSION = 3
 KINDS = ("fix", "cmd", "edge", "state", "truth", "control", "run")
 #: Reasons a message is rejected, for the counters.
 REASONS = (
@@ -59,12 +62,15 @@ class Shapes:
     agents: int
     filter_channels: int
     fields: tuple[tuple[str, bool], ...] = (("tau", True), ("eta", True))
+    #: flooding items carry the origin's circle centre (the consensus formation law)
+    item_centre: bool = False
 
     @classmethod
     def of(cls, spec: Any) -> Shapes:
         """The shapes of a :class:`agent.spec.RunSpec`."""
         return cls(spec.channels, spec.basis.size, spec.agents, spec.layout.channels,
-                   tuple(spec.method.fields.items()))
+                   tuple(spec.method.fields.items()),
+                   spec.values["formation"]["law"] == "consensus")
 
 
 # -- packing ----------------------------------------------------------------------
@@ -285,18 +291,107 @@ class EdgeMessage:
     values: dict[str, Any] = field(default_factory=dict)
 
     def encode(self) -> bytes:
+        values = dict(self.values)
+        packet = values.pop(FLOOD, None)
+        if packet is not None:
+            values.update(_packet_fields(packet))
         return _pack(self.kind, self.sender, self.step, {
             "round": self.round, "life": self.life, "centre": complex(self.centre),
-            **self.values})
+            **values})
 
     @classmethod
     def parse(cls, message: dict, shapes: Shapes) -> EdgeMessage:
         values: dict[str, Any] = {}
         for name, vector in shapes.fields:
+            if name == FLOOD:
+                values[name] = _parse_packet(message, shapes)
+                continue
             values[name] = _array(message, name, "<f8", (shapes.channels,), bound=1e18) \
                 if vector else _float(message, name, bound=1e15)
         return cls(message["from"], _int(message, "step"), _int(message, "round", high=10_000),
                    _int(message, "life", high=2**32), _complex(message, "centre", 1e6), values)
+
+
+#: The edge field of the flooding method: a :class:`agent.flooding.Packet`, on the wire as
+#: ``items`` (packed items), ``mark`` (the sender's watermark per origin, ``<i4``),
+#: ``beyond`` (the items it holds beyond: packed ``<u2`` origin, ``<u4`` step) and
+#: ``stamp`` (the round the account was composed in, ``step * rounds + round``).
+FLOOD = "flood"
+_BEYOND = np.dtype([("origin", "<u2"), ("step", "<u4")])
+#: Most items a flooding account may name beyond its watermark.
+MAX_BEYOND = 65536
+
+
+def _packet_fields(packet: Packet) -> dict[str, bytes]:
+    beyond = np.array(sorted(packet.beyond, key=lambda key: (key[1], key[0])), dtype=np.int64)
+    packed = np.zeros(len(beyond), dtype=_BEYOND)
+    if len(beyond):
+        packed["origin"], packed["step"] = beyond[:, 0], beyond[:, 1]
+    return {"items": np.ascontiguousarray(packet.items).tobytes(),
+            "mark": np.asarray(packet.watermark, dtype="<i4").tobytes(),
+            "beyond": packed.tobytes(), "stamp": int(packet.stamp)}
+
+
+def _bytes(message: dict, name: str, unit: int, most: int) -> bytes:
+    value = message.get(name)
+    if not isinstance(value, bytes) or len(value) % unit or len(value) > unit * most:
+        raise WireError("shape", f"{name} must be bytes of whole {unit}-byte records, at most "
+                                 f"{most} of them")
+    return value
+
+
+def _parse_packet(message: dict, shapes: Shapes) -> Packet:
+    """A flooding packet: structure and finiteness here; ranges in :mod:`agent.flooding`."""
+    dtype = item_dtype(shapes.item_centre)
+    items = np.frombuffer(_bytes(message, "items", dtype.itemsize, MAX_ITEMS_PER_MESSAGE),
+                          dtype=dtype)
+    for name in ("point", "ftilde") + (("centre",) if shapes.item_centre else ()):
+        if len(items) and not np.all(np.isfinite(items[name])):
+            raise WireError("nonfinite", f"flooding items with a non-finite {name}")
+    mark = np.frombuffer(_bytes(message, "mark", 4, shapes.agents), dtype="<i4")
+    if len(mark) != shapes.agents or (len(mark) and mark.min() < -1):
+        raise WireError("shape", f"mark must hold {shapes.agents} steps >= -1")
+    beyond = np.frombuffer(_bytes(message, "beyond", _BEYOND.itemsize, MAX_BEYOND),
+                           dtype=_BEYOND)
+    if len(beyond) and beyond["origin"].max() >= shapes.agents:
+        raise WireError("field", "beyond names an origin outside the run")
+    return Packet(items.copy(), mark.astype(np.int64),
+                  frozenset(zip(beyond["origin"].tolist(), beyond["step"].tolist(),
+                                strict=True)), _int(message, "stamp", low=-1))
+
+
+#: The life the engine assumes in the edge messages it sizes: a process's life is its start
+#: in ms mod 2^32, a 5-byte msgpack integer but for 65 s in every 49.7 days.
+SIZED_LIFE = 2**31
+_MSGPACK_WIDTHS = (0x80, 0x100, 0x10000, 0x100000000)
+
+
+def _width(value: int) -> int:
+    """The msgpack size class of a non-negative integer (0 .. 4)."""
+    return sum(value >= bound for bound in _MSGPACK_WIDTHS)
+
+
+_template_sizes: dict[tuple, int] = {}
+
+
+def edge_message_size(sender: int, step: int, rnd: int, values: dict[str, Any],
+                      shapes: Shapes) -> int:
+    """The encoded size of the edge message agent ``sender`` sends in ``(step, rnd)``.
+
+    A method of fixed-size fields (every one but flooding) has a size that depends
+    only on the integers' msgpack widths, so it is encoded once per width class; a
+    flooding message (``values[FLOOD]`` a packet) is encoded as it is.
+    """
+    if FLOOD in values:
+        return len(EdgeMessage(sender, step, rnd, SIZED_LIFE, 0j, values).encode())
+    key = (_width(sender), _width(step), _width(rnd), shapes.channels, shapes.fields)
+    size = _template_sizes.get(key)
+    if size is None:
+        template = {name: np.zeros(shapes.channels) if vector else 0.0
+                    for name, vector in shapes.fields}
+        size = len(EdgeMessage(sender, step, rnd, SIZED_LIFE, 0j, template).encode())
+        _template_sizes[key] = size
+    return size
 
 
 @dataclass(frozen=True)

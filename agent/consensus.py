@@ -43,6 +43,7 @@ import numpy as np
 
 from agent.errors import ConfigError
 from agent.evolve import evolve
+from agent.flooding import build_flooding
 from topologies.finite_time import apply_round, finite_time_schedule, outgoing
 from topologies.graph import Digraph
 from topologies.stability import check_stability, round_matrix
@@ -194,8 +195,16 @@ class ConsensusMethod(Protocol):
     needs_every_round: bool
     #: message fields: name -> True for a vector of ``channels`` values, False for a number
     fields: dict[str, bool]
+    #: whether agents share their raw measurements (flooding: :meth:`measure` takes each
+    #: step's items) instead of averaging filter channels (:meth:`begin`)
+    shares_measurements: bool
+    #: whether all fault-free rounds of a step are one linear map (:meth:`operator`)
+    linear: bool
+    #: extra rounds after the last step, so that what is in flight reaches everyone
+    drain_rounds: int
 
-    def initial(self, count: int, slots: int, channels: int) -> Any: ...
+    def initial(self, count: int, slots: int, channels: int,
+                agents: np.ndarray | None = None) -> Any: ...
     def begin(self, state: Any, target: np.ndarray, fresh: np.ndarray) -> Any: ...
     def send(self, state: Any, rnd: int, out_degree: np.ndarray) -> tuple[Any, dict]: ...
     def stand_in(self, state: Any, rnd: int) -> dict[str, np.ndarray]: ...
@@ -231,12 +240,16 @@ class PIConsensus:
     name: str = "pi"
     cumulative: bool = False
     needs_every_round: bool = False
+    shares_measurements: bool = False
+    linear: bool = True
+    drain_rounds: int = 0
 
     @property
     def fields(self) -> dict[str, bool]:
         return {"tau": True, "eta": True}
 
-    def initial(self, count: int, slots: int, channels: int) -> PIState:
+    def initial(self, count: int, slots: int, channels: int,
+                agents: np.ndarray | None = None) -> PIState:
         zeros = np.zeros((count, channels))
         return PIState(zeros, zeros.copy(), zeros.copy())
 
@@ -313,12 +326,16 @@ class RatioConsensus:
     name: str = "ratio"
     cumulative: bool = True
     needs_every_round: bool = False
+    shares_measurements: bool = False
+    linear: bool = True
+    drain_rounds: int = 0
 
     @property
     def fields(self) -> dict[str, bool]:
         return {"sigma": True, "omega": False}
 
-    def initial(self, count: int, slots: int, channels: int) -> RatioState:
+    def initial(self, count: int, slots: int, channels: int,
+                agents: np.ndarray | None = None) -> RatioState:
         vectors, slotted = np.zeros((count, channels)), np.zeros((count, slots, channels))
         return RatioState(
             y=vectors, z=np.zeros(count), sent=vectors.copy(), sent_weight=np.zeros(count),
@@ -401,6 +418,9 @@ class FiniteTimeConsensus:
     name: str = "finite_time"
     cumulative: bool = True
     needs_every_round: bool = True
+    shares_measurements: bool = False
+    linear: bool = True
+    drain_rounds: int = 0
 
     @property
     def rounds(self) -> int:
@@ -410,7 +430,8 @@ class FiniteTimeConsensus:
     def fields(self) -> dict[str, bool]:
         return {"x": True}
 
-    def initial(self, count: int, slots: int, channels: int) -> FiniteTimeState:
+    def initial(self, count: int, slots: int, channels: int,
+                agents: np.ndarray | None = None) -> FiniteTimeState:
         return FiniteTimeState(np.zeros((count, channels)), np.zeros((count, channels)))
 
     def begin(self, state: FiniteTimeState, target: np.ndarray,
@@ -453,12 +474,16 @@ class CentralizedConsensus:
     rounds: int = 1
     cumulative: bool = True
     needs_every_round: bool = True
+    shares_measurements: bool = False
+    linear: bool = True
+    drain_rounds: int = 0
 
     @property
     def fields(self) -> dict[str, bool]:
         return {"x": True}
 
-    def initial(self, count: int, slots: int, channels: int) -> FiniteTimeState:
+    def initial(self, count: int, slots: int, channels: int,
+                agents: np.ndarray | None = None) -> FiniteTimeState:
         return FiniteTimeState(np.zeros((count, channels)), np.zeros((count, 0)))
 
     def begin(self, state: FiniteTimeState, target: np.ndarray,
@@ -580,6 +605,10 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
         return FiniteTimeConsensus(finite_time_schedule(spec.graph))
     if name == "centralized":
         return CentralizedConsensus(spec.agents)
+    if name == "flooding":
+        return build_flooding(spec.graph, rounds, spec.basis, spec.sigma, spec.flow_sigma,
+                              spec.dt, spec.steps, spec.formation.law == "consensus",
+                              spec.estimator.measurement == "direct")
     rounds = 10 if rounds is None else rounds
     if name == "ratio":
         # column-stochastic: converges on every strongly connected digraph, any rounds

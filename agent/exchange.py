@@ -28,6 +28,7 @@ import numpy as np
 
 from agent.consensus import sum_in_slot_order
 from agent.faults import EDGE, FaultPlan, LinkSet
+from agent.wire import EdgeWire
 from topologies.graph import Digraph
 
 #: Memory key of the circle centres, which ride on every round's message.
@@ -227,8 +228,10 @@ class InMemoryExchange:
         World step, for partitions given in simulated seconds.
     """
 
-    def __init__(self, graph: Digraph, plan: FaultPlan, rounds: int, dt: float) -> None:
+    def __init__(self, graph: Digraph, plan: FaultPlan, rounds: int, dt: float,
+                 wire: EdgeWire | None = None) -> None:
         n = graph.n
+        self.wire = wire
         width = max([len(nbrs) for nbrs in graph.in_neighbours] + [0])
         self.index = np.full((n, width), n, dtype=np.intp)
         for k, nbrs in enumerate(graph.in_neighbours):
@@ -240,6 +243,7 @@ class InMemoryExchange:
         self.slot_edges = [(int(self.index[k, s]), k) for k in range(n) for s in range(width)
                            if self.valid[k, s]]
         self.links = LinkSet(plan, EDGE, self.slot_edges, rounds=rounds, dt=dt)
+        self.slot_sources = np.array([src for src, _ in self.slot_edges], dtype=np.intp)
         # the memory is kept whenever a message may ever be missing (a lost fix too)
         self.lossy = self.links.active or plan.fixes.active
         self.memory = NeighbourMemory(self.valid)
@@ -263,9 +267,17 @@ class InMemoryExchange:
         centres = self.gather(outgoing.centre)
         if not self.lossy:
             self.delivered += len(self.slot_edges)
+            if self.wire is not None:
+                self.wire.count(step, rnd, outgoing.values, self.out_degree.astype(np.int64))
             return self._all_arrived(values, centres)
+        decisions = self.links.decide(step, rnd)
+        if self.wire is not None:
+            # the copies each sender puts: what the fault plan sends of its out-edges
+            copies = np.zeros(len(self.sending), dtype=np.int64)
+            np.add.at(copies, self.slot_sources, decisions.sent)
+            self.wire.count(step, rnd, outgoing.values, copies * self.sending)
         mask = np.zeros(self.valid.shape, dtype=bool)
-        mask[self.valid] = self.links.decide(step, rnd).on_time
+        mask[self.valid] = decisions.on_time
         # an agent that sits this step out neither sends nor takes anything in
         mask &= self.gather(self.sending) & self.sending[:, None]
         self.delivered += int(mask.sum())

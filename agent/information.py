@@ -92,9 +92,15 @@ def measurement_channels(
         Per-axis measurement variance ``R_k`` (the note's Table 1 takes one per
         vehicle).
     """
+    return weighted_channels(psi, ftilde, 1.0 / np.asarray(variance, dtype=float))
+
+
+def weighted_channels(psi: np.ndarray, ftilde: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """``[triu(w psi psi^T), Re(w psi ftilde), Im(w psi ftilde)]`` with the weight ``w = 1 / R``
+    given directly (``(...)``), as a flooding agent derives it for an item it holds."""
     size = psi.shape[-1]
     rows, cols, _ = _upper_indices(size)
-    weight = (1.0 / np.asarray(variance, dtype=float))[..., None]
+    weight = np.asarray(weight, dtype=float)[..., None]
     upper = psi[..., rows] * psi[..., cols] * weight
     y = psi * (np.asarray(ftilde)[..., None] * weight)
     return np.concatenate([upper, y.real, y.imag], axis=-1)

@@ -92,7 +92,10 @@ def folded_information(spec: RunSpec, state: AgentState,
                        skipped: list[FixMessage]) -> np.ndarray | None:
     """The measurements of skipped fixes' intervals, to fold into this step (``(1, d)``)."""
     usable = [fix for fix in skipped if fix.previous_position is not None]
-    if not usable or spec.estimator.measurement == "direct":
+    # flooding shares items, not channels: a skipped interval is not folded in (its origin
+    # made no item of it)
+    if not usable or spec.estimator.measurement == "direct" or \
+            spec.method.shares_measurements:
         return None
     return interval_information(
         spec, np.array([f.previous_position for f in usable]),
@@ -201,7 +204,7 @@ class AgentLoop:
             self.sent.append((time.monotonic() + min(copies), float(command[0])))
         peer.counters["sent"] += peer.outbox.send(
             self.joined.command_publisher,
-            CommandMessage(self.agent_id, step, float(command[0])).encode(), copies)
+            CommandMessage(self.agent_id, step, float(command[0])).encode(), copies, "cmd")
 
     def note_first(self, fix: FixMessage) -> None:
         """A restarted process (the world says so) or a late start, noted once."""
@@ -234,11 +237,12 @@ class AgentLoop:
         for links in (self.exchange.send_links, self.commands):
             injected.update(links.counts)
         average = self.spec.method.average(state.consensus)[0, : self.spec.layout.channels]
-        self.joined.state_publisher.put(StateMessage(
+        payload = StateMessage(
             self.agent_id, max(int(state.step[0]), 0) if step is None else step,
-            state.estimate[0],
-            complex(state.centre[0]), average, {**peer.counters, **injected}, final,
-        ).encode())
+            state.estimate[0], complex(state.centre[0]), average,
+            {**peer.counters, **peer.outbox.bytes_sent, **injected}, final,
+        ).encode()
+        peer.outbox.put(self.joined.state_publisher, payload, "state")
 
 
 def run_agent(spec: RunSpec, agent_id: int, endpoints: Endpoints) -> int:
@@ -247,7 +251,8 @@ def run_agent(spec: RunSpec, agent_id: int, endpoints: Endpoints) -> int:
         raise ConfigError(f"--id must be in [0, {spec.agents - 1}], got {agent_id}")
     if spec.method.name == "centralized":
         raise ConfigError("consensus.method = centralized is a baseline of the in-process "
-                          "engine (flowswarm sim); agent processes run pi, ratio or finite_time")
+                          "engine (flowswarm sim); agent processes run pi, ratio, finite_time or "
+                          "flooding")
     interrupted = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: interrupted.set())

@@ -70,6 +70,7 @@ class Peer:
             self.reject("key", f"unexpected key {key}")
             return
         kind, ids = parsed
+        self.counters[f"bytes_received_{kind}"] += len(payload)
         sender: int | str = ids[0] if kind in ("edge", "cmd", "state") else "world"
         try:
             message = codec.decode(payload, kind, sender, self.shapes,

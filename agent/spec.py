@@ -105,7 +105,7 @@ TEXT = (str,)
 
 #: Preset names a run may start from (``run.scenario``); ``custom`` starts from the defaults.
 SCENARIOS = ("fig2", "fig3", "custom")
-CONSENSUS_METHODS = ("pi", "ratio", "finite_time", "centralized")
+CONSENSUS_METHODS = ("pi", "ratio", "finite_time", "flooding", "centralized")
 MEASUREMENTS = ("exact", "paper", "direct")
 LAWS = ("laplacian", "all_to_all", "consensus")
 STARTS = ("gaussian", "disc")
@@ -140,13 +140,15 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
     ),
     "consensus": (
         Key("method", TEXT, "pi", "pi (the note's), ratio (loss-robust running sums), "
-            "finite_time (exact average in q rounds), centralized (engine baseline)",
+            "finite_time (exact average in q rounds), flooding (measurements, not matrices: "
+            "exact), centralized (engine baseline)",
             choices=CONSENSUS_METHODS),
         Key("k_p", NUMBER, 5.0, "PI proportional gain K_P", low=0),
         Key("k_i", NUMBER, 5.0, "PI integral gain K_I", low=0),
         Key("xi", NUMBER, 1.0, "PI input gain xi", low=0, low_open=True),
         Key("rounds", (int, type(None)), None,
-            "rounds of messages per step p (pi, ratio: default 10; finite_time: from the graph)",
+            "rounds of messages per step p (pi, ratio: default 10; finite_time: from the graph; "
+            "flooding: default the graph's diameter)",
             low=1, high=10_000),
     ),
     "estimator": (
@@ -518,6 +520,8 @@ class RunSpec:
         """The engine kernel this run uses: ``auto`` resolved (``operator`` unless a
         consensus message can be lost, then ``messages``)."""
         kernel = self.values["engine"]["kernel"]
+        if not self.method.linear:
+            return "messages"
         if kernel != "auto":
             return kernel
         lossy = self.faults.edges_active or self.faults.fixes.active
@@ -603,6 +607,12 @@ class RunSpec:
 
     def _check_kernel(self, where: str) -> None:
         faults = self.faults
+        if self.values["engine"]["kernel"] == "operator" and not self.method.linear:
+            raise ConfigError(
+                f"{where}: engine.kernel = operator folds a step's rounds into one linear map, "
+                f"which consensus.method = {self.method.name} is not; use engine.kernel = "
+                "messages (or auto)"
+            )
         if self.values["engine"]["kernel"] == "operator" and (faults.edges_active
                                                               or faults.fixes.active):
             raise ConfigError(

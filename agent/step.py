@@ -36,6 +36,7 @@ from agent.consensus import ConsensusMethod, sum_in_slot_order
 from agent.errors import ShapeError
 from agent.evolve import evolve
 from agent.exchange import Exchange, Outgoing
+from agent.flooding import DIRECT, EMPTY
 from agent.measurement import flow_measurement, measurement_variance
 from agent.prediction import predict_motion
 from agent.spec import RunSpec
@@ -52,6 +53,9 @@ class Fix:
     previous_position: np.ndarray | None = None
     previous_heading: np.ndarray | None = None
     flow: np.ndarray | None = None
+    #: which agents take this fix (the engine's agents whose fix was lost sit the step out,
+    #: and make no measurement item of it); ``None``: all
+    present: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -124,7 +128,7 @@ def initial_state(spec: RunSpec, agents: np.ndarray, slots: int) -> AgentState:
         started=np.zeros(count, dtype=bool),
         solve_failures=np.zeros(count, dtype=np.int64),
         held=np.zeros(count, dtype=np.int64),
-        consensus=spec.method.initial(count, slots, spec.channels),
+        consensus=spec.method.initial(count, slots, spec.channels, agents=agents),
     )
 
 
@@ -198,6 +202,31 @@ def _measure(spec: RunSpec, state: AgentState, step: int, fix: Fix) -> np.ndarra
     if spec.estimator.measurement == "direct":
         psi = spec.basis.evaluate(fix.position)
         return information.measurement_channels(psi, fix.flow, state.flow_variance)
+    ftilde, where, has_previous, elapsed, _ = _difference_measurement(spec, state, step, fix)
+    tau0 = information.measurement_channels(spec.basis.evaluate(where), ftilde, state.variance)
+    # across a gap of several steps the noise is spread over a longer time:
+    # R = 2 sigma^2 / elapsed^2, so the weight 1/R grows as (elapsed / dt)^2
+    weight_scale = (elapsed / spec.dt) ** 2
+    return tau0 * np.where(has_previous, weight_scale, 0.0)[:, None]
+
+
+def _items(spec: RunSpec, state: AgentState, step: int, fix: Fix,
+           centre: np.ndarray) -> np.ndarray:
+    """This step's measurement items of every agent (flooding, ``docs/method.md`` 7c)."""
+    method = spec.method
+    if spec.estimator.measurement == "direct":
+        gap = np.full(state.count, DIRECT)
+        point, ftilde = fix.position, np.asarray(fix.flow, dtype=complex)
+    else:
+        ftilde, point, has_previous, _, gap = _difference_measurement(spec, state, step, fix)
+        gap = np.where(has_previous, gap, EMPTY)
+    previous_step = np.where(state.started, state.step, -1)
+    return method.make_items(state.consensus, step, gap, point, ftilde, previous_step, centre)
+
+
+def _difference_measurement(spec: RunSpec, state: AgentState, step: int, fix: Fix):
+    """``ftilde`` and where it applies from the fix and the one before (``docs/method.md``
+    section 5), whether there was one before, the time between them and the steps."""
     previous, previous_heading, last = state.position, state.heading, state.step
     if fix.previous_position is not None:
         # the agent missed the fix before this one: measure over [step - 1, step]
@@ -207,14 +236,11 @@ def _measure(spec: RunSpec, state: AgentState, step: int, fix: Fix) -> np.ndarra
         previous_heading = np.where(use, fix.previous_heading, previous_heading)
         last = np.where(use, step - 1, last)
     has_previous = (last >= 0) & (last < step)
-    elapsed = np.where(has_previous, step - last, 1) * spec.dt
+    gap = np.where(has_previous, step - last, 1)
+    elapsed = gap * spec.dt
     ftilde, where = flow_measurement(previous, fix.position, previous_heading, fix.heading,
                                      elapsed, _difference(spec))
-    tau0 = information.measurement_channels(spec.basis.evaluate(where), ftilde, state.variance)
-    # across a gap of several steps the noise is spread over a longer time:
-    # R = 2 sigma^2 / elapsed^2, so the weight 1/R grows as (elapsed / dt)^2
-    weight_scale = (elapsed / spec.dt) ** 2
-    return tau0 * np.where(has_previous, weight_scale, 0.0)[:, None]
+    return ftilde, where, has_previous, elapsed, gap
 
 
 def begin_step(
@@ -236,16 +262,27 @@ def begin_step(
     channels = spec.layout.channels
     if extra is not None and extra.shape != (state.count, channels):
         raise ShapeError("extra information", (state.count, channels), extra.shape)
-    tau0 = _measure(spec, state, step, evolve(fix, position=position, heading=heading))
+    method = spec.method
+    fix = evolve(fix, position=position, heading=heading)
+    centre = _centre(spec, state.estimate, position, heading)
+    if method.shares_measurements:
+        # the step's input is its measurement items; their information is what the
+        # holders derive from them
+        items = _items(spec, state, step, fix, centre)
+        tau0 = method.item_channels(items)
+        consensus = method.measure(state.consensus, items, fix.present)
+    else:
+        tau0 = _measure(spec, state, step, fix)
     if extra is not None:
         tau0 = tau0 + extra
     fresh = ~state.started
     total = np.where(fresh[:, None], tau0, state.total + tau0)
-
-    centre = _centre(spec, state.estimate, position, heading)
-    target = total if spec.method.cumulative else tau0
-    if spec.formation.law == "consensus":
-        target = np.concatenate([target, centre.real[:, None], centre.imag[:, None]], axis=1)
+    if not method.shares_measurements:
+        target = total if method.cumulative else tau0
+        if spec.formation.law == "consensus":
+            target = np.concatenate([target, centre.real[:, None], centre.imag[:, None]],
+                                    axis=1)
+        consensus = method.begin(state.consensus, target, fresh)
     return evolve(
         state,
         step=np.full(state.count, step, dtype=np.int64),
@@ -255,7 +292,7 @@ def begin_step(
         total=total,
         centre=centre,
         started=np.ones(state.count, dtype=bool),
-        consensus=spec.method.begin(state.consensus, target, fresh),
+        consensus=consensus,
     )
 
 
@@ -306,7 +343,9 @@ def run_step(
                          exchange.newest_centre_sum(state.centre), exchange.in_degree)
         steer_first(early)
     consensus, centre_sum, done, missing = state.consensus, None, 0, 0
-    for rnd in range(method.rounds):
+    # after the last step a method that relays what it holds drains what is in flight
+    rounds = method.rounds + (method.drain_rounds if step >= spec.steps else 0)
+    for rnd in range(rounds):
         # asked before the method gives anything away: a round given but never held would
         # create mass (ratio consensus' running sums)
         if not exchange.round_allowed(step, rnd):
@@ -320,7 +359,7 @@ def run_step(
         done, missing = done + 1, missing + received.missing
     if centre_sum is None and early is None:
         centre_sum = np.zeros(state.count, dtype=complex)
-    complete = done == method.rounds or not method.needs_every_round
+    complete = done >= method.rounds or not method.needs_every_round
     state, command = finish_step(spec, evolve(state, consensus=consensus), centre_sum,
                                  exchange.in_degree, complete, steer=early is None)
     return StepResult(state, command if early is None else early, done, missing)

@@ -21,7 +21,7 @@ import heapq
 import json
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -335,10 +335,13 @@ class Outbox:
     def __init__(self) -> None:
         self._heap: list[tuple[float, int, object, bytes]] = []
         self._sequence = 0
+        #: payload bytes put, by kind (``bytes_sent_<kind>``), counted as they are given
+        self.bytes_sent: Counter = Counter()
 
-    def send(self, publisher, payload: bytes, delays: list[float]) -> int:
+    def send(self, publisher, payload: bytes, delays: list[float], kind: str = "other") -> int:
         """Put now (delay 0) or schedule each copy; returns the number of copies."""
         now = time.monotonic()
+        self.bytes_sent[f"bytes_sent_{kind}"] += len(payload) * len(delays)
         for delay in delays:
             if delay <= 0:
                 publisher.put(payload)
@@ -346,6 +349,11 @@ class Outbox:
                 self._sequence += 1
                 heapq.heappush(self._heap, (now + delay, self._sequence, publisher, payload))
         return len(delays)
+
+    def put(self, publisher, payload: bytes, kind: str) -> None:
+        """Put one copy now, counted."""
+        self.bytes_sent[f"bytes_sent_{kind}"] += len(payload)
+        publisher.put(payload)
 
     def flush(self) -> None:
         now = time.monotonic()

@@ -148,13 +148,14 @@ class ZenohExchange:
 
     # -- sending -------------------------------------------------------------------------
     def _send(self, step: int, rnd: int, outgoing: Outgoing) -> None:
-        values = {name: (float(value[0]) if value.ndim == 1 else value[0])
-                  for name, value in outgoing.values.items()}
+        # a number per agent is sent as a number; vectors and objects (a flooding packet)
+        # as they are
+        values = {name: (float(value[0]) if value.ndim == 1 and value.dtype != object
+                         else value[0]) for name, value in outgoing.values.items()}
         payload = EdgeMessage(self.agent_id, step, rnd, self.life, complex(outgoing.centre[0]),
                               values).encode()
         decisions = self.send_links.decide(step, rnd)
         clock = "lockstep" if self.lockstep else "realtime"
-        outbox = self.peer.outbox
         for index, publisher in enumerate(self.publishers):
             copies = decisions.copies(index, self.reorder_delay[index], clock)
             held = self.held.pop(index, None)
@@ -162,9 +163,14 @@ class ZenohExchange:
                 # one round late: it leaves after this link's next message
                 self.held[index] = (publisher, payload, copies)
             else:
-                self.counters["sent"] += outbox.send(publisher, payload, copies)
+                self._put(publisher, payload, copies)
             if held is not None:
-                self.counters["sent"] += outbox.send(held[0], held[1], held[2])
+                self._put(*held)
+
+    def _put(self, publisher, payload: bytes, copies: list[float]) -> None:
+        sent = self.peer.outbox.send(publisher, payload, copies, "edge")
+        self.counters["sent"] += sent
+        self.counters["edge_messages_sent"] += sent
 
     # -- receiving -----------------------------------------------------------------------
     def on_edge(self, message: EdgeMessage, ids: tuple[int, ...]) -> None:
@@ -178,7 +184,7 @@ class ZenohExchange:
             # a neighbour cannot be this far ahead; bounded memory, no poisoning
             self.peer.reject("future", f"edge for step {step} at step {self.step}")
             return
-        if rnd >= self.rounds:
+        if rnd >= self.rounds + self.spec.method.drain_rounds:
             self.peer.reject("field", f"round {rnd} >= {self.rounds}")
             return
         if message.life not in self.token_lives().get(src, ()):

@@ -23,6 +23,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from agent.codec import Shapes
 from agent.consensus import sum_in_slot_order
 from agent.errors import ConfigError
 from agent.evolve import evolve
@@ -40,6 +41,7 @@ from agent.step import (
     keep_where,
     run_step,
 )
+from agent.wire import EdgeWire, wire_summary
 from simworld.recorder import Recorder, RunResult, build_summary
 from simworld.truth import Truth, build_flow
 
@@ -89,7 +91,8 @@ def run(spec: RunSpec, progress: Progress | None = None,
     truth = Truth(spec, flow)
     n, steps, every = spec.agents, spec.steps, int(spec.output.metrics_every)
     kind = CentralExchange if spec.method.name == "centralized" else InMemoryExchange
-    exchange = kind(spec.graph, spec.faults, spec.rounds, spec.dt)
+    wire = EdgeWire(Shapes.of(spec))
+    exchange = kind(spec.graph, spec.faults, spec.rounds, spec.dt, wire)
     operator = spec.method.operator(spec.graph) if spec.kernel == "operator" else None
     agents = initial_state(spec, np.arange(n), slots=exchange.index.shape[1])
     centralized = CentralizedFilter.start(spec.layout, spec.prior_information)
@@ -104,6 +107,8 @@ def run(spec: RunSpec, progress: Progress | None = None,
         fix = truth.fixes()
         active = fix_links.decide(step).sent > 0 if fix_links.active else everyone
         exchange.sending = active
+        if fix_links.active:
+            fix = evolve(fix, present=active)
         if operator is None:
             result = run_step(spec, agents, step, fix, exchange)
         else:
@@ -129,11 +134,14 @@ def run(spec: RunSpec, progress: Progress | None = None,
     elapsed = time.perf_counter() - started
     if operator is not None:  # its rounds are one map: every message counts, none is lost
         exchange.delivered += spec.method.messages_per_step(spec.graph) * (steps + 1)
+        wire.count_fault_free(steps, spec.rounds, spec.graph.out_degree)
     summary = build_summary(
         spec, recorder, elapsed, solve_failures=int(agents.solve_failures.sum()),
         estimate_held=int(agents.held.sum()), engine_kernel=spec.kernel,
         edge_messages_delivered=exchange.delivered,
         edge_messages_per_step=exchange.delivered / (steps + 1),  # steps 0..steps exchange
+        wire=wire_summary(wire.bytes, wire.messages, n * (steps + 1),
+                          float(spec.runtime.rate)),
     )
     if spec.faults.active:
         injected = {}

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from agent.wire import wire_line
+
 
 def _fmt(value) -> str:
     return "n/a" if value is None else f"{value:.4g}"
@@ -48,6 +50,7 @@ def sim_text(summary: dict, out: Path) -> str:
         f"{summary['scenario']}: N={summary['agents']} T={summary['duration']:g}s "
         f"seed={summary['seed']} wall={summary['wall_time_s']:.2f}s\n"
         f"{figures_text(summary)}\n"
+        f"{wire_line(summary)}"
         f"  wrote {out / 'summary.json'} and {out / 'timeseries.npz'}"
     )
 
@@ -62,6 +65,7 @@ def distributed_text(summary: dict, out: Path) -> str:
         f"  network: sent {network.get('sent')}, received {network.get('received')}, "
         f"late {network.get('late')}, missing {network.get('missing')}, "
         f"rejected {network.get('rejected')}, dropped {network.get('dropped')}\n"
+        f"{wire_line(summary)}"
         f"{behind_line(summary)}"
         f"  run directory {out} (summary.json, timeseries.npz, run.toml, one log per process)"
     )

@@ -87,7 +87,8 @@ class WorldPeer:
             keys.alive("world", 0, int(time.time()) & 0xFFFFFFFF)))
 
     def stop(self, step: int, reason: str) -> None:
-        self.control.put(ControlMessage(step, "stop", reason).encode())
+        self.peer.outbox.put(self.control, ControlMessage(step, "stop", reason).encode(),
+                             "control")
 
     def close(self) -> None:
         for item in self.declared:
@@ -178,7 +179,7 @@ class WorldLoop:
         no_fix = [k for k in range(spec.agents) if not sent[k]]
         for k, payload in _fix_messages(step, self.truth.time, fix, state, no_fix):
             peer.peer.counters["sent"] += peer.peer.outbox.send(peer.fixes[k], payload,
-                                                                [0.0] * int(sent[k]))
+                                                                [0.0] * int(sent[k]), "fix")
         with_fix = state.live_agents() & (sent > 0)
         self.observer = begin_step(spec, self.observer, step, fix)
         # the centralized filter takes the measurements the swarm can take: none from an
@@ -219,10 +220,10 @@ class WorldLoop:
 
     def publish_truth(self, step: int, targets: np.ndarray) -> None:
         truth = self.truth
-        self.peer.truth.put(TruthMessage(
+        self.peer.peer.outbox.put(self.peer.truth, TruthMessage(
             step, truth.time, truth.position, truth.heading, truth.centres(),
             self.centralized.estimate, targets[:, : self.spec.layout.channels].sum(axis=0),
-        ).encode())
+        ).encode(), "truth")
         if self.line is not None:
             centres = truth.centres()
             self.line(step, self.spec.steps,

@@ -22,6 +22,7 @@ import numpy as np
 
 from agent.information import CentralizedFilter
 from agent.spec import RunSpec
+from agent.wire import wire_summary
 from simworld.flowfields import Flowfield
 from simworld.outputs import write_summary, write_timeseries
 from simworld.recorder import Recorder, build_summary
@@ -136,6 +137,7 @@ class Outputs:
             self.spec, self.recorder, elapsed, mode="distributed", complete=complete,
             clock=self.spec.runtime.clock, solve_failures=None,
             network=network_summary(self.spec, state, self.incomplete),
+            wire=process_wire(self.spec, state, self.recorded),
         )
         if not complete:
             summary["reached_step"] = self.recorded
@@ -160,6 +162,20 @@ def _age_figures(histogram: np.ndarray) -> dict | None:
     return {"median": int(np.searchsorted(cumulative, 0.5 * total)),
             "p90": int(np.searchsorted(cumulative, 0.9 * total)),
             "max": int(np.flatnonzero(histogram)[-1])}
+
+
+def process_wire(spec: RunSpec, state: WorldState, recorded: int) -> dict:
+    """The ``wire`` block of a distributed run, from every process's byte counts."""
+    agents: Counter = Counter()
+    for counters in state.agent_counters.values():
+        agents.update(counters)
+    everyone = Counter(agents)
+    if state.peer is not None:
+        everyone.update(state.peer.counters)
+        everyone.update(state.peer.outbox.bytes_sent)
+    agent_steps = spec.agents * (max(recorded, 0) + 1)
+    return wire_summary(agents["bytes_sent_edge"], agents["edge_messages_sent"], agent_steps,
+                        float(spec.runtime.rate), everyone, agents)
 
 
 def network_summary(spec: RunSpec, state: WorldState, incomplete: int) -> dict:

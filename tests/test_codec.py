@@ -1,4 +1,4 @@
-"""Wire codec (protocol v2) and key layout: round trips of every typed message, and every
+"""Wire codec (protocol v3) and key layout: round trips of every typed message, and every
 malformed input refused by reason."""
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def same_value(x, y) -> bool:
 
 def test_every_kind_has_a_message_class() -> None:
     assert set(codec.MESSAGES) == set(codec.KINDS)
-    assert codec.VERSION == 2
+    assert codec.VERSION == 3
     assert set(_messages()) == set(codec.KINDS)
 
 
@@ -76,7 +76,8 @@ def test_round_trip_of_every_kind(kind):
     payload = message.encode()
     assert isinstance(payload, bytes)
     raw = msgpack.unpackb(payload)
-    assert raw["v"] == 2 and raw["kind"] == kind and raw["from"] == sender and raw["step"] == 4
+    assert raw["v"] == codec.VERSION and raw["kind"] == kind
+    assert raw["from"] == sender and raw["step"] == 4
     allowed = frozenset({1}) if kind == "edge" else None
     shapes = None if kind == "run" else SHAPES
     decoded = codec.decode(payload, kind, sender, shapes, allowed_senders=allowed)
@@ -133,14 +134,15 @@ def test_the_run_message_carries_a_whole_description():
                            None)
     assert decoded.flowswarm == "0.1.0"
     assert spec_from_dict(decoded.run).shared_dict() == spec.shared_dict()
-    bad = msgpack.packb({"v": 2, "kind": "run", "from": "world", "step": 0, "run": [1]})
+    bad = msgpack.packb({"v": codec.VERSION, "kind": "run", "from": "world", "step": 0,
+                         "run": [1]})
     with pytest.raises(codec.WireError) as error:
         codec.decode(bad, "run", "world", None)
     assert error.value.reason == "field"
 
 
 def _fix(**fields) -> bytes:
-    base = {"v": 2, "kind": "fix", "from": "world", "step": 4, "t": 0.4,
+    base = {"v": codec.VERSION, "kind": "fix", "from": "world", "step": 4, "t": 0.4,
             "position": [0.0, 1.0], "heading": 0.3}
     base.update(fields)
     return msgpack.packb({k: v for k, v in base.items() if v is not ...}, use_bin_type=True)
@@ -185,7 +187,7 @@ def test_a_fix_carries_the_fix_before_and_the_flow_sensor():
 
 
 def _raw(**fields) -> bytes:
-    base = {"v": 2, "kind": "edge", "from": 1, "step": 4, "round": 0, "life": 1,
+    base = {"v": codec.VERSION, "kind": "edge", "from": 1, "step": 4, "round": 0, "life": 1,
             "tau": codec.pack_array(np.zeros(7)), "eta": codec.pack_array(np.zeros(7)),
             "centre": [1.0, 2.0]}
     base.update(fields)
@@ -202,7 +204,7 @@ HOSTILE = {
     "truncated": (_raw()[:-5], "msgpack"),
     "not a map": (msgpack.packb([1, 2, 3]), "msgpack"),
     "version 1": (_raw(v=1), "version"),
-    "version 3": (_raw(v=3), "version"),
+    "version 4": (_raw(v=4), "version"),
     "missing version": (_raw(v=...), "version"),
     "wrong kind": (_raw(kind="cmd"), "kind"),
     "impersonation": (_raw(**{"from": 2}), "sender"),
@@ -240,7 +242,7 @@ def test_hostile_input_is_rejected_with_its_reason(case):
 
 
 def test_a_peer_on_another_version_is_told_both_versions():
-    with pytest.raises(codec.WireError, match="version 1.*speaks 2"):
+    with pytest.raises(codec.WireError, match="version 1.*speaks 3"):
         codec.decode(_raw(v=1), "edge", 1, SHAPES)
 
 
@@ -260,7 +262,8 @@ def test_a_peer_on_another_version_is_told_both_versions():
     ],
 )
 def test_other_kinds_refuse_bad_fields(kind, sender, fields, reason):
-    payload = msgpack.packb({"v": 2, "kind": kind, "from": sender, "step": 1, **fields},
+    payload = msgpack.packb({"v": codec.VERSION, "kind": kind, "from": sender, "step": 1,
+                             **fields},
                             use_bin_type=True)
     with pytest.raises(codec.WireError) as error:
         codec.decode(payload, kind, sender, SHAPES)

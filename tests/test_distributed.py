@@ -38,10 +38,14 @@ COMPARED = ("estimates", "positions", "headings", "commands", "estimate_centrali
 #: flow sensor with a different GPS noise on every vehicle (the fixes carry the reading)
 RUNS = [("pi", ()), ("ratio", ()), ("finite_time", ()),
         ("pi", ("estimator.measurement=direct",
-                "world.sigma=[0.01, 0.02, 0.01, 0.03, 0.01, 0.02]"))]
+                "world.sigma=[0.01, 0.02, 0.01, 0.03, 0.01, 0.02]")),
+        ("flooding", ()),
+        # measurement items under loss and lost fixes: seeded, so still number for number
+        ("flooding", ("faults.loss=0.3", "faults.fixes={loss=0.1}"))]
 
 
-@pytest.fixture(scope="module", params=RUNS, ids=["pi", "ratio", "finite_time", "direct"])
+@pytest.fixture(scope="module", params=RUNS, ids=["pi", "ratio", "finite_time", "direct",
+                                                  "flooding", "flooding-faults"])
 def distributed_run(tmp_path_factory, request):
     """One lockstep demo run per case, with an outside peer on every key."""
     method, settings = request.param
@@ -96,7 +100,8 @@ def distributed_run(tmp_path_factory, request):
     )
     assert sim.returncode == 0, sim.stderr
     return {"out": out, "inbox": inbox, "keys": keys, "ready": ready.is_set(), "stdout": stdout,
-            "method": method, "viewer": method == "pi" and not settings}
+            "method": method, "viewer": method == "pi" and not settings,
+            "faults": any(setting.startswith("faults.") for setting in settings)}
 
 
 def test_distributed_lockstep_equals_in_process_engine(distributed_run):
@@ -113,6 +118,15 @@ def test_distributed_lockstep_equals_in_process_engine(distributed_run):
     assert summary["mode"] == "distributed" and summary["complete"] is True
     assert summary["consensus"] == distributed_run["method"]
     assert summary["agents"] == AGENTS
+    # the wire counted: the engine sizes the messages the processes put, with the same
+    # codec, so both count the same edge bytes (the seeded faults drop the same ones)
+    sim_summary = json.loads((out / "sim" / "summary.json").read_text())
+    assert summary["wire"]["edge_bytes"] == sim_summary["wire"]["edge_bytes"] > 0
+    assert summary["wire"]["edge_messages"] == sim_summary["wire"]["edge_messages"]
+    assert summary["wire"]["bytes_sent"] > summary["wire"]["edge_bytes"]
+    assert "wire:" in distributed_run["stdout"]
+    if distributed_run["faults"]:
+        return
     network = summary["network"]
     # lockstep without faults loses nothing: every fix, command, edge and state sent
     # is received exactly once

@@ -1,0 +1,585 @@
+"""Measurement flooding: every agent holds every measurement, and sums it exactly.
+
+What a step adds to the network's information is one measurement per agent:
+where the basis is evaluated, the flow measurement ``ftilde`` and the gap
+between its two fixes, about 40 bytes. Every agent knows the basis and the
+run's noise, so anyone holding a measurement item forms its information
+exactly (``docs/method.md``, section 7c)::
+
+    w = gap^2 / R_origin          (R = 2 sigma_origin^2 / dt^2; 1 / flow_sigma^2 if direct)
+    C = w psi psi^T,   y = w psi ftilde,   I = I_0 + sum_items C,   i = sum_items y.
+
+An item carries no variance of its own: its weight is derived from the run,
+so no item can claim more than one measurement's weight.
+
+The items an agent holds form a grow-only set keyed by ``(origin, step)``.
+Every round an agent sends its out-neighbours the items it has newly learnt
+(where some out-neighbour is farther from the item's origin than itself, or
+cannot tell it what it holds) and the items a neighbour's account says it
+lacks; every message carries the sender's account: per origin the step up to
+which it holds everything (its *watermark*, followed along each item's link to
+its origin's previous item), and the items it holds beyond. A lost message
+costs latency, never information; a duplicate or late copy changes nothing.
+
+Exact sums in any order: each item's channels are rounded to a grid of
+``quantum`` (a power of two, about 2^-61 of the largest channel any valid
+item can have, far below a float's own resolution) and added as 64-bit
+integers split in two limbs, so the total is the exact sum of the items held,
+whatever the order they arrived in. Two agents holding the same items hold
+the same bits; after ``D`` rounds (the graph's diameter) every agent of a
+fault-free run holds every item of the step, and its estimate is the
+centralized filter's.
+
+The state has a leading agent axis ``A`` like every consensus state (all
+``N`` agents in the engine, one in a process). What is known about an item
+(its fields) is a fact, the same wherever it is held, so it lives in one
+write-once :class:`ItemTable` per process (per engine); which items an agent
+holds is its own state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from agent import information
+from agent.evolve import evolve
+from agent.measurement import measurement_variance
+from topologies.graph import Digraph
+
+#: ``gap`` of an item that holds no measurement (an agent's first step, a restart, a
+#: measurement over too long a gap): it still says that its origin ran that step.
+EMPTY = 0
+#: ``gap`` of a direct flow-sensor reading (``estimator.measurement = "direct"``).
+DIRECT = 255
+#: Longest gap (steps between the two fixes) an item may span; longer ones are empty
+#: (a measurement across a long outage assumes a turn rate held that long).
+MAX_GAP = 8
+#: Most items one message carries (a neighbour that lacks more gets them over the next
+#: rounds): about 41 kB at 41 bytes an item.
+MAX_ITEMS_PER_MESSAGE = 1000
+#: An item as it travels (little-endian, packed: 41 bytes, 57 with the centre).
+ITEM_FIELDS = [("origin", "<u2"), ("step", "<u4"), ("back", "<u2"), ("gap", "u1"),
+               ("point", "<c16"), ("ftilde", "<c16")]
+ITEM = np.dtype(ITEM_FIELDS)
+ITEM_WITH_CENTRE = np.dtype(ITEM_FIELDS + [("centre", "<c16")])
+#: Largest |point| and |centre| an item may carry (the basis is periodic; anything this
+#: far out is garbage).
+MAX_POSITION = 1e6
+_LIMB = 32
+_LOW_MASK = (1 << _LIMB) - 1
+
+
+def item_dtype(with_centre: bool) -> np.dtype:
+    """The wire layout of an item (the centre rides along with the consensus formation law)."""
+    return ITEM_WITH_CENTRE if with_centre else ITEM
+
+
+@dataclass(frozen=True)
+class Packet:
+    """One flooding message: items (structured array of :func:`item_dtype`) and the
+    sender's account -- its watermark per origin ``(N,)`` and the items it holds beyond
+    (``(origin, step)`` pairs). ``watermark`` is ``None`` in a stand-in (nothing heard)."""
+
+    items: np.ndarray
+    watermark: np.ndarray | None
+    beyond: frozenset[tuple[int, int]] = frozenset()
+    #: the sender's round when it composed the account: ``step * rounds + round``
+    stamp: int = 0
+
+
+class ItemTable:
+    """What is known of every item ``(origin, step)``: write-once facts, shared by every
+    agent of a process (or of the engine).
+
+    ``successor[o, p + 1]`` is the step of origin ``o``'s item that follows its item of
+    step ``p`` (``p = -1``: its first item), so a holder can follow an origin's items
+    in order and know when it holds all of them up to a step.
+    """
+
+    def __init__(self, origins: int, steps: int, with_centre: bool) -> None:
+        shape = (origins, steps + 1)
+        self.exists = np.zeros(shape, dtype=bool)
+        self.records = np.zeros(shape, dtype=item_dtype(with_centre))
+        self.successor = np.full((origins, steps + 2), -1, dtype=np.int64)
+        self.steps = steps
+
+    def admit(self, items: np.ndarray) -> tuple[np.ndarray, int]:
+        """Write the new items; which of ``items`` are now known facts, and how many
+        contradicted what is known (another value for a known item, or a second item
+        claiming the same predecessor): those are dropped. ``items`` name each
+        ``(origin, step)`` at most once."""
+        origin, step = items["origin"].astype(np.intp), items["step"].astype(np.intp)
+        known = self.exists[origin, step]
+        agree = np.ones(len(items), dtype=bool)
+        if known.any():
+            void = np.dtype((np.void, items.dtype.itemsize))
+            agree[known] = (self.records[origin[known], step[known]].view(void)
+                            == np.ascontiguousarray(items[known]).view(void))
+        conflicts = int((known & ~agree).sum())
+        accepted = known & agree
+        for index in np.flatnonzero(~known):
+            o, t = origin[index], step[index]
+            back = int(items["back"][index])
+            slot = (t - back if back else -1) + 1
+            following = self.successor[o, slot]
+            if following >= 0 and following != t:
+                conflicts += 1
+                continue
+            self.exists[o, t] = True
+            self.records[o, t] = items[index]
+            self.successor[o, slot] = t
+            accepted[index] = True
+        return accepted, conflicts
+
+
+@dataclass(frozen=True)
+class FloodingState:
+    """What ``A`` agents hold (leading axis ``A``).
+
+    Attributes
+    ----------
+    agents : int array (A,)
+        Which agent each row is.
+    step : int array (A,)
+        The step of the agent's newest own item (-1: none).
+    watermark : int array (A, N)
+        Per origin, the step up to which the agent holds every item (-1: none).
+    beyond : object array (A,) of frozenset
+        Items held beyond the watermark, ``(origin, step)``.
+    outbox : object array (A,) of frozenset
+        Items to forward at the next send.
+    last_sent : object array (A,) of frozenset
+        The items of the last send (a neighbour's newest account predates them).
+    heard, heard_beyond, heard_known, heard_stamp : (A, slots, N) int, (A, slots) object,
+        (A, slots) bool, (A, slots) int
+        The in-neighbours' newest accounts, and the rounds they were composed in.
+    high, low : int64 arrays (A, d)
+        The exact sum of the held items' channels, in two limbs of units of ``quantum``.
+    centre, centre_step : (A, N) complex, (A, N) int
+        The newest circle centre held of every origin (consensus formation law).
+    rejected : int array (A,)
+        Items dropped: out of range, or contradicting what is known.
+    table : ItemTable
+        The facts (shared; write-once).
+    """
+
+    agents: np.ndarray
+    step: np.ndarray
+    watermark: np.ndarray
+    beyond: np.ndarray
+    outbox: np.ndarray
+    last_sent: np.ndarray
+    heard: np.ndarray
+    heard_beyond: np.ndarray
+    heard_known: np.ndarray
+    heard_stamp: np.ndarray
+    high: np.ndarray
+    low: np.ndarray
+    centre: np.ndarray
+    centre_step: np.ndarray
+    rejected: np.ndarray
+    table: ItemTable = field(compare=False)
+
+
+def _sets(count: int, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    array = np.empty(shape or (count,), dtype=object)
+    for index in np.ndindex(array.shape):
+        array[index] = frozenset()
+    return array
+
+
+def _distances(graph: Digraph) -> np.ndarray:
+    """Hops from every agent (row) to every other (column) along the directed edges."""
+    n = graph.n
+    distance = np.full((n, n), n + 1, dtype=np.int64)
+    for origin in range(n):
+        distance[origin, origin] = 0
+        frontier, hops = [origin], 0
+        while frontier:
+            hops += 1
+            reached = []
+            for node in frontier:
+                for dst in graph.out_neighbours[node]:
+                    if distance[origin, dst] > hops:
+                        distance[origin, dst] = hops
+                        reached.append(dst)
+            frontier = reached
+    return distance
+
+
+def diameter(graph: Digraph) -> int:
+    """The longest shortest path from any agent to any other (rounds for a full flood)."""
+    return max(1, int(_distances(graph).max())) if graph.n > 1 else 1
+
+
+
+@dataclass(frozen=True)
+class FloodingConsensus:
+    """Measurement flooding (``consensus.method = "flooding"``): the exact centralized
+    sums at every agent once the items have spread, ``D`` rounds in a fault-free
+    lockstep step.
+
+    Parameters
+    ----------
+    graph : Digraph
+    rounds : int
+        Rounds per step (default the diameter ``D``; 1 pipelines: one hop per step).
+    basis : the estimation basis (``spec.basis``)
+    weight_difference, weight_direct : float arrays (N,)
+        ``1 / R_o`` of a position-difference measurement over one step, and of a direct
+        flow reading, per origin.
+    max_ftilde : float
+        Largest |ftilde| an item may carry (bounds every item's channels).
+    steps : int
+        Last step of the run.
+    with_centre : bool
+        Items carry the origin's circle centre (the consensus formation law).
+    direct : bool
+        The run's measurements are direct flow readings.
+    """
+
+    graph: Digraph
+    rounds: int
+    basis: object
+    weight_difference: np.ndarray = field(compare=False)
+    weight_direct: np.ndarray = field(compare=False)
+    max_ftilde: float
+    steps: int
+    with_centre: bool
+    direct: bool
+    name: str = "flooding"
+    cumulative: bool = True
+    needs_every_round: bool = False
+    shares_measurements: bool = True
+    linear: bool = False
+
+    @property
+    def drain_rounds(self) -> int:
+        """After the last step, ``D`` more rounds: what is in flight reaches everyone."""
+        return diameter(self.graph)
+
+    @property
+    def fields(self) -> dict[str, bool]:
+        return {"flood": False}
+
+    @cached_property
+    def quantum(self) -> float:
+        """The grid of every item's channels: ``2^(ceil(log2 cmax) - 61)``, with ``cmax``
+        the largest channel a valid item can have, so an item is below 2^61 units and the
+        limbs of up to 2^21 items add without overflow."""
+        weight = max(float(np.max(self.weight_difference)) * MAX_GAP ** 2,
+                     float(np.max(self.weight_direct)))
+        largest = weight * max(1.0, self.max_ftilde)
+        return float(2.0 ** (int(np.ceil(np.log2(largest))) - 61))
+
+    @cached_property
+    def distance(self) -> np.ndarray:
+        return _distances(self.graph)
+
+    @cached_property
+    def _forwards(self) -> np.ndarray:
+        """``[a, o]``: agent ``a`` forwards a new item of origin ``o`` (an out-neighbour is
+        farther from ``o``, or cannot tell ``a`` what it holds: no edge back)."""
+        graph, distance = self.graph, self.distance
+        n = graph.n
+        forwards = np.zeros((n, n), dtype=bool)
+        for a in range(n):
+            ins = set(graph.in_neighbours[a])
+            for b in graph.out_neighbours[a]:
+                forwards[a] |= (distance[:, b] > distance[:, a]) | (b not in ins)
+        return forwards
+
+    @cached_property
+    def _account_neighbours(self) -> tuple[tuple[int, ...], ...]:
+        """Per agent, the out-neighbours of :attr:`_account_slots`, in the same order."""
+        graph = self.graph
+        return tuple(tuple(b for b in graph.out_neighbours[a] if b in graph.in_neighbours[a])
+                     for a in range(graph.n))
+
+    @cached_property
+    def _account_slots(self) -> tuple[tuple[int, ...], ...]:
+        """Per agent, the in-neighbour slots of its out-neighbours that tell it what they
+        hold (an edge both ways)."""
+        graph = self.graph
+        slots = []
+        for a in range(graph.n):
+            ins = graph.in_neighbours[a]
+            slots.append(tuple(ins.index(b) for b in graph.out_neighbours[a] if b in ins))
+        return tuple(slots)
+
+    # -- the method interface -----------------------------------------------------------
+    def initial(self, count: int, slots: int, channels: int,
+                agents: np.ndarray | None = None) -> FloodingState:
+        agents = np.arange(count) if agents is None else agents
+        n = self.graph.n
+        size = information.ChannelLayout(self.basis.size).channels
+        return FloodingState(
+            agents=np.asarray(agents, dtype=np.intp),
+            step=np.full(count, -1, dtype=np.int64),
+            watermark=np.full((count, n), -1, dtype=np.int64),
+            beyond=_sets(count), outbox=_sets(count), last_sent=_sets(count),
+            heard=np.full((count, slots, n), -1, dtype=np.int64),
+            heard_beyond=_sets(count, (count, slots)),
+            heard_known=np.zeros((count, slots), dtype=bool),
+            heard_stamp=np.zeros((count, slots), dtype=np.int64),
+            high=np.zeros((count, size), dtype=np.int64),
+            low=np.zeros((count, size), dtype=np.int64),
+            centre=np.zeros((count, n), dtype=complex),
+            centre_step=np.full((count, n), -1, dtype=np.int64),
+            rejected=np.zeros(count, dtype=np.int64),
+            table=ItemTable(n, self.steps, self.with_centre),
+        )
+
+    def begin(self, state: FloodingState, target: np.ndarray, fresh: np.ndarray):
+        return state  # the step's input is its items (:meth:`measure`)
+
+    def item_channels(self, items: np.ndarray) -> np.ndarray:
+        """The filter channels ``[triu(C), Re y, Im y]`` of items (count, d):
+        ``w psi psi^T`` and ``w psi ftilde`` with the weight the run gives the origin."""
+        gap = items["gap"].astype(np.int64)
+        origin = items["origin"].astype(np.intp)
+        weight = np.where(gap == DIRECT, self.weight_direct[origin],
+                          self.weight_difference[origin] * np.minimum(gap, MAX_GAP) ** 2.0)
+        weight = np.where(gap == EMPTY, 0.0, weight)
+        # contiguous copies: every holder evaluates an item on the same memory layout
+        psi = self.basis.evaluate(np.ascontiguousarray(items["point"]))
+        return information.weighted_channels(psi, np.ascontiguousarray(items["ftilde"]), weight)
+
+    def make_items(self, state: FloodingState, step: int, gap: np.ndarray, point: np.ndarray,
+                   ftilde: np.ndarray, previous_step: np.ndarray,
+                   centre: np.ndarray) -> np.ndarray:
+        """The items of the state's agents for ``step`` (one each): ``gap`` 0 where they
+        measured nothing; ``previous_step`` their own last item's step (-1: none)."""
+        gap = np.where((gap > MAX_GAP) & (gap != DIRECT), EMPTY, gap)
+        usable = np.isfinite(ftilde) & (np.abs(ftilde) <= self.max_ftilde) & np.isfinite(point)
+        gap = np.where(usable, gap, EMPTY)
+        items = np.zeros(state.agents.shape[0], dtype=item_dtype(self.with_centre))
+        items["origin"] = state.agents
+        items["step"] = step
+        back = np.where(previous_step >= 0, step - previous_step, 0)
+        items["back"] = np.where(back <= 65535, back, 0)
+        items["gap"] = gap
+        items["point"] = np.where(gap == EMPTY, 0, point)
+        items["ftilde"] = np.where(gap == EMPTY, 0, ftilde)
+        if self.with_centre:
+            items["centre"] = centre
+        return items
+
+    def measure(self, state: FloodingState, items: np.ndarray,
+                present: np.ndarray | None = None) -> FloodingState:
+        """Each agent takes its own item of this step (row ``a``: ``items[a]``); an agent
+        not ``present`` (it sits the step out) makes none."""
+        taking = np.ones(len(items), bool) if present is None else np.asarray(present, bool)
+        state = evolve(state, step=np.where(taking, items["step"].astype(np.int64),
+                                            state.step))
+        return self._hold(state, [items[a:a + 1] if taking[a] else None
+                                  for a in range(len(items))])
+
+    def send(self, state: FloodingState, rnd: int, out_degree: np.ndarray):
+        packets = np.empty(len(state.agents), dtype=object)
+        last_sent = state.last_sent.copy()
+        outbox = state.outbox.copy()
+        table = state.table
+        for a in range(len(state.agents)):
+            chosen = sorted(set(outbox[a]) | self._owed(state, a),
+                            key=lambda key: (key[1], key[0]))[:MAX_ITEMS_PER_MESSAGE]
+            keys = frozenset(chosen)
+            if chosen:
+                origins, steps = zip(*chosen, strict=True)
+                items = table.records[list(origins), list(steps)]
+            else:
+                items = table.records[:0, 0]
+            packets[a] = Packet(items, state.watermark[a].copy(), state.beyond[a],
+                                int(state.step[a]) * self.rounds + rnd)
+            outbox[a], last_sent[a] = outbox[a] - keys, keys
+        return evolve(state, outbox=outbox, last_sent=last_sent), {"flood": packets}
+
+    def stand_in(self, state: FloodingState, rnd: int) -> dict[str, np.ndarray]:
+        empty = np.empty((len(state.agents), 1), dtype=object)
+        empty[:, 0] = [Packet(state.table.records[:0, 0], None)] * len(state.agents)
+        return {"flood": empty}
+
+    def take(self, state: FloodingState, rnd: int, received) -> FloodingState:
+        packets = received.values["flood"]
+        heard, heard_beyond = state.heard.copy(), state.heard_beyond.copy()
+        heard_known, heard_stamp = state.heard_known.copy(), state.heard_stamp.copy()
+        batches: list[list[np.ndarray]] = [[] for _ in range(len(state.agents))]
+        for a in range(packets.shape[0]):
+            for slot in range(packets.shape[1]):
+                packet = packets[a, slot]
+                if not isinstance(packet, Packet):
+                    continue  # a padding slot
+                if packet.watermark is not None:
+                    heard[a, slot] = packet.watermark
+                    heard_beyond[a, slot] = packet.beyond
+                    heard_known[a, slot] = True
+                    heard_stamp[a, slot] = packet.stamp
+                if len(packet.items):
+                    batches[a].append(packet.items)
+        state = evolve(state, heard=heard, heard_beyond=heard_beyond, heard_known=heard_known,
+                       heard_stamp=heard_stamp)
+        return self._hold(state, [np.concatenate(b) if b else None for b in batches])
+
+    def average(self, state: FloodingState) -> np.ndarray:
+        """The network mean of the filter channels (the exact sum of the items held over
+        ``N``), and with the consensus law the mean of the newest centres held."""
+        n = float(self.graph.n)
+        total = (state.high.astype(float) * float(1 << _LIMB) + state.low.astype(float))
+        mean = total * (self.quantum / n)
+        if not self.with_centre:
+            return mean
+        known = state.centre_step >= 0
+        count = np.maximum(known.sum(axis=1), 1)
+        centre = np.where(known, state.centre, 0).sum(axis=1) / count
+        return np.concatenate([mean, centre.real[:, None], centre.imag[:, None]], axis=1)
+
+    def memory_key(self, rnd: int) -> int:
+        return 0
+
+    def messages_per_step(self, graph: Digraph) -> int:
+        return len(graph.edges) * self.rounds
+
+    def holds_all(self, state: FloodingState) -> bool:
+        """Every agent of the state holds every item any of them holds."""
+        table = state.table
+        for a in range(len(state.agents)):
+            for origin in range(self.graph.n):
+                last = np.flatnonzero(table.exists[origin])
+                if len(last) and state.watermark[a, origin] < last[-1]:
+                    return False
+        return True
+
+    # -- inside --------------------------------------------------------------------------
+    def _owed(self, state: FloodingState, a: int) -> set[tuple[int, int]]:
+        """Items agent ``a`` holds that an out-neighbour's newest account lacks, though a
+        fault-free flood would have brought them before that account was composed:
+        item ``(o, s)`` reaches ``b`` in round ``s p + dist(o, b) - 1`` (``p`` rounds a
+        step), and an account of round ``G`` holds what came up to round ``G - 1``. Not
+        those of ``a``'s last send, which that account may predate."""
+        owed: set[tuple[int, int]] = set()
+        agent = int(state.agents[a])
+        mine_beyond = state.beyond[a]
+        out = self._account_neighbours[agent]
+        for slot, neighbour in zip(self._account_slots[agent], out, strict=True):
+            if not state.heard_known[a, slot]:
+                continue
+            theirs, their_beyond = state.heard[a, slot], state.heard_beyond[a, slot]
+            # the newest step of each origin the account should hold by now
+            due = (int(state.heard_stamp[a, slot]) - self.distance[:, neighbour]) // self.rounds
+            upto = np.minimum(state.watermark[a], due)
+            for origin in np.flatnonzero(upto > theirs):
+                for step in range(int(theirs[origin]) + 1, int(upto[origin]) + 1):
+                    if state.table.exists[origin, step]:
+                        owed.add((int(origin), step))
+            owed.update(key for key in mine_beyond
+                        if theirs[key[0]] < key[1] <= due[key[0]])
+            owed -= their_beyond
+            if len(owed) > MAX_ITEMS_PER_MESSAGE:
+                break
+        return owed - state.last_sent[a]
+
+    def _valid(self, items: np.ndarray) -> np.ndarray:
+        """Items within the run: origin, step, link, gap and magnitudes in range."""
+        gap = items["gap"]
+        allowed_gap = (gap == DIRECT) if self.direct else ((gap >= 1) & (gap <= MAX_GAP))
+        ok = ((items["origin"] < self.graph.n) & (items["step"] <= self.steps)
+              & (items["back"].astype(np.int64) <= items["step"].astype(np.int64))
+              & ((gap == EMPTY) | allowed_gap)
+              & (np.abs(items["ftilde"]) <= self.max_ftilde)
+              & (np.abs(items["point"]) <= MAX_POSITION))
+        if self.with_centre:
+            ok &= np.abs(items["centre"]) <= MAX_POSITION
+        return ok
+
+    def _hold(self, state: FloodingState, batches: list[np.ndarray | None]) -> FloodingState:
+        """Agent ``a`` takes in the items of ``batches[a]``: the new ones are added to its
+        sums, its account and its outbox."""
+        table = state.table
+        watermark, beyond, outbox = state.watermark.copy(), state.beyond.copy(), \
+            state.outbox.copy()
+        rejected, centre, centre_step = state.rejected.copy(), state.centre, state.centre_step
+        additions: list[tuple[int, np.ndarray]] = []
+        for a, items in enumerate(batches):
+            if items is None or not len(items):
+                continue
+            valid = self._valid(items)
+            rejected[a] += int((~valid).sum())
+            items = items[valid]
+            # one copy of each item (several neighbours relay the same one)
+            _, first = np.unique(items["origin"].astype(np.int64) * (self.steps + 1)
+                                 + items["step"].astype(np.int64), return_index=True)
+            items = items[np.sort(first)]
+            known, conflicts = table.admit(items)
+            rejected[a] += conflicts
+            items = items[known]
+            origins, steps = items["origin"].astype(np.intp), items["step"].astype(np.int64)
+            unheld = steps > watermark[a, origins]
+            held_beyond = set(beyond[a])
+            new_rows, new_keys = [], []
+            for index in np.flatnonzero(unheld):
+                key = (int(origins[index]), int(steps[index]))
+                if key in held_beyond:
+                    continue
+                held_beyond.add(key)
+                new_keys.append(key)
+                new_rows.append(index)
+            if not new_rows:
+                continue
+            fresh = items[new_rows]
+            additions.append((a, fresh))
+            agent = int(state.agents[a])
+            outbox[a] = outbox[a] | frozenset(
+                key for key in new_keys if self._forwards[agent, key[0]])
+            for origin in {key[0] for key in new_keys}:
+                mark = int(watermark[a, origin])
+                while True:
+                    following = int(table.successor[origin, mark + 1])
+                    if following < 0 or (origin, following) not in held_beyond:
+                        break
+                    held_beyond.discard((origin, following))
+                    mark = following
+                watermark[a, origin] = mark
+            beyond[a] = frozenset(held_beyond)
+            if self.with_centre:
+                if centre is state.centre:
+                    centre, centre_step = centre.copy(), centre_step.copy()
+                for item in fresh:
+                    origin, step = int(item["origin"]), int(item["step"])
+                    if step > centre_step[a, origin]:
+                        centre[a, origin], centre_step[a, origin] = item["centre"], step
+        high, low = state.high, state.low
+        if additions:
+            high, low = high.copy(), low.copy()
+            units = self._units(np.concatenate([items for _, items in additions]))
+            row = 0
+            for a, items in additions:
+                part = units[row:row + len(items)]
+                high[a] += (part >> _LIMB).sum(axis=0)
+                low[a] += (part & _LOW_MASK).sum(axis=0)
+                row += len(items)
+        return evolve(state, watermark=watermark, beyond=beyond, outbox=outbox, high=high,
+                      low=low, rejected=rejected, centre=centre, centre_step=centre_step)
+
+    def _units(self, items: np.ndarray) -> np.ndarray:
+        """Items' channels in whole units of :attr:`quantum` (int64, below 2^61)."""
+        return np.rint(self.item_channels(items) / self.quantum).astype(np.int64)
+
+
+def build_flooding(graph: Digraph, rounds: int | None, basis, sigma: np.ndarray,
+                   flow_sigma: np.ndarray, dt: float, steps: int, with_centre: bool,
+                   direct: bool) -> FloodingConsensus:
+    """The flooding method of a run: rounds default to the graph's diameter.
+
+    ``max_ftilde``: the vehicle's own speed (1) plus the flow's (< 1), plus 20 standard
+    deviations of the measurement noise; a valid measurement is never beyond it.
+    """
+    variance = np.array([measurement_variance(float(s), dt) for s in sigma])
+    noise = float(np.sqrt(2.0 * max(np.max(variance), np.max(flow_sigma) ** 2)))
+    return FloodingConsensus(
+        graph=graph, rounds=diameter(graph) if rounds is None else int(rounds), basis=basis,
+        weight_difference=1.0 / variance, weight_direct=1.0 / np.asarray(flow_sigma) ** 2,
+        max_ftilde=2.0 + 20.0 * noise, steps=steps, with_centre=with_centre, direct=direct,
+    )
