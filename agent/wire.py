@@ -29,27 +29,52 @@ class EdgeWire:
     def count(self, step: int, rnd: int, values: Mapping[str, np.ndarray],
               copies: np.ndarray) -> None:
         """Add one round: agent ``a`` sends ``copies[a]`` messages of ``values[...][a]``."""
-        for agent in np.flatnonzero(copies):
-            one = {name: value[agent] if value.dtype == object or value.ndim > 1
-                   else float(value[agent]) for name, value in values.items()}
+        senders = np.flatnonzero(copies)
+        if not len(senders):
+            return
+        if "flood" not in values:
+            # fixed-size fields: one size per sender width class, never per message
+            size = self._fixed_size(step, rnd)
+            total = int(copies.sum())
+            self.bytes += size * total + self._wide_senders(senders, copies, size, step, rnd)
+            self.messages += total
+            return
+        for agent in senders:
+            one = {name: value[agent] for name, value in values.items()}
             size = edge_message_size(int(agent), step, rnd, one, self.shapes)
             self.bytes += size * int(copies[agent])
             self.messages += int(copies[agent])
 
+    def _fixed_size(self, step: int, rnd: int, sender: int = 0) -> int:
+        template = {name: np.zeros(self.shapes.channels) if vector else 0.0
+                    for name, vector in self.shapes.fields}
+        return edge_message_size(sender, step, rnd, template, self.shapes)
+
+    def _wide_senders(self, senders: np.ndarray, copies: np.ndarray, size: int, step: int,
+                      rnd: int) -> int:
+        """What senders of index 128 and up add (their ``from`` takes more bytes)."""
+        extra = 0
+        for agent in senders[senders >= 128]:
+            extra += (self._fixed_size(step, rnd, int(agent)) - size) * int(copies[agent])
+        return extra
+
     def count_fault_free(self, steps: int, rounds: int, out_degree: np.ndarray) -> None:
         """Every round of steps ``0 .. steps`` with every message sent once (the operator
         kernel, which forms no messages)."""
-        template = {name: np.zeros((1, self.shapes.channels)) if vector else np.zeros(1)
-                    for name, vector in self.shapes.fields}
         degree = np.asarray(out_degree, dtype=np.int64)
-        for step in range(steps + 1):
+        senders = np.flatnonzero(degree)
+        # a fixed-size message's length changes only where step's msgpack width does
+        bounds = [0, 128, 256, 65536, 2**32]
+        for low, high in zip(bounds, bounds[1:], strict=False):
+            if low > steps:
+                break
+            count = min(high, steps + 1) - low
             for rnd in range(rounds):
-                for agent in np.flatnonzero(degree):
-                    one = {name: value[0] if value.ndim > 1 else float(value[0])
-                           for name, value in template.items()}
-                    size = edge_message_size(int(agent), step, rnd, one, self.shapes)
-                    self.bytes += size * int(degree[agent])
-                    self.messages += int(degree[agent])
+                size = self._fixed_size(low, rnd)
+                per_step = size * int(degree.sum()) + self._wide_senders(
+                    senders, degree, size, low, rnd)
+                self.bytes += per_step * count
+                self.messages += int(degree.sum()) * count
 
 
 def wire_summary(edge_bytes: int, edge_messages: int, agent_steps: int, rate: float,

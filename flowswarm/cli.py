@@ -201,7 +201,8 @@ def _add_keys(commands) -> None:
 
 def _add_bench(commands) -> None:
     bench = commands.add_parser("bench", help="print speed and memory figures")
-    bench.add_argument("target", choices=["engine", "runtime", "realtime", "faults", "viz"],
+    bench.add_argument("target", choices=["engine", "runtime", "realtime", "faults", "viz",
+                                          "wire"],
                        help="what to measure")
     bench.add_argument("--repeat", type=int, default=3,
                        help="timed runs per case; the best is shown")
