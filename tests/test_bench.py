@@ -15,7 +15,7 @@ import pytest
 from tests.helpers import environment, flowswarm
 
 VERDICTS = ("met", "missed", "not measured")
-TESTED = ("engine", "runtime", "realtime", "faults", "viz")
+TESTED = ("engine", "runtime", "realtime", "faults", "viz", "wire")
 
 
 def _bench(target: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -37,6 +37,20 @@ def test_every_target_has_a_smoke_test():
     from flowswarm.bench import TARGETS
 
     assert set(TARGETS) == set(TESTED)
+
+
+@pytest.mark.slow
+def test_bench_wire_quick_prints_a_row_per_method_and_swarm():
+    lines = _bench("wire").stdout.strip().splitlines()
+    assert "machine" in json.loads(lines[0])
+    rows = [line.split("|")[1:-1] for line in lines[3:]]
+    assert len(rows) == 2 * 2 * 4  # fig2 and fig3, N = 6 and 12, four methods
+    for _scenario, _, _agents, method, rounds, messages, size, gap, ratio in rows:
+        assert method.strip() in ("pi", "ratio", "finite_time", "flooding")
+        assert int(rounds) >= 1 and float(messages) > 0 and float(size.replace(",", "")) > 0
+        if method.strip() == "flooding":
+            assert float(gap) <= 1e-9 and float(ratio) <= 1.000001
+            assert float(size.replace(",", "")) <= 4096
 
 
 @pytest.mark.slow
