@@ -224,6 +224,9 @@ class FixMessage:
     restarted: bool = False
     no_fix: frozenset[int] = frozenset()
     flow: complex | None = None
+    #: flooding: the newest step of this agent's commands the world has received (what
+    #: they named is counted)
+    commanded: int | None = None
 
     def encode(self) -> bytes:
         return _pack(self.kind, "world", self.step, {
@@ -234,6 +237,7 @@ class FixMessage:
             else float(self.previous_heading),
             "restarted": self.restarted, "no_fix": self.no_fix,
             "flow": None if self.flow is None else complex(self.flow),
+            "commanded": self.commanded,
         })
 
     @classmethod
@@ -252,6 +256,8 @@ class FixMessage:
                                                                   1e9),
             restarted=_bool(message, "restarted"), no_fix=frozenset(no_fix),
             flow=_optional_complex(message, "flow", 1e3),
+            commanded=None if message.get("commanded") is None else _int(
+                message, "commanded", low=-1),
         )
 
 
@@ -263,13 +269,34 @@ class CommandMessage:
     sender: int
     step: int
     u: float
+    #: flooding: the steps whose measurement item the agent made, of ``step`` and the
+    #: :data:`MEASURED_BITS` - 1 before it (bit ``i``: step ``step - i``), so that the world
+    #: counts in its centralized filter only what the swarm can hold
+    measured: int | None = None
+    #: flooding: older steps measured since the agent's previous command (a process that
+    #: was stopped between its item and its command names them when it goes on)
+    earlier: tuple[int, ...] = ()
 
     def encode(self) -> bytes:
-        return _pack(self.kind, self.sender, self.step, {"u": float(self.u)})
+        return _pack(self.kind, self.sender, self.step, {
+            "u": float(self.u), "measured": self.measured,
+            "earlier": list(self.earlier) if self.earlier else None})
 
     @classmethod
     def parse(cls, message: dict, shapes: Shapes) -> CommandMessage:
-        return cls(message["from"], _int(message, "step"), _float(message, "u", 1e6))
+        measured = None if message.get("measured") is None else _int(
+            message, "measured", high=2**MEASURED_BITS - 1)
+        earlier = message.get("earlier") or []
+        if (not isinstance(earlier, list) or len(earlier) > MAX_EARLIER
+                or any(type(s) is not int or s < 0 for s in earlier)):
+            raise WireError("field", f"earlier must be a list of up to {MAX_EARLIER} steps")
+        return cls(message["from"], _int(message, "step"), _float(message, "u", 1e6), measured,
+                   tuple(earlier))
+
+
+#: Steps a command's ``measured`` field covers, and most ``earlier`` steps it names.
+MEASURED_BITS = 32
+MAX_EARLIER = 64
 
 
 @dataclass(frozen=True)

@@ -349,24 +349,53 @@ class FloodingConsensus:
         return information.weighted_channels(psi, np.ascontiguousarray(items["ftilde"]), weight)
 
     def make_items(self, state: FloodingState, step: int, gap: np.ndarray, point: np.ndarray,
-                   ftilde: np.ndarray, previous_step: np.ndarray,
-                   centre: np.ndarray) -> np.ndarray:
-        """The items of the state's agents for ``step`` (one each): ``gap`` 0 where they
-        measured nothing; ``previous_step`` their own last item's step (-1: none)."""
+                   ftilde: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The items of the state's agents for ``step`` (one each), and which are made.
+
+        ``gap`` is 0 where an agent measured nothing. Each item links to its origin's
+        previous item: the agent's own newest one, or for a process that starts (or
+        starts again) mid-run, the newest of its own the neighbours' accounts name. Such
+        a process makes no item until it has heard an account, so that its first one
+        links to where its earlier life stopped.
+        """
         gap = np.where((gap > MAX_GAP) & (gap != DIRECT), EMPTY, gap)
         usable = np.isfinite(ftilde) & (np.abs(ftilde) <= self.max_ftilde) & np.isfinite(point)
         gap = np.where(usable, gap, EMPTY)
+        previous = state.step.copy()
+        made = np.ones(len(previous), dtype=bool)
+        for a in np.flatnonzero(previous < 0):
+            if step == 0:
+                continue  # everyone's first item
+            if not state.heard_known[a].any():
+                made[a] = False  # nothing heard yet: where its chain stopped is not known
+                continue
+            previous[a] = self._last_known_own(state, a)
         items = np.zeros(state.agents.shape[0], dtype=item_dtype(self.with_centre))
         items["origin"] = state.agents
         items["step"] = step
-        back = np.where(previous_step >= 0, step - previous_step, 0)
+        back = np.where(previous >= 0, step - previous, 0)
         items["back"] = np.where(back <= 65535, back, 0)
         items["gap"] = gap
         items["point"] = np.where(gap == EMPTY, 0, point)
         items["ftilde"] = np.where(gap == EMPTY, 0, ftilde)
         if self.with_centre:
             items["centre"] = centre
-        return items
+        return items, made
+
+    @staticmethod
+    def _last_known_own(state: FloodingState, a: int) -> int:
+        """The newest item of agent ``a``'s own origin its neighbours' accounts name."""
+        own = int(state.agents[a])
+        known = state.heard_known[a]
+        newest = int(state.heard[a, known, own].max()) if known.any() else -1
+        for slot in np.flatnonzero(known):
+            steps = [step for origin, step in state.heard_beyond[a, slot] if origin == own]
+            newest = max([newest, *steps])
+        return newest
+
+    def newest_own_item(self, state: FloodingState) -> np.ndarray:
+        """The step of each agent's newest own item (-1: none)."""
+        return state.step
 
     def measure(self, state: FloodingState, items: np.ndarray,
                 present: np.ndarray | None = None) -> FloodingState:

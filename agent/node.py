@@ -25,7 +25,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.codec import CommandMessage, ControlMessage, FixMessage, StateMessage
+from agent.codec import (
+    MAX_EARLIER,
+    MEASURED_BITS,
+    CommandMessage,
+    ControlMessage,
+    FixMessage,
+    StateMessage,
+)
 from agent.errors import ConfigError
 from agent.faults import COMMAND, LinkSet
 from agent.join import JoinedSession, join, rival_lives, started_before
@@ -132,6 +139,9 @@ class AgentLoop:
         # realtime: the command goes out as soon as the fix is in (run_step's steer_first)
         self.realtime = spec.runtime.clock == "realtime"
         self.metrics_every = int(spec.output.metrics_every)
+        #: flooding: steps whose item this agent made, until the world confirms a command
+        #: that named them
+        self.unconfirmed: set[int] = set()
 
     def run(self) -> int:
         """Step until the world says stop; returns the exit status."""
@@ -165,6 +175,7 @@ class AgentLoop:
         started = min(time.monotonic(), arrived)  # the next tick counts from the fix
         first = self.intake.current < 0
         fix, skipped = self.intake.take()
+        self.confirmed(fix.commanded)
         if first:
             self.note_first(fix)
         else:
@@ -187,6 +198,9 @@ class AgentLoop:
                           held=in_flight_turn_rates(self.sent, started, self.spec.tick, lead)
                           if lead else None)
         self.state = result.state
+        if self.spec.method.shares_measurements and \
+                self.spec.method.newest_own_item(self.state.consensus)[0] == fix.step:
+            self.unconfirmed.add(fix.step)
         if result.missing and self.spec.method.needs_every_round:
             # a finite-time average with a value missing is not exact: counted, and said
             peer.counters["inexact_average_steps"] += 1
@@ -204,7 +218,25 @@ class AgentLoop:
             self.sent.append((time.monotonic() + min(copies), float(command[0])))
         peer.counters["sent"] += peer.outbox.send(
             self.joined.command_publisher,
-            CommandMessage(self.agent_id, step, float(command[0])).encode(), copies, "cmd")
+            CommandMessage(self.agent_id, step, float(command[0]),
+                           *self.measured_steps(step)).encode(), copies, "cmd")
+
+    def measured_steps(self, step: int) -> tuple[int | None, tuple[int, ...]]:
+        """Flooding: the steps whose item this agent made and the world has not confirmed
+        (its fixes' ``commanded``), as a command of ``step`` names them: bits of the last
+        :data:`MEASURED_BITS` steps and a list of older ones. Named until confirmed, so a
+        command lost on a link that came back after an outage loses nothing."""
+        if not self.spec.method.shares_measurements:
+            return None, ()
+        recent = [s for s in self.unconfirmed if 0 <= step - s < MEASURED_BITS]
+        earlier = sorted(s for s in self.unconfirmed if step - s >= MEASURED_BITS)
+        return sum(1 << (step - s) for s in recent), tuple(earlier[-MAX_EARLIER:])
+
+    def confirmed(self, commanded: int | None) -> None:
+        """The world has the commands up to step ``commanded``: what they named is counted
+        (a command names every step measured before it)."""
+        if commanded is not None and self.unconfirmed:
+            self.unconfirmed = {s for s in self.unconfirmed if s >= commanded}
 
     def note_first(self, fix: FixMessage) -> None:
         """A restarted process (the world says so) or a late start, noted once."""

@@ -211,8 +211,9 @@ def _measure(spec: RunSpec, state: AgentState, step: int, fix: Fix) -> np.ndarra
 
 
 def _items(spec: RunSpec, state: AgentState, step: int, fix: Fix,
-           centre: np.ndarray) -> np.ndarray:
-    """This step's measurement items of every agent (flooding, ``docs/method.md`` 7c)."""
+           centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """This step's measurement items of every agent and which are made (flooding,
+    ``docs/method.md`` 7c)."""
     method = spec.method
     if spec.estimator.measurement == "direct":
         gap = np.full(state.count, DIRECT)
@@ -220,8 +221,7 @@ def _items(spec: RunSpec, state: AgentState, step: int, fix: Fix,
     else:
         ftilde, point, has_previous, _, gap = _difference_measurement(spec, state, step, fix)
         gap = np.where(has_previous, gap, EMPTY)
-    previous_step = np.where(state.started, state.step, -1)
-    return method.make_items(state.consensus, step, gap, point, ftilde, previous_step, centre)
+    return method.make_items(state.consensus, step, gap, point, ftilde, centre)
 
 
 def _difference_measurement(spec: RunSpec, state: AgentState, step: int, fix: Fix):
@@ -268,9 +268,11 @@ def begin_step(
     if method.shares_measurements:
         # the step's input is its measurement items; their information is what the
         # holders derive from them
-        items = _items(spec, state, step, fix, centre)
-        tau0 = method.item_channels(items)
-        consensus = method.measure(state.consensus, items, fix.present)
+        items, made = _items(spec, state, step, fix, centre)
+        if fix.present is not None:
+            made = made & fix.present
+        tau0 = method.item_channels(items) * made[:, None]
+        consensus = method.measure(state.consensus, items, made)
     else:
         tau0 = _measure(spec, state, step, fix)
     if extra is not None:

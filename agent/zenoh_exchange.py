@@ -11,7 +11,9 @@ Whom to wait for: in-neighbours that hold a liveliness token, that were in
 step in the step before (one that just joined or rejoined is not waited for
 until it has caught up), whose fix of this step was not dropped (the fix's
 ``no_fix``), and, in lockstep, whose message of this round the fault plan
-did not drop: the receiver evaluates the same decision as the sender.
+did not drop (the receiver evaluates the same decision as the sender) and that
+answered the last round it was waited for (one that missed a round timeout is
+waited for again once it is heard from: a stalled neighbour costs one timeout).
 
 Deadlines: ``runtime.round_timeout`` per round in lockstep. In realtime the
 rounds share :data:`ROUND_SHARE` of the world's tick after the fix arrived:
@@ -85,6 +87,8 @@ class ZenohExchange:
         self.counters: Counter = peer.counters
         self.step = self.previous = -1
         self.fixless: frozenset[int] = frozenset()
+        #: in-neighbours that missed a round's deadline and have not been heard from since
+        self.silent: set[int] = set()
         self.started = 0.0
         self.share = ROUND_SHARE * spec.tick if not self.lockstep else float("inf")
         self.round_timeout = float(spec.runtime.round_timeout)
@@ -121,7 +125,13 @@ class ZenohExchange:
         slot_end = self.started + (rnd + 1) / self.rounds * self.share
         deadline = min(now + self.round_timeout, max(slot_end, now))
         awaited = self._awaited(step, rnd)
-        self.peer.pump(deadline, lambda: awaited <= self.buffer.get((step, rnd), {}).keys())
+        if not self.peer.pump(deadline,
+                              lambda: awaited <= self.buffer.get((step, rnd), {}).keys()) \
+                and self.lockstep:
+            # who did not answer within the round timeout is not waited for again until it
+            # is heard from: a stopped or cut-off neighbour costs one timeout, not one a
+            # round (realtime rounds end with their slot of the tick anyway)
+            self.silent |= awaited - self.buffer.get((step, rnd), {}).keys()
         return self._received(step, rnd, outgoing)
 
     def newest_centre_sum(self, own: np.ndarray) -> np.ndarray:
@@ -196,6 +206,7 @@ class ZenohExchange:
         if known != message.life:
             self._restarted(src, message.life)
         self.heard_step[src] = max(self.heard_step.get(src, -1), step)
+        self.silent.discard(src)
         bucket = self.buffer.setdefault((step, rnd), {})
         if src in bucket:
             self.counters["duplicate"] += 1
@@ -232,7 +243,8 @@ class ZenohExchange:
 
     def _awaited(self, step: int, rnd: int) -> set[int]:
         awaited = {src for src in self.live_neighbours()
-                   if (step == 0 or self._in_step(src)) and src not in self.fixless}
+                   if (step == 0 or self._in_step(src)) and src not in self.fixless
+                   and src not in self.silent}
         if self.lockstep and self.receive_links.active:
             on_time = self.receive_links.decide(step, rnd, count=False).on_time
             for src in self.in_neighbours:

@@ -23,12 +23,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from agent.codec import Shapes
+from agent.codec import MEASURED_BITS, Shapes
 from agent.consensus import sum_in_slot_order
 from agent.errors import ConfigError
 from agent.evolve import evolve
 from agent.exchange import CentralExchange, InMemoryExchange
 from agent.faults import COMMAND, FIX, LinkSet
+from agent.incidents import Incidents, injected_incidents
 from agent.information import CentralizedFilter
 from agent.spec import RunSpec
 from agent.step import (
@@ -42,6 +43,7 @@ from agent.step import (
     run_step,
 )
 from agent.wire import EdgeWire, wire_summary
+from simworld.acknowledged import Acknowledged
 from simworld.recorder import Recorder, RunResult, build_summary
 from simworld.truth import Truth, build_flow
 
@@ -102,6 +104,8 @@ def run(spec: RunSpec, progress: Progress | None = None,
     map_steps = recorder.map_steps()
     commands = np.zeros(n)
     everyone = np.ones(n, dtype=bool)
+    acknowledged = Acknowledged(n) if spec.method.shares_measurements else None
+    made: dict[int, np.ndarray] = {}  # step -> which agents made an item of it (flooding)
     started = time.perf_counter()
     for step in range(steps + 1):
         fix = truth.fixes()
@@ -117,9 +121,18 @@ def run(spec: RunSpec, progress: Progress | None = None,
         answered = active & (command_links.decide(step).sent > 0) if command_links.active \
             else active
         commands = np.where(answered, result.command, commands)
-        # the centralized filter takes the measurements the swarm takes: none from an
-        # agent whose fix was lost (its next step measures from that fix on)
-        centralized = centralized.update(result.state.tau0 * active[:, None])
+        if acknowledged is None:
+            # the centralized filter takes the measurements the swarm takes: none from an
+            # agent whose fix was lost (its next step measures from that fix on)
+            centralized = centralized.update(result.state.tau0 * active[:, None])
+        else:
+            # flooding: what the agents made, counted once their commands say so, as the
+            # world counts it
+            made[step] = active & (spec.method.newest_own_item(result.state.consensus) == step)
+            made.pop(step - MEASURED_BITS, None)
+            centralized = acknowledged.count(
+                centralized, spec.method, result.state.consensus.table,
+                {s: answered & made_then for s, made_then in made.items()})
         if step % every == 0 or step == steps:
             latest = recorder.record(truth.time, truth.position, truth.heading, agents.estimate,
                                      centralized, commands, *_consensus_view(spec, agents))
@@ -142,6 +155,7 @@ def run(spec: RunSpec, progress: Progress | None = None,
         edge_messages_per_step=exchange.delivered / (steps + 1),  # steps 0..steps exchange
         wire=wire_summary(wire.bytes, wire.messages, n * (steps + 1),
                           float(spec.runtime.rate)),
+        incidents=_injected(spec),
     )
     if spec.faults.active:
         injected = {}
@@ -150,6 +164,13 @@ def run(spec: RunSpec, progress: Progress | None = None,
                 injected[name] = injected.get(name, 0) + count
         summary["injected"] = injected
     return RunResult(summary=summary, series=recorder.series())
+
+
+def _injected(spec: RunSpec) -> list[dict]:
+    """The engine's incidents: the faults the run file injects (nothing else goes wrong)."""
+    incidents = Incidents()
+    injected_incidents(spec, incidents)
+    return incidents.as_list()
 
 
 def _consensus_view(spec: RunSpec, agents: AgentState) -> tuple[np.ndarray, np.ndarray]:

@@ -26,6 +26,7 @@ import numpy as np
 
 from agent import codec
 from agent.codec import TruthMessage
+from agent.incidents import incidents_text
 from agent.keys import Keys, default_prefix
 from agent.spec import RunSpec, dump
 from agent.transport import Endpoints, Inbox, for_run, open_session
@@ -90,7 +91,7 @@ def run_demo(spec: RunSpec, out: Path, listen: str | None = None, progress: bool
     build_flow(spec)  # refuse a flow the vehicles cannot fly in before anything starts
     if spec.method.name == "centralized":
         raise ValueError("consensus.method = centralized is a baseline of flowswarm sim; "
-                         "the processes run pi, ratio or finite_time")
+                         "the processes run pi, ratio, finite_time or flooding")
     if spec.runtime.run_id == "run":
         spec = spec.replace([f"runtime.run_id=demo-{free_port()}-{int(time.time())}"])
     note = prepare_run_dir(out, spec.runtime.run_id, for_world=True)
@@ -111,6 +112,13 @@ def run_demo(spec: RunSpec, out: Path, listen: str | None = None, progress: bool
             stop_all(children)
     if status != 0:
         print(f"flowswarm demo: {reason}", file=sys.stderr)
+        summary_path = out / "summary.json"
+        if summary_path.exists():
+            try:
+                incidents = json.loads(summary_path.read_text()).get("incidents", [])
+            except (OSError, ValueError):
+                incidents = []
+            print(incidents_text(incidents), end="", file=sys.stderr)
         if status == 130 and (out / "summary.json").exists():
             print(f"flowswarm demo: the world wrote what the run measured so far to {out} "
                   "(summary.json says \"complete\": false)", file=sys.stderr)

@@ -13,6 +13,10 @@
 - ``radius_error = max_k | |r_k - mean(c)| - 1/|omega0| |``
 - ``consensus_disagreement = max_k |N tau_k - sum_j tau0_j| / |sum_j tau0_j|``
 - ``estimate_gap = max_k RMS(ahat_k - ahat_c) / RMS(ahat_c - a)``
+- ``estimate_disagreement = max_k RMS(ahat_k - mean_j ahat_j) / RMS(ahat_c - a)``: whether
+  the agents agree with each other, whatever the centralized filter saw
+
+Where the truth is not in the span (no ``a``), both divide by ``RMS(ahat_c)`` instead.
 
 and the centralized counterparts of the estimation metrics.
 """
@@ -44,10 +48,11 @@ SERIES = (
     "radius_error",
     "consensus_disagreement",
     "estimate_gap",
+    "estimate_disagreement",
 )
 #: Metrics that need the true coefficients (a flow in the span of the basis).
 COEFFICIENT_SERIES = ("coef_rmse", "coef_rmse_centralized", "coef_rmse_observable",
-                      "coef_rmse_observable_centralized", "estimate_gap")
+                      "coef_rmse_observable_centralized")
 #: A direction of coefficient space counts as observed where the centralized information
 #: exceeds the prior's this many times (its posterior sd is below 1/sqrt(10) of the prior's).
 OBSERVABLE_FACTOR = 10.0
@@ -179,14 +184,16 @@ def estimation_metrics(
         on_path = path_flow_error(path[0], path[1], both)
         result["flow_rmse_path"] = on_path[:-1]
         result["flow_rmse_path_centralized"] = float(on_path[-1])
+    # the scale of the two agreement figures: the centralized error, or without a truth
+    # in the span the size of the centralized estimate
+    scale = float(rms(centralized - truth)) if truth is not None else float(rms(centralized))
+    for name, reference in (("estimate_gap", centralized),
+                            ("estimate_disagreement", estimates.mean(axis=0))):
+        spread = float(np.max(rms(estimates - reference)))
+        result[name] = spread / scale if scale else 0.0
     if truth is not None:
-        centralized_error = float(rms(centralized - truth))
         result["coef_rmse"] = rms(estimates - truth)
-        result["coef_rmse_centralized"] = centralized_error
-        gap = rms(estimates - centralized)
-        result["estimate_gap"] = (
-            float(np.max(gap) / centralized_error) if centralized_error else 0.0
-        )
+        result["coef_rmse_centralized"] = scale
         if observable is not None and observable.shape[1]:
             projected = (both - truth) @ observable
             errors = rms(projected)

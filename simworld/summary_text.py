@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from agent.incidents import incidents_text
 from agent.wire import wire_line
 
 
@@ -51,6 +52,7 @@ def sim_text(summary: dict, out: Path) -> str:
         f"seed={summary['seed']} wall={summary['wall_time_s']:.2f}s\n"
         f"{figures_text(summary)}\n"
         f"{wire_line(summary)}"
+        f"{incidents_text(summary.get('incidents', []))}"
         f"  wrote {out / 'summary.json'} and {out / 'timeseries.npz'}"
     )
 
@@ -66,6 +68,7 @@ def distributed_text(summary: dict, out: Path) -> str:
         f"late {network.get('late')}, missing {network.get('missing')}, "
         f"rejected {network.get('rejected')}, dropped {network.get('dropped')}\n"
         f"{wire_line(summary)}"
+        f"{incidents_text(summary.get('incidents', []))}"
         f"{behind_line(summary)}"
         f"  run directory {out} (summary.json, timeseries.npz, run.toml, one log per process)"
     )

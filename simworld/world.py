@@ -31,7 +31,9 @@ import numpy as np
 from agent import __version__, codec
 from agent.codec import ControlMessage, FixMessage, RunMessage, TruthMessage
 from agent.faults import COMMAND, FIX, LinkSet
+from agent.incidents import injected_incidents
 from agent.information import CentralizedFilter
+from agent.join import new_life
 from agent.keys import Keys, default_prefix
 from agent.peer import Peer
 from agent.spec import RunSpec, dump
@@ -43,6 +45,7 @@ from agent.transport import (
     open_session,
     publisher_options,
 )
+from simworld.acknowledged import Acknowledged
 from simworld.progress import ProgressLine
 from simworld.rundir import prepare_run_dir, write_atomically
 from simworld.truth import Truth, build_flow
@@ -66,15 +69,21 @@ class WorldPeer:
 
     def __init__(self, session, spec: RunSpec, keys: Keys, state: WorldState) -> None:
         self.session, self.keys, n = session, keys, spec.agents
+        self.state = state
         peer = self.peer = Peer(keys, codec.Shapes.of(spec), "world", log)
         state.peer = peer
         peer.on("cmd", state.on_command)
         peer.on("state", state.on_state)
         reply = RunMessage(__version__, spec.shared_dict()).encode()
+        state.life = new_life()
         self.declared = [
             session.declare_subscriber(keys.all_commands, peer.inbox.callback),
             session.declare_subscriber(keys.all_states, peer.inbox.callback),
             session.liveliness().declare_subscriber(keys.alive_role("agent"),
+                                                    peer.inbox.liveliness_callback,
+                                                    history=True),
+            # another world on this run id would fly the same agents: both must stop
+            session.liveliness().declare_subscriber(keys.alive_role("world"),
                                                     peer.inbox.liveliness_callback,
                                                     history=True),
             session.declare_queryable(keys.run, lambda query: query.reply(keys.run, reply)),
@@ -84,7 +93,7 @@ class WorldPeer:
         self.truth = session.declare_publisher(keys.truth)
         self.control = session.declare_publisher(keys.control, **publisher_options("lockstep"))
         self.declared.append(session.liveliness().declare_token(
-            keys.alive("world", 0, int(time.time()) & 0xFFFFFFFF)))
+            keys.alive("world", 0, state.life)))
 
     def stop(self, step: int, reason: str) -> None:
         self.peer.outbox.put(self.control, ControlMessage(step, "stop", reason).encode(),
@@ -107,6 +116,8 @@ def wait_for_agents(peer: WorldPeer, spec: RunSpec, interrupted: threading.Event
     while time.monotonic() < deadline:
         if interrupted.is_set():
             raise RunAbortedError("interrupted")
+        peer.state.note_join_changes()
+        check_rivals(peer.state, 0)
         ready = keys.alive_lives(_tokens(peer.session, keys.alive_role("agent")))
         if set(ready) >= wanted:
             return
@@ -123,6 +134,17 @@ def wait_for_agents(peer: WorldPeer, spec: RunSpec, interrupted: threading.Event
         parts.append(f"agents {waiting} joined but are not ready: they wait for routes to "
                      "their neighbours")
     raise RunAbortedError("; ".join(parts))
+
+
+def check_rivals(state: WorldState, step: int) -> None:
+    """Another world on this run id: refused, and the run aborted (it would fly the same
+    agents, or none)."""
+    rivals = state.rival_worlds()
+    if rivals:
+        detail = (f"another world (life {min(rivals):08x}) serves this run id; give each run "
+                  "its own runtime.run_id")
+        state.incidents.add("refused", step, detail)
+        raise RunAbortedError(detail)
 
 
 def wait_for_viewer(peer: WorldPeer, timeout: float, interrupted: threading.Event) -> bool:
@@ -149,6 +171,7 @@ def _fix_messages(step: int, t: float, fix: Fix, state: WorldState, no_fix: list
             None if fix.previous_heading is None else float(fix.previous_heading[k]),
             bool(state.left[k]), frozenset(no_fix),
             None if fix.flow is None else complex(fix.flow[k]),
+            int(state.command_step[k]) if state.spec.method.shares_measurements else None,
         ).encode()
 
 
@@ -165,6 +188,7 @@ class WorldLoop:
         # forms every agent's filter input from the fixes, as the agents do
         self.observer = initial_state(spec, np.arange(n), slots=0)
         self.centralized = CentralizedFilter.start(spec.layout, spec.prior_information)
+        self.acknowledged = Acknowledged(n) if spec.method.shares_measurements else None
         self.line = ProgressLine(f"world {spec.scenario}") if progress else None
         self.next_tick = time.monotonic()
 
@@ -172,6 +196,8 @@ class WorldLoop:
         spec, state, peer = self.spec, self.state, self.peer
         state.current_step = step
         state.note_liveliness()
+        check_rivals(state, step)
+        self.await_someone(step)
         fix = self.truth.fixes()
         sent = self.fix_links.decide(step).sent
         # a fix the faults dropped cannot be answered: nobody waits for that agent this
@@ -182,19 +208,39 @@ class WorldLoop:
                                                                 [0.0] * int(sent[k]), "fix")
         with_fix = state.live_agents() & (sent > 0)
         self.observer = begin_step(spec, self.observer, step, fix)
-        # the centralized filter takes the measurements the swarm can take: none from an
-        # agent that is down or whose fix was dropped (its next fix measures from this one)
-        self.centralized = self.centralized.update(self.observer.tau0 * with_fix[:, None])
         targets = self.observer.total if spec.method.cumulative else self.observer.tau0
-        self.outputs.snapshot(step, self.truth, self.centralized, targets, state.commands)
+        if self.acknowledged is None:
+            # the centralized filter takes the measurements the swarm can take: none from an
+            # agent that is down or whose fix was dropped (its next fix measures from this)
+            self.centralized = self.centralized.update(self.observer.tau0 * with_fix[:, None])
+            self.outputs.snapshot(step, self.truth, self.centralized, targets, state.commands)
         owed = with_fix & state.responsive & (self.command_links.decide(step, count=False).sent
                                               > 0)
         self.wait(step, owed)
+        if self.acknowledged is not None:
+            # flooding: only what the agents said they measured (their commands name it)
+            acknowledged, state.acknowledged = state.acknowledged, {}
+            self.centralized = self.acknowledged.count(
+                self.centralized, spec.method, self.observer.consensus.table, acknowledged)
+            self.outputs.snapshot(step, self.truth, self.centralized, targets, state.commands)
         self.outputs.commands_of(step, state.commands)
         if step % int(spec.runtime.truth_every) == 0 or step == spec.steps:
             self.publish_truth(step, targets)
         if step < spec.steps:
             self.truth.advance(state.commands.copy())
+
+    def await_someone(self, step: int) -> None:
+        """With no agent left, wait ``runtime.world_timeout`` for one to come back, then
+        abort: a world never flies on alone."""
+        state, peer = self.state, self.peer.peer
+        if state.live_agents().any():
+            return
+        timeout = float(self.spec.runtime.world_timeout)
+        log.warning("step %d: no agent holds a token; waiting %.0f s for one", step, timeout)
+        if not peer.pump(time.monotonic() + timeout, lambda: bool(state.live_agents().any())):
+            raise RunAbortedError(f"every agent is gone (none came back within "
+                                  f"runtime.world_timeout = {timeout:g} s)")
+        state.note_liveliness()
 
     def wait(self, step: int, owed: np.ndarray) -> None:
         spec, state, peer = self.spec, self.state, self.peer.peer
@@ -209,12 +255,20 @@ class WorldLoop:
             peer.pump(self.next_tick, lambda: False)
             peer.counters["late"] += int(np.sum(state.command_step < step))
             state.note_command_age(step)
+            # a live agent silent for a step timeout's worth of ticks has stalled
+            silent = int(np.ceil(float(spec.runtime.step_timeout) / spec.tick))
+            stalled = np.flatnonzero((state.command_step >= 0)
+                                     & (step - state.command_step > silent)
+                                     & state.live_agents())
+            state.note_stalled(stalled, f"no command for {silent} steps, its token still up")
             return
         timeout = float(spec.runtime.step_timeout)
         if not peer.pump(time.monotonic() + timeout, lambda: bool(np.all(
                 (state.command_step >= step) | ~owed | ~state.live_agents()))):
             missing = np.flatnonzero((state.command_step < step) & owed).tolist()
             peer.counters["late"] += len(missing)
+            state.note_stalled(missing, f"no command within runtime.step_timeout = "
+                                        f"{timeout:g} s, its token still up")
             log.warning("step %d: no command from agents %s within %.1f s; holding their last",
                         step, missing, timeout)
 
@@ -256,6 +310,7 @@ def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = T
                     "started by itself does not kill or restart agents")
     keys = Keys(default_prefix(spec.runtime.run_id))
     state = WorldState(spec)
+    injected_incidents(spec, state.incidents)
     outputs = Outputs(spec, flow, out)
     status, reason, elapsed, step = EXIT_DONE, "run complete", 0.0, -1
     with open_session(endpoints) as session:
@@ -283,14 +338,18 @@ def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = T
             status = EXIT_INTERRUPTED if str(error) == "interrupted" else EXIT_ABORTED
             reason = str(error)
             log.error("run aborted: %s", error)
+            state.incidents.add("aborted", max(step, 0), reason)
         peer.stop(max(step, 0), reason)
         if step >= 0:  # agents were running: gather their final states
             peer.peer.pump(time.monotonic() + (10.0 if status == EXIT_DONE else 2.0),
                            lambda: len(state.final_states) == spec.agents)
         peer.close()
     if step >= 0:
-        written = outputs.write(state, elapsed, complete=status == EXIT_DONE)
+        written = outputs.write(state, elapsed, complete=status == EXIT_DONE, reason=reason)
         log.info("wrote %s%s", out, "" if status == EXIT_DONE else
                  f" (incomplete: steps 0-{written} of {spec.steps})")
+    else:  # aborted before step 0: a summary that says why, and nothing else
+        outputs.write_refusal(state, reason)
+        log.info("wrote %s (the run never started: %s)", out / "summary.json", reason)
     return status
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent import __version__
 from agent.information import CentralizedFilter
 from agent.spec import RunSpec
 from agent.wire import wire_summary
@@ -122,25 +123,41 @@ class Outputs:
             daemon=True)
         self._writer.start()
 
-    def write(self, state: WorldState, elapsed: float, complete: bool) -> int:
+    def write(self, state: WorldState, elapsed: float, complete: bool,
+              reason: str = "run complete") -> int:
         """Settle everything and write the outputs; returns the last step recorded."""
         if self._writer is not None:
             self._writer.join()
         self.settle(state, final=True)
         if self.recorded >= 0:
-            self._write_files(self._summary(state, elapsed, complete), self.recorder.series(),
-                              compress=True)
+            self._write_files(self._summary(state, elapsed, complete, reason),
+                              self.recorder.series(), compress=True)
+        else:
+            self.write_refusal(state, reason)
         return self.recorded
 
-    def _summary(self, state: WorldState, elapsed: float, complete: bool) -> dict:
+    def write_refusal(self, state: WorldState, reason: str) -> None:
+        """``summary.json`` of a run that never recorded a step: why, and its incidents."""
+        spec = self.spec
+        write_summary(self.out, {
+            "flowswarm": __version__, "mode": "distributed", "complete": False,
+            "reason": reason, "scenario": spec.scenario, "agents": spec.agents,
+            "clock": spec.runtime.clock, "steps_done": 0,
+            "incidents": state.incidents.as_list(), "config": spec.to_dict(),
+        })
+
+    def _summary(self, state: WorldState, elapsed: float, complete: bool,
+                 reason: str = "run complete") -> dict:
         summary = build_summary(
             self.spec, self.recorder, elapsed, mode="distributed", complete=complete,
             clock=self.spec.runtime.clock, solve_failures=None,
             network=network_summary(self.spec, state, self.incomplete),
             wire=process_wire(self.spec, state, self.recorded),
+            incidents=state.incidents.as_list(),
         )
         if not complete:
             summary["reached_step"] = self.recorded
+            summary["reason"] = reason
         return summary
 
     def _write_files(self, summary: dict, series: dict, compress: bool) -> None:

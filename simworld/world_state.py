@@ -7,8 +7,10 @@ import logging
 import numpy as np
 
 from agent.codec import CommandMessage, StateMessage
+from agent.incidents import Incidents
 from agent.peer import Peer
 from agent.spec import RunSpec
+from simworld.acknowledged import acknowledged_steps
 
 log = logging.getLogger("flowswarm.world")
 
@@ -45,6 +47,14 @@ class WorldState:
         #: realtime: how many steps old the command the world applied was, counted per
         #: agent and step (the last bin: that many or more)
         self.command_age = np.zeros(COMMAND_AGE_BINS, dtype=np.int64)
+        self.incidents = Incidents()
+        #: agents with a token that stopped answering (an incident each time they do)
+        self.stalled = np.zeros(n, dtype=bool)
+        #: this world's life (its liveliness token), to tell another world on the run id
+        self.life = -1
+        self.rivals: set[int] = set()
+        #: flooding: step -> the agents that said they measured it (taken by the world loop)
+        self.acknowledged: dict[int, np.ndarray] = {}
 
     def _known(self, agent: int, kind: str) -> bool:
         if 0 <= agent < self.spec.agents:
@@ -66,6 +76,13 @@ class WorldState:
             self.commands[agent] = message.u
             self.command_step[agent] = step
             self.responsive[agent] = True
+            if message.measured is not None:
+                for measured in acknowledged_steps(step, message.measured, message.earlier):
+                    self.acknowledged.setdefault(measured, np.zeros(self.spec.agents, bool))[
+                        agent] = True
+            if self.stalled[agent]:
+                self.stalled[agent] = False
+                self.incidents.add("back", self.current_step, "answers again", agent)
 
     def on_state(self, message: StateMessage, ids: tuple[int, ...]) -> None:
         agent = message.sender
@@ -97,18 +114,49 @@ class WorldState:
         return live
 
     def start(self) -> None:
-        """The run begins: the joins so far are not news."""
-        self.peer.inbox.liveliness_changes()
+        """The run begins: the joins so far are not news (another world's token is)."""
+        self.note_join_changes()
         self.running = True
 
     def note_liveliness(self) -> None:
         for key, alive in self.peer.inbox.liveliness_changes():
+            self._note_world(key)
             agent = self.peer.keys.alive_index(key)
             if agent is None or not self.running or agent >= self.spec.agents:
                 continue
             log.warning("agent %d %s", agent,
                         "joined again" if alive else "is gone (liveliness token dropped)")
             self.peer.counters["agent_rejoined" if alive else "agent_lost"] += 1
+            self.incidents.add("back" if alive else "gone", self.current_step,
+                               "its liveliness token is back" if alive else
+                               "its liveliness token went away", agent)
             if not alive:
                 self.left[agent] = True
                 self.responsive[agent] = False
+                self.stalled[agent] = False
+
+    def note_stalled(self, agents, how: str) -> None:
+        """Agents with a token whose commands stopped coming: an incident each, once."""
+        for agent in agents:
+            if not self.stalled[agent]:
+                self.stalled[agent] = True
+                self.incidents.add("stalled", self.current_step, how, int(agent))
+
+    def rival_worlds(self) -> set[int]:
+        """Lives of other worlds' tokens seen on this run id, now or earlier (one that came
+        and went while this world waited still took its agents)."""
+        lives = self.peer.keys.alive_lives(self.peer.inbox.alive(), role="world")
+        self.rivals.update(*lives.values())
+        self.rivals.discard(self.life)
+        return set(self.rivals)
+
+    def _note_world(self, key: str) -> None:
+        if self.peer.keys.alive_index(key, role="world") is not None:
+            life = self.peer.keys.parse(key)[1][1]
+            if life != self.life:
+                self.rivals.add(life)
+
+    def note_join_changes(self) -> None:
+        """While waiting for the agents: only other worlds' tokens are news."""
+        for key, _ in self.peer.inbox.liveliness_changes():
+            self._note_world(key)

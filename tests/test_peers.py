@@ -22,6 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from agent import codec
 from agent.join import LIFE_MODULUS, new_life, started_before
 from agent.keys import Keys, default_prefix
 from agent.transport import Endpoints, open_session
@@ -128,7 +129,7 @@ def test_a_world_on_another_protocol_version_is_refused_naming_both(swarm_factor
         assert agent.wait(60) == 2
         queryable.undeclare()
     log = swarm.log("agent-0.log")
-    assert "protocol version 1, this process speaks 2" in log
+    assert f"protocol version 1, this process speaks {codec.VERSION}" in log
 
 
 def test_a_second_process_for_an_index_already_up_is_refused_and_the_run_goes_on(

@@ -117,7 +117,7 @@ class RunData:
         relative to ``RMS(ahat_c)`` (the size of the centralized estimate).
         """
         recorded = self.get("estimate_gap")
-        if recorded is not None:
+        if recorded is not None and self.get("coef_rmse") is not None:
             return recorded, r"estimate gap $\max_k \mathrm{RMS}(\hat a_k - \hat a_c)\,/\," \
                 r"\mathrm{RMS}(\hat a_c - a)$"
         estimates, central = self.series["estimates"], self.series["estimate_centralized"]
