@@ -199,6 +199,14 @@ def _counters(message: dict, name: str) -> dict[str, int]:
     return dict(value)
 
 
+def _agent_ids(message: dict, name: str, agents: int) -> list[int]:
+    value = message.get(name) or []
+    if (not isinstance(value, list) or len(value) > agents
+            or any(type(k) is not int or not 0 <= k < agents for k in value)):
+        raise WireError("field", f"{name} must be a list of agent ids in [0, {agents - 1}]")
+    return value
+
+
 # -- the message kinds ---------------------------------------------------------------
 
 
@@ -227,6 +235,10 @@ class FixMessage:
     #: flooding: the newest step of this agent's commands the world has received (what
     #: they named is counted)
     commanded: int | None = None
+    #: the membership: agents without a liveliness token (``gone``), and the step since
+    #: which it holds (``epoch``); a new epoch re-bases the consensus (``docs/method.md``)
+    gone: frozenset[int] = frozenset()
+    epoch: int = 0
 
     def encode(self) -> bytes:
         return _pack(self.kind, "world", self.step, {
@@ -237,17 +249,15 @@ class FixMessage:
             else float(self.previous_heading),
             "restarted": self.restarted, "no_fix": self.no_fix,
             "flow": None if self.flow is None else complex(self.flow),
-            "commanded": self.commanded,
+            "commanded": self.commanded, "gone": self.gone or None,
+            "epoch": self.epoch or None,
         })
 
     @classmethod
     def parse(cls, message: dict, shapes: Shapes) -> FixMessage:
         previous = _optional_complex(message, "previous_position", 1e6)
-        no_fix = message.get("no_fix", [])
-        if (not isinstance(no_fix, list) or len(no_fix) > shapes.agents
-                or any(type(k) is not int or not 0 <= k < shapes.agents for k in no_fix)):
-            raise WireError("field",
-                            f"no_fix must be a list of agent ids in [0, {shapes.agents - 1}]")
+        no_fix = _agent_ids(message, "no_fix", shapes.agents)
+        gone = _agent_ids(message, "gone", shapes.agents)
         return cls(
             step=_int(message, "step"), t=_float(message, "t"),
             position=_complex(message, "position", 1e6),
@@ -258,6 +268,8 @@ class FixMessage:
             flow=_optional_complex(message, "flow", 1e3),
             commanded=None if message.get("commanded") is None else _int(
                 message, "commanded", low=-1),
+            gone=frozenset(gone),
+            epoch=0 if message.get("epoch") is None else _int(message, "epoch"),
         )
 
 

@@ -202,6 +202,10 @@ class ConsensusMethod(Protocol):
     linear: bool
     #: extra rounds after the last step, so that what is in flight reaches everyone
     drain_rounds: int
+    #: whether every agent restarts its consensus state at a new membership (ratio: the
+    #: mass a gone agent held or was given must go with it); otherwise only an agent that
+    #: was away itself does (PI's network mean recovers by itself)
+    rebase_all: bool
 
     def initial(self, count: int, slots: int, channels: int,
                 agents: np.ndarray | None = None) -> Any: ...
@@ -243,6 +247,7 @@ class PIConsensus:
     shares_measurements: bool = False
     linear: bool = True
     drain_rounds: int = 0
+    rebase_all: bool = False
 
     @property
     def fields(self) -> dict[str, bool]:
@@ -329,6 +334,7 @@ class RatioConsensus:
     shares_measurements: bool = False
     linear: bool = True
     drain_rounds: int = 0
+    rebase_all: bool = True
 
     @property
     def fields(self) -> dict[str, bool]:
@@ -421,6 +427,7 @@ class FiniteTimeConsensus:
     shares_measurements: bool = False
     linear: bool = True
     drain_rounds: int = 0
+    rebase_all: bool = False
 
     @property
     def rounds(self) -> int:
@@ -477,6 +484,7 @@ class CentralizedConsensus:
     shares_measurements: bool = False
     linear: bool = True
     drain_rounds: int = 0
+    rebase_all: bool = False
 
     @property
     def fields(self) -> dict[str, bool]:

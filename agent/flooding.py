@@ -255,6 +255,7 @@ class FloodingConsensus:
     needs_every_round: bool = False
     shares_measurements: bool = True
     linear: bool = False
+    rebase_all: bool = False
 
     @property
     def drain_rounds(self) -> int:

@@ -111,13 +111,15 @@ def folded_information(spec: RunSpec, state: AgentState,
     )[None]
 
 
-def as_fix(message: FixMessage) -> Fix:
-    """The step driver's view of one fix message."""
+def as_fix(message: FixMessage, agents: int, rebase: bool = False) -> Fix:
+    """The step driver's view of one fix message of a run of ``agents``: its membership
+    (the agents not gone), and whether the consensus re-bases at it."""
     def one(value):
         return None if value is None else np.array([value])
 
     return Fix(np.array([message.position]), np.array([message.heading]),
-               one(message.previous_position), one(message.previous_heading), one(message.flow))
+               one(message.previous_position), one(message.previous_heading), one(message.flow),
+               rebase=rebase, members=agents - len(message.gone))
 
 
 class AgentLoop:
@@ -176,6 +178,7 @@ class AgentLoop:
         first = self.intake.current < 0
         fix, skipped = self.intake.take()
         self.confirmed(fix.commanded)
+        rebase = self.rebase(fix)
         if first:
             self.note_first(fix)
         else:
@@ -192,15 +195,17 @@ class AgentLoop:
                    MAX_LEAD) if realtime else 0
         if lead:
             peer.counters["steps_predicted"] += lead
-        result = run_step(self.spec, self.state, fix.step, as_fix(fix), self.exchange, extra,
+        result = run_step(self.spec, self.state, fix.step,
+                          as_fix(fix, self.spec.agents, rebase), self.exchange, extra,
                           steer_first=(lambda u: self.send_command(fix.step, u)) if realtime
                           else None, lead=lead,
                           held=in_flight_turn_rates(self.sent, started, self.spec.tick, lead)
                           if lead else None)
         self.state = result.state
-        if self.spec.method.shares_measurements and \
-                self.spec.method.newest_own_item(self.state.consensus)[0] == fix.step:
-            self.unconfirmed.add(fix.step)
+        method = self.spec.method
+        if not method.shares_measurements or \
+                method.newest_own_item(self.state.consensus)[0] == fix.step:
+            self.unconfirmed.add(fix.step)  # its measurement of this step exists
         if result.missing and self.spec.method.needs_every_round:
             # a finite-time average with a value missing is not exact: counted, and said
             peer.counters["inexact_average_steps"] += 1
@@ -208,6 +213,28 @@ class AgentLoop:
             self.send_command(fix.step, result.command)
         if fix.step % self.metrics_every == 0 or fix.step >= self.spec.steps:
             self.publish_state(final=False)
+
+    def rebase(self, fix: FixMessage) -> bool:
+        """A fix announcing a new membership epoch: the exchange counts gone neighbours as
+        the method's stand-in, and the consensus state starts afresh where the method needs
+        it (``rebase_all``: every agent, at the epoch everyone knows) or where this agent
+        was away itself (it missed steps: its state is stale). Flooding holds measurements,
+        not a consensus state, and needs none of it."""
+        if fix.epoch == self.exchange.epoch and fix.gone == self.exchange.gone:
+            return False
+        self.exchange.rebase(fix.epoch, fix.gone)
+        method, last = self.spec.method, int(self.state.step[0])
+        if method.shares_measurements or last < 0:
+            return False  # a process's first step starts afresh anyway
+        if not (method.rebase_all or fix.step > last + 1):
+            return False
+        log.info("agent %d: consensus re-based at step %d (gone: %s)", self.agent_id,
+                 fix.step, sorted(fix.gone) or "none")
+        self.joined.peer.counters["rebased"] += 1
+        self.state = replace(self.state, consensus=self.spec.method.initial(
+            1, len(self.exchange.in_neighbours), self.spec.channels,
+            agents=np.array([self.agent_id])))
+        return True
 
     def send_command(self, step: int, command: np.ndarray) -> None:
         peer = self.joined.peer
@@ -222,12 +249,11 @@ class AgentLoop:
                            *self.measured_steps(step)).encode(), copies, "cmd")
 
     def measured_steps(self, step: int) -> tuple[int | None, tuple[int, ...]]:
-        """Flooding: the steps whose item this agent made and the world has not confirmed
-        (its fixes' ``commanded``), as a command of ``step`` names them: bits of the last
-        :data:`MEASURED_BITS` steps and a list of older ones. Named until confirmed, so a
-        command lost on a link that came back after an outage loses nothing."""
-        if not self.spec.method.shares_measurements:
-            return None, ()
+        """The steps this agent measured (flooding: made an item of) that the world has not
+        confirmed (its fixes' ``commanded``), as a command of ``step`` names them: bits of
+        the last :data:`MEASURED_BITS` steps and a list of older ones. Named until
+        confirmed, so a command lost on a link that came back after an outage loses
+        nothing, and the centralized filter counts only what was measured."""
         recent = [s for s in self.unconfirmed if 0 <= step - s < MEASURED_BITS]
         earlier = sorted(s for s in self.unconfirmed if step - s >= MEASURED_BITS)
         return sum(1 << (step - s) for s in recent), tuple(earlier[-MAX_EARLIER:])
@@ -244,7 +270,9 @@ class AgentLoop:
             log.info("agent %d joins the run at step %d as a restarted process",
                      self.agent_id, fix.step)
             consensus = self.state.consensus
-            if hasattr(consensus, "new_life"):  # ratio: the neighbours' sums so far are a base
+            # ratio: the neighbours' sums so far are a base, unless the whole swarm
+            # re-bases at this very step (then everyone starts from nothing alike)
+            if hasattr(consensus, "new_life") and fix.epoch != fix.step:
                 self.state = replace(self.state, consensus=replace(
                     consensus, new_life=np.ones(1, dtype=bool)))
         elif fix.step > 0:

@@ -56,6 +56,10 @@ class Fix:
     #: which agents take this fix (the engine's agents whose fix was lost sit the step out,
     #: and make no measurement item of it); ``None``: all
     present: np.ndarray | None = None
+    #: the membership changed at this step: the consensus starts afresh over the agents
+    #: that are there (``members`` of them; ``docs/method.md`` section 7d)
+    rebase: bool = False
+    members: int | None = None
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,8 @@ class AgentState:
         Steps where ``I`` could not be factorised, or the rounds were cut short of
         an exact average, and the previous estimate was kept.
     consensus : the method's state (:mod:`agent.consensus`)
+    members : int array (A,)
+        The agents the consensus averages over (``N`` but while some are gone).
     """
 
     step: np.ndarray
@@ -99,6 +105,9 @@ class AgentState:
     solve_failures: np.ndarray
     held: np.ndarray
     consensus: Any
+    #: how many agents' information the consensus averages over (N, or fewer while some
+    #: are gone), per agent
+    members: np.ndarray
 
     @property
     def count(self) -> int:
@@ -128,6 +137,7 @@ def initial_state(spec: RunSpec, agents: np.ndarray, slots: int) -> AgentState:
         started=np.zeros(count, dtype=bool),
         solve_failures=np.zeros(count, dtype=np.int64),
         held=np.zeros(count, dtype=np.int64),
+        members=np.full(count, spec.agents, dtype=np.int64),
         consensus=spec.method.initial(count, slots, spec.channels, agents=agents),
     )
 
@@ -279,12 +289,19 @@ def begin_step(
         tau0 = tau0 + extra
     fresh = ~state.started
     total = np.where(fresh[:, None], tau0, state.total + tau0)
+    members = state.members
     if not method.shares_measurements:
         target = total if method.cumulative else tau0
         if spec.formation.law == "consensus":
             target = np.concatenate([target, centre.real[:, None], centre.imag[:, None]],
                                     axis=1)
+        if fix.rebase:
+            # a new membership: every agent there starts the consensus afresh at this step
+            # from what it holds (the caller gave it a new consensus state)
+            fresh = np.ones(state.count, dtype=bool)
         consensus = method.begin(state.consensus, target, fresh)
+    if fix.members is not None:
+        members = np.full(state.count, fix.members, dtype=np.int64)
     return evolve(
         state,
         step=np.full(state.count, step, dtype=np.int64),
@@ -295,6 +312,7 @@ def begin_step(
         centre=centre,
         started=np.ones(state.count, dtype=bool),
         consensus=consensus,
+        members=members,
     )
 
 
@@ -399,9 +417,10 @@ def finish_step(
                                               state.count)
         else:
             base_matrix, base_vector = state.information, state.vector
-        agents = float(spec.agents)
+        agents = state.members.astype(float)
         information_matrix, vector = information.accumulate(
-            base_matrix, base_vector, agents * mean_information, agents * mean_vector)
+            base_matrix, base_vector, agents[:, None, None] * mean_information,
+            agents[:, None] * mean_vector)
         estimate, failures = _solve_or_keep(information_matrix, vector, state.estimate)
         state = evolve(state, information=information_matrix, vector=vector,
                         estimate=estimate, solve_failures=state.solve_failures + failures)

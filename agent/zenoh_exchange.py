@@ -89,6 +89,8 @@ class ZenohExchange:
         self.fixless: frozenset[int] = frozenset()
         #: in-neighbours that missed a round's deadline and have not been heard from since
         self.silent: set[int] = set()
+        #: the membership's epoch (the consensus re-based there) and gone in-neighbours
+        self.epoch, self.gone = 0, frozenset()
         self.started = 0.0
         self.share = ROUND_SHARE * spec.tick if not self.lockstep else float("inf")
         self.round_timeout = float(spec.runtime.round_timeout)
@@ -111,6 +113,17 @@ class ZenohExchange:
         oldest = step if self.lockstep else step - 1
         for key in [key for key in self.buffer if key[0] < oldest]:
             self.counters["unused_skipped_step"] += len(self.buffer.pop(key))
+
+    def rebase(self, epoch: int, gone: frozenset[int]) -> None:
+        """A new membership from step ``epoch`` on: the consensus starts afresh there, so
+        what the neighbours sent before it (and the memory of it) no longer counts, and a
+        gone in-neighbour is counted as the method's stand-in (it adds nothing)."""
+        self.epoch, self.gone = epoch, gone.intersection(self.in_neighbours)
+        # what is given to a gone out-neighbour is lost: the shares go to those that are there
+        self.out_degree = np.array([float(len(set(self.out_neighbours) - gone))])
+        self.memory.forget(np.ones((1, len(self.in_neighbours)), dtype=bool))
+        for key in [key for key in self.buffer if key[0] < epoch]:
+            self.counters["unused_before_rebase"] += len(self.buffer.pop(key))
 
     def round_allowed(self, step: int, rnd: int) -> bool:
         """Round 0 always runs (it brings the centres); no later one starts past the share."""
@@ -197,6 +210,9 @@ class ZenohExchange:
         if rnd >= self.rounds + self.spec.method.drain_rounds:
             self.peer.reject("field", f"round {rnd} >= {self.rounds}")
             return
+        if step < self.epoch:
+            self.counters["unused_before_rebase"] += 1  # sent before the consensus re-based
+            return
         if message.life not in self.token_lives().get(src, ()):
             # the sender's liveliness token names its life: a message of another life is
             # a dead process's, or a forgery (authentication keeps forgers out entirely)
@@ -266,4 +282,13 @@ class ZenohExchange:
             self._offer(bucket)
         received = self.memory.received(outgoing, step, rnd, self.in_degree, self.out_degree)
         self.counters["missing"] += received.missing
+        absent = self.gone | self.silent
+        if absent and not self.spec.method.shares_measurements:
+            # a gone or silent neighbour's last values are stale: it adds what the method's
+            # stand-in adds (nothing), not a frozen state
+            for name, stand_in in outgoing.stand_in.items():
+                values = received.values[name] = received.values[name].copy()
+                for src in absent:
+                    slot = self.slot[src]
+                    values[0, slot] = stand_in[0, min(slot, stand_in.shape[1] - 1)]
         return received

@@ -1,12 +1,15 @@
-"""The measurements the centralized filter counts under flooding: those the swarm holds.
+"""The measurements the centralized filter counts: those the agents made.
 
 What was never measured does not exist: an agent that is stalled, crashed or cut off
-makes no measurement item, so the centralized filter -- the yardstick of every run --
-counts agent ``k``'s measurement of step ``s`` only once ``k`` has said it made it
-(its command for step ``s`` or a later one names ``s``: :class:`agent.codec.CommandMessage`
-``measured`` and ``earlier``). An item is a fact (:class:`agent.flooding.ItemTable`), so
-its information is formed from the item whenever it is acknowledged. The world and the
-engine count the same way, so a lockstep run and the engine still agree bit for bit.
+measures nothing, so the centralized filter -- the yardstick of every run -- counts
+agent ``k``'s measurement of step ``s`` only once ``k`` has said it made it: its command
+for step ``s`` or a later one names ``s`` (:class:`agent.codec.CommandMessage`
+``measured`` and ``earlier``). The world and the engine count the same way, so a
+lockstep run and the engine still agree bit for bit.
+
+A flooding item is a fact (:class:`agent.flooding.ItemTable`), so its information is
+formed from the item whenever it is acknowledged; the other methods' inputs are kept
+for :data:`KEPT_STEPS` steps.
 """
 
 from __future__ import annotations
@@ -16,28 +19,49 @@ import numpy as np
 from agent.codec import MEASURED_BITS
 from agent.information import CentralizedFilter
 
+#: Steps a measurement waits for its acknowledgement (other methods than flooding).
+KEPT_STEPS = 256
+
 
 class Acknowledged:
-    """Which agents' items the centralized filter has counted, step by step."""
+    """Which agents' measurements the centralized filter has counted, step by step."""
 
-    def __init__(self, agents: int) -> None:
-        self.agents = agents
+    def __init__(self, agents: int, method) -> None:
+        self.agents, self.method = agents, method
         self.counted: dict[int, np.ndarray] = {}  # step -> bool per agent
+        self.rows: dict[int, np.ndarray] = {}     # step -> filter inputs (not flooding)
 
-    def count(self, centralized: CentralizedFilter, method, table,
-              acknowledged: dict[int, np.ndarray]) -> CentralizedFilter:
-        """Add the items ``acknowledged`` (step -> bool per agent) newly names, oldest step
-        first, one update per step; ``table`` holds the items (an ItemTable)."""
+    def hold(self, step: int, rows: np.ndarray) -> None:
+        """The filter inputs of every agent at ``step`` (``(N, d)``), until acknowledged."""
+        if not self.method.shares_measurements:
+            self.rows[step] = rows
+            self.rows.pop(step - KEPT_STEPS, None)
+        self.counted.pop(step - KEPT_STEPS, None)
+
+    def count(self, centralized: CentralizedFilter, acknowledged: dict[int, np.ndarray],
+              table=None) -> CentralizedFilter:
+        """Add what ``acknowledged`` (step -> bool per agent) newly names, oldest step
+        first, one update per step; ``table`` holds a flooding run's items."""
         for step in sorted(acknowledged):
             counted = self.counted.setdefault(step, np.zeros(self.agents, dtype=bool))
-            new = acknowledged[step] & ~counted & table.exists[:, step]
+            new = acknowledged[step] & ~counted
+            if table is not None:
+                new &= table.exists[:, step]
+            elif step not in self.rows:
+                continue
             if not new.any():
                 continue
-            rows = np.zeros((self.agents, method.item_channels(table.records[:1, 0]).shape[1]))
-            rows[new] = method.item_channels(table.records[np.flatnonzero(new), step])
+            if table is not None:
+                rows = np.zeros((self.agents, self.rows_width(table)))
+                rows[new] = self.method.item_channels(table.records[np.flatnonzero(new), step])
+            else:
+                rows = self.rows[step] * new[:, None]
             centralized = centralized.update(rows)
             counted |= new
         return centralized
+
+    def rows_width(self, table) -> int:
+        return self.method.item_channels(table.records[:1, 0]).shape[1]
 
 
 def acknowledged_steps(step: int, measured: int, earlier: tuple[int, ...] = ()) -> list[int]:

@@ -104,7 +104,8 @@ def run(spec: RunSpec, progress: Progress | None = None,
     map_steps = recorder.map_steps()
     commands = np.zeros(n)
     everyone = np.ones(n, dtype=bool)
-    acknowledged = Acknowledged(n) if spec.method.shares_measurements else None
+    flooding = spec.method.shares_measurements
+    acknowledged = Acknowledged(n, spec.method)
     made: dict[int, np.ndarray] = {}  # step -> which agents made an item of it (flooding)
     started = time.perf_counter()
     for step in range(steps + 1):
@@ -121,18 +122,15 @@ def run(spec: RunSpec, progress: Progress | None = None,
         answered = active & (command_links.decide(step).sent > 0) if command_links.active \
             else active
         commands = np.where(answered, result.command, commands)
-        if acknowledged is None:
-            # the centralized filter takes the measurements the swarm takes: none from an
-            # agent whose fix was lost (its next step measures from that fix on)
-            centralized = centralized.update(result.state.tau0 * active[:, None])
-        else:
-            # flooding: what the agents made, counted once their commands say so, as the
-            # world counts it
-            made[step] = active & (spec.method.newest_own_item(result.state.consensus) == step)
-            made.pop(step - MEASURED_BITS, None)
-            centralized = acknowledged.count(
-                centralized, spec.method, result.state.consensus.table,
-                {s: answered & made_then for s, made_then in made.items()})
+        # the centralized filter counts what the agents made, once their commands say so,
+        # as the world counts it: none of an agent whose fix was lost
+        made[step] = active & (spec.method.newest_own_item(result.state.consensus) == step) \
+            if flooding else active
+        made.pop(step - MEASURED_BITS, None)
+        acknowledged.hold(step, result.state.tau0)
+        centralized = acknowledged.count(
+            centralized, {s: answered & made_then for s, made_then in made.items()},
+            result.state.consensus.table if flooding else None)
         if step % every == 0 or step == steps:
             latest = recorder.record(truth.time, truth.position, truth.heading, agents.estimate,
                                      centralized, commands, *_consensus_view(spec, agents))

@@ -171,7 +171,8 @@ def _fix_messages(step: int, t: float, fix: Fix, state: WorldState, no_fix: list
             None if fix.previous_heading is None else float(fix.previous_heading[k]),
             bool(state.left[k]), frozenset(no_fix),
             None if fix.flow is None else complex(fix.flow[k]),
-            int(state.command_step[k]) if state.spec.method.shares_measurements else None,
+            int(state.command_step[k]),
+            state.gone, state.epoch,
         ).encode()
 
 
@@ -188,7 +189,7 @@ class WorldLoop:
         # forms every agent's filter input from the fixes, as the agents do
         self.observer = initial_state(spec, np.arange(n), slots=0)
         self.centralized = CentralizedFilter.start(spec.layout, spec.prior_information)
-        self.acknowledged = Acknowledged(n) if spec.method.shares_measurements else None
+        self.acknowledged = Acknowledged(n, spec.method)
         self.line = ProgressLine(f"world {spec.scenario}") if progress else None
         self.next_tick = time.monotonic()
 
@@ -198,6 +199,7 @@ class WorldLoop:
         state.note_liveliness()
         check_rivals(state, step)
         self.await_someone(step)
+        state.note_membership(step)
         fix = self.truth.fixes()
         sent = self.fix_links.decide(step).sent
         # a fix the faults dropped cannot be answered: nobody waits for that agent this
@@ -209,20 +211,17 @@ class WorldLoop:
         with_fix = state.live_agents() & (sent > 0)
         self.observer = begin_step(spec, self.observer, step, fix)
         targets = self.observer.total if spec.method.cumulative else self.observer.tau0
-        if self.acknowledged is None:
-            # the centralized filter takes the measurements the swarm can take: none from an
-            # agent that is down or whose fix was dropped (its next fix measures from this)
-            self.centralized = self.centralized.update(self.observer.tau0 * with_fix[:, None])
-            self.outputs.snapshot(step, self.truth, self.centralized, targets, state.commands)
+        self.acknowledged.hold(step, self.observer.tau0)
         owed = with_fix & state.responsive & (self.command_links.decide(step, count=False).sent
                                               > 0)
         self.wait(step, owed)
-        if self.acknowledged is not None:
-            # flooding: only what the agents said they measured (their commands name it)
-            acknowledged, state.acknowledged = state.acknowledged, {}
-            self.centralized = self.acknowledged.count(
-                self.centralized, spec.method, self.observer.consensus.table, acknowledged)
-            self.outputs.snapshot(step, self.truth, self.centralized, targets, state.commands)
+        # the centralized filter counts what the agents said they measured (their commands
+        # name it): none of an agent that is down, stalled or whose fix was dropped
+        acknowledged, state.acknowledged = state.acknowledged, {}
+        self.centralized = self.acknowledged.count(
+            self.centralized, acknowledged,
+            self.observer.consensus.table if spec.method.shares_measurements else None)
+        self.outputs.snapshot(step, self.truth, self.centralized, targets, state.commands)
         self.outputs.commands_of(step, state.commands)
         if step % int(spec.runtime.truth_every) == 0 or step == spec.steps:
             self.publish_truth(step, targets)

@@ -53,6 +53,9 @@ class WorldState:
         #: this world's life (its liveliness token), to tell another world on the run id
         self.life = -1
         self.rivals: set[int] = set()
+        #: the membership every fix announces: agents without a token, and since when
+        self.gone: frozenset[int] = frozenset()
+        self.epoch = 0
         #: flooding: step -> the agents that said they measured it (taken by the world loop)
         self.acknowledged: dict[int, np.ndarray] = {}
 
@@ -134,6 +137,19 @@ class WorldState:
                 self.left[agent] = True
                 self.responsive[agent] = False
                 self.stalled[agent] = False
+
+    def note_membership(self, step: int) -> None:
+        """A new membership (an agent gone, or back) starts a new epoch at this step: every
+        agent re-bases its consensus there (``docs/method.md``, section 7d)."""
+        live = self.live_agents()
+        gone = frozenset(int(k) for k in np.flatnonzero(~live))
+        if gone == self.gone:
+            return
+        self.gone, self.epoch = gone, step
+        if self.spec.method.shares_measurements:
+            return  # flooding holds measurements, not a consensus state: nothing to re-base
+        members = sorted(set(range(self.spec.agents)) - gone)
+        self.incidents.add("rebased", step, f"consensus re-based on agents {members}")
 
     def note_stalled(self, agents, how: str) -> None:
         """Agents with a token whose commands stopped coming: an incident each, once."""

@@ -360,3 +360,26 @@ def test_bad_run_ids_are_refused(run_id):
 def test_bad_prefixes_are_refused(prefix):
     with pytest.raises(ConfigError, match="prefix"):
         Keys(prefix)
+
+
+def test_commands_name_what_was_measured_and_fixes_carry_the_membership():
+    command = CommandMessage(2, 40, 0.1, measured=0b101, earlier=(3, 7))
+    back = codec.decode(command.encode(), "cmd", 2, SHAPES)
+    assert back.measured == 0b101 and back.earlier == (3, 7)
+    from simworld.acknowledged import acknowledged_steps
+
+    assert acknowledged_steps(40, back.measured, back.earlier) == [40, 38, 3, 7]
+    fix = FixMessage(9, 0.9, 1j, 0.3, commanded=8, gone=frozenset({1}), epoch=6)
+    parsed = codec.decode(fix.encode(), "fix", "world", SHAPES)
+    assert (parsed.commanded, parsed.gone, parsed.epoch) == (8, frozenset({1}), 6)
+    plain = codec.decode(FixMessage(9, 0.9, 1j, 0.3).encode(), "fix", "world", SHAPES)
+    assert (parsed.commanded, plain.gone, plain.epoch) == (8, frozenset(), 0)
+    for fields in ({"u": 0.1, "measured": 2**40}, {"u": 0.1, "earlier": list(range(65))},
+                   {"u": 0.1, "earlier": [-1]}, {"u": 0.1, "earlier": "all"}):
+        payload = msgpack.packb({"v": codec.VERSION, "kind": "cmd", "from": 2, "step": 1,
+                                 **fields}, use_bin_type=True)
+        with pytest.raises(codec.WireError) as error:
+            codec.decode(payload, "cmd", 2, SHAPES)
+        assert error.value.reason == "field", fields
+    with pytest.raises(codec.WireError):
+        codec.decode(_fix(gone=[SHAPES.agents]), "fix", "world", SHAPES)

@@ -2,7 +2,7 @@
 
 - an agent whose run description differs from the world's (a gain, the swarm size, the
   topology) is refused before step 0, naming the first differing keys, and the world
-  writes no summary as if the run had been fine;
+  exits 3 with a summary that says the run never started, and why;
 - a world speaking another protocol version is refused with both versions named;
 - a second process claiming an agent index already up is refused, and the run completes;
 - after ``kill -9`` of the world every agent exits on its own, saying why;
@@ -98,7 +98,7 @@ def swarm_factory(tmp_path):
     (["--agents", "4"], "run.agents: 4 here, 3 in the world's run"),
     (["--set", "topology.kind=complete"], "topology.kind: 'complete' here, 'ring'"),
 ])
-def test_an_agent_with_another_run_is_refused_and_the_world_writes_no_summary(
+def test_an_agent_with_another_run_is_refused_and_the_world_says_the_run_never_started(
         swarm_factory, override, named):
     swarm = swarm_factory("--duration", "5", "--set", "runtime.join_timeout=12")
     world = swarm.world()
@@ -113,7 +113,12 @@ def test_an_agent_with_another_run_is_refused_and_the_world_writes_no_summary(
     assert "Traceback" not in log
     assert world.wait(60) == 3  # it waited for agent 2 until its join timeout, then gave up
     assert f"agents [{AGENTS - 1}] did not announce themselves" in swarm.log("world.log")
-    assert not (swarm.tmp / "run" / "summary.json").exists()
+    # the summary says why the run never started, and nothing more
+    summary = json.loads((swarm.tmp / "run" / "summary.json").read_text())
+    assert summary["complete"] is False and summary["steps_done"] == 0
+    assert f"agents [{AGENTS - 1}] did not announce themselves" in summary["reason"]
+    assert [i["kind"] for i in summary["incidents"]] == ["aborted"]
+    assert not (swarm.tmp / "run" / "timeseries.npz").exists()
     for agent in agents:  # the run is over for them: each ends, none hangs
         assert agent.wait(30) in (0, 3)
 
@@ -229,3 +234,20 @@ def test_lives_are_start_times_so_the_later_of_two_claims_steps_back():
     assert not started_before(first, first)
     # across the wrap of 2^32 ms (every 49.7 days) the order holds
     assert started_before(LIFE_MODULUS - 5, 3) and not started_before(3, LIFE_MODULUS - 5)
+
+
+def test_two_worlds_on_one_run_id_both_refuse_the_run_and_say_why(swarm_factory, tmp_path):
+    swarm = swarm_factory("--duration", "5")
+    first = swarm.world()
+    swarm.wait_for("world.log", "listening on")
+    second = swarm._start(flowswarm("world", *swarm.options, "--listen",
+                                    f"tcp/127.0.0.1:{free_port()}", "--connect", swarm.endpoint,
+                                    "--out", str(tmp_path / "second"), "--quiet"), "second.log")
+    started = time.monotonic()
+    assert first.wait(60) == 3 and second.wait(60) == 3
+    assert time.monotonic() - started < 60
+    for out in (tmp_path / "run", tmp_path / "second"):
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["complete"] is False
+        assert "another world" in summary["reason"]
+        assert "refused" in [i["kind"] for i in summary["incidents"]]

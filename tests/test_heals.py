@@ -1,0 +1,88 @@
+"""A flooding swarm heals: a stalled (SIGSTOP, then SIGCONT) agent and a crashed and
+restarted one end holding what everyone holds, and the run says what happened.
+
+Real processes over real Zenoh on 127.0.0.1, lockstep, 6 agents on the fig2 ring.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from tests.helpers import children_of, environment, finish, flowswarm, free_port, kill_tree
+
+pytestmark = [pytest.mark.processes, pytest.mark.slow]
+
+
+def _demo(out, *settings: str, duration: float) -> subprocess.Popen:
+    sets = [item for setting in settings for item in ("--set", setting)]
+    return subprocess.Popen(flowswarm(
+        "demo", "--scenario", "fig2", "--agents", "6", "--duration", str(duration),
+        "--seed", "3", "--out", str(out), "--listen", f"tcp/127.0.0.1:{free_port()}",
+        "--quiet", "--rerun", "off", "--set", "consensus.method=flooding", *sets),
+        env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _agent_pid(demo: subprocess.Popen, agent: int) -> int:
+    for pid in children_of(demo.pid):
+        try:
+            command = open(f"/proc/{pid}/cmdline", "rb").read().split(b"\0")
+        except OSError:
+            continue
+        if b"agent" in command and b"--id" in command and \
+                command[command.index(b"--id") + 1] == str(agent).encode():
+            return pid
+    raise AssertionError(f"no process of agent {agent}")
+
+
+def _reached(out) -> int:
+    try:
+        return json.loads((out / "summary.json").read_text()).get("reached_step", 0)
+    except (OSError, ValueError):
+        return 0
+
+
+def _healed(summary: dict) -> None:
+    final = summary["final"]
+    assert summary["complete"] is True
+    assert final["estimate_disagreement"] <= 1e-6
+    assert summary["ratios"]["flow_rmse_path_worst"] <= 1.05
+
+
+def test_a_stalled_agent_comes_back_and_the_swarm_agrees_again(tmp_path):
+    out = tmp_path / "stall"
+    demo = _demo(out, duration=60)
+    try:
+        deadline = time.monotonic() + 120
+        while _reached(out) < 100 and time.monotonic() < deadline and demo.poll() is None:
+            time.sleep(0.2)
+        pid = _agent_pid(demo, 3)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(14)  # past Zenoh's lease: its token goes away
+        os.kill(pid, signal.SIGCONT)
+        stdout, stderr = finish(demo, 300, "the stalled run")
+    finally:
+        kill_tree(demo)
+    assert demo.returncode == 0, stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    _healed(summary)
+    kinds = [(i["kind"], i.get("agent")) for i in summary["incidents"]]
+    assert ("gone", 3) in kinds and ("back", 3) in kinds
+    assert "incidents" in stdout and "back agent 3" in stdout
+
+
+def test_a_crashed_and_restarted_agent_rebuilds_what_it_held(tmp_path):
+    out = tmp_path / "crash"
+    demo = _demo(out, "faults.crashes=[{agent=3,at=4.0,restart=7.0}]", duration=20)
+    stdout, stderr = finish(demo, 300, "the crash run")
+    assert demo.returncode == 0, stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    _healed(summary)
+    assert summary["final"]["estimate_gap"] <= 1e-6
+    kinds = [i["kind"] for i in summary["incidents"]]
+    assert kinds[0] == "injected" and "back" in kinds
