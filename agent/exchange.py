@@ -97,6 +97,8 @@ class Exchange(Protocol):
 
     in_degree: np.ndarray
     out_degree: np.ndarray
+    #: rounds after the last step's (a draining method's; 0 for the others)
+    drain_rounds: int
 
     def round_allowed(self, step: int, rnd: int) -> bool: ...
     def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received: ...
@@ -229,9 +231,9 @@ class InMemoryExchange:
     """
 
     def __init__(self, graph: Digraph, plan: FaultPlan, rounds: int, dt: float,
-                 wire: EdgeWire | None = None) -> None:
+                 wire: EdgeWire | None = None, drain_rounds: int = 0) -> None:
         n = graph.n
-        self.wire = wire
+        self.wire, self.drain_rounds = wire, drain_rounds
         width = max([len(nbrs) for nbrs in graph.in_neighbours] + [0])
         self.index = np.full((n, width), n, dtype=np.intp)
         for k, nbrs in enumerate(graph.in_neighbours):

@@ -193,7 +193,7 @@ def _sets(count: int, shape: tuple[int, ...] | None = None) -> np.ndarray:
 
 def _distances(graph: Digraph) -> np.ndarray:
     """Hops from every agent (row) to every other (column) along the directed edges."""
-    n = graph.n
+    n, outs = graph.n, graph.out_neighbours
     distance = np.full((n, n), n + 1, dtype=np.int64)
     for origin in range(n):
         distance[origin, origin] = 0
@@ -202,7 +202,7 @@ def _distances(graph: Digraph) -> np.ndarray:
             hops += 1
             reached = []
             for node in frontier:
-                for dst in graph.out_neighbours[node]:
+                for dst in outs[node]:
                     if distance[origin, dst] > hops:
                         distance[origin, dst] = hops
                         reached.append(dst)
@@ -257,7 +257,7 @@ class FloodingConsensus:
     linear: bool = False
     rebase_all: bool = False
 
-    @property
+    @cached_property
     def drain_rounds(self) -> int:
         """After the last step, ``D`` more rounds: what is in flight reaches everyone."""
         return diameter(self.graph)
@@ -423,7 +423,7 @@ class FloodingConsensus:
             else:
                 items = table.records[:0, 0]
             packets[a] = Packet(items, state.watermark[a].copy(), state.beyond[a],
-                                int(state.step[a]) * self.rounds + rnd)
+                                max(int(state.step[a]), 0) * self.rounds + rnd)
             outbox[a], last_sent[a] = outbox[a] - keys, keys
         return evolve(state, outbox=outbox, last_sent=last_sent), {"flood": packets}
 

@@ -364,7 +364,7 @@ def run_step(
         steer_first(early)
     consensus, centre_sum, done, missing = state.consensus, None, 0, 0
     # after the last step a method that relays what it holds drains what is in flight
-    rounds = method.rounds + (method.drain_rounds if step >= spec.steps else 0)
+    rounds = method.rounds + (exchange.drain_rounds if step >= spec.steps else 0)
     for rnd in range(rounds):
         # asked before the method gives anything away: a round given but never held would
         # create mass (ratio consensus' running sums)

@@ -41,6 +41,10 @@ log = logging.getLogger("flowswarm.agent")
 #: Realtime: the share of the world's tick after the fix that a step's rounds may take
 #: (the command is due by the next tick).
 ROUND_SHARE = 0.8
+#: Realtime: how long a draining method (flooding) goes on exchanging after the last step.
+DRAIN_SECONDS = 2.0
+#: Realtime: drain rounds per diameter of the graph (bounded by DRAIN_SECONDS).
+DRAIN_FACTOR = 20
 #: How many steps ahead of this agent a neighbour's message may be.
 EDGE_WINDOW = 10
 
@@ -74,6 +78,10 @@ class ZenohExchange:
         self.memory_key = spec.method.memory_key
         self.rounds = spec.rounds
         self.lockstep = spec.runtime.clock == "lockstep"
+        # after the last step a draining method goes on: D rounds in lockstep (as the
+        # engine), in realtime as many as fit in DRAIN_SECONDS (the agents are not in step)
+        self.drain_rounds = spec.method.drain_rounds * (1 if self.lockstep else DRAIN_FACTOR)
+        self.last_round = spec.rounds + self.drain_rounds
         self.send_links = LinkSet(spec.faults, EDGE, [(agent_id, d) for d in self.out_neighbours],
                                   rounds=self.rounds, dt=spec.dt)
         self.receive_links = LinkSet(spec.faults, EDGE,
@@ -114,6 +122,9 @@ class ZenohExchange:
         for key in [key for key in self.buffer if key[0] < oldest]:
             self.counters["unused_skipped_step"] += len(self.buffer.pop(key))
 
+    def _draining(self, step: int) -> bool:
+        return not self.lockstep and step >= self.spec.steps and self.last_round > self.rounds
+
     def rebase(self, epoch: int, gone: frozenset[int]) -> None:
         """A new membership from step ``epoch`` on: the consensus starts afresh there, so
         what the neighbours sent before it (and the memory of it) no longer counts, and a
@@ -126,7 +137,10 @@ class ZenohExchange:
             self.counters["unused_before_rebase"] += len(self.buffer.pop(key))
 
     def round_allowed(self, step: int, rnd: int) -> bool:
-        """Round 0 always runs (it brings the centres); no later one starts past the share."""
+        """Round 0 always runs (it brings the centres); no later one starts past the share
+        (after the last step, a draining method's rounds run for :data:`DRAIN_SECONDS`)."""
+        if self._draining(step):
+            return time.monotonic() < self.started + DRAIN_SECONDS
         if rnd > 0 and time.monotonic() >= self.started + self.share:
             self.counters["rounds_cut"] += self.rounds - rnd
             return False
@@ -136,6 +150,8 @@ class ZenohExchange:
         now = time.monotonic()
         self._send(step, rnd, outgoing)
         slot_end = self.started + (rnd + 1) / self.rounds * self.share
+        if self._draining(step):  # the run is over: the rounds share the drain's seconds
+            slot_end = self.started + (rnd + 1) / self.last_round * DRAIN_SECONDS
         deadline = min(now + self.round_timeout, max(slot_end, now))
         awaited = self._awaited(step, rnd)
         if not self.peer.pump(deadline,
@@ -207,7 +223,7 @@ class ZenohExchange:
             # a neighbour cannot be this far ahead; bounded memory, no poisoning
             self.peer.reject("future", f"edge for step {step} at step {self.step}")
             return
-        if rnd >= self.rounds + self.spec.method.drain_rounds:
+        if rnd >= self.last_round:
             self.peer.reject("field", f"round {rnd} >= {self.rounds}")
             return
         if step < self.epoch:

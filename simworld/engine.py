@@ -94,7 +94,8 @@ def run(spec: RunSpec, progress: Progress | None = None,
     n, steps, every = spec.agents, spec.steps, int(spec.output.metrics_every)
     kind = CentralExchange if spec.method.name == "centralized" else InMemoryExchange
     wire = EdgeWire(Shapes.of(spec))
-    exchange = kind(spec.graph, spec.faults, spec.rounds, spec.dt, wire)
+    exchange = kind(spec.graph, spec.faults, spec.rounds, spec.dt, wire,
+                    spec.method.drain_rounds)
     operator = spec.method.operator(spec.graph) if spec.kernel == "operator" else None
     agents = initial_state(spec, np.arange(n), slots=exchange.index.shape[1])
     centralized = CentralizedFilter.start(spec.layout, spec.prior_information)

@@ -243,7 +243,7 @@ class CutExchange:
     def __init__(self, inner: InMemoryExchange, keep: int) -> None:
         self.inner, self.keep = inner, keep
         self.in_degree, self.out_degree = inner.in_degree, inner.out_degree
-        self.index = inner.index
+        self.index, self.drain_rounds = inner.index, inner.drain_rounds
 
     def round_allowed(self, step, rnd):
         return rnd < self.keep
