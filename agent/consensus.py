@@ -616,7 +616,7 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
     if name == "flooding":
         return build_flooding(spec.graph, rounds, spec.basis, spec.sigma, spec.flow_sigma,
                               spec.dt, spec.steps, spec.formation.law == "consensus",
-                              spec.estimator.measurement == "direct")
+                              spec.estimator.measurement == "direct", _resend_steps(spec))
     rounds = 10 if rounds is None else rounds
     if name == "ratio":
         # column-stochastic: converges on every strongly connected digraph, any rounds
@@ -625,6 +625,17 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
                     h=spec.dt / rounds)
     check_stability(spec.graph, gains.k_p, gains.k_i, gains.xi, gains.h, dt=spec.dt)
     return PIConsensus(gains, rounds)
+
+
+def _resend_steps(spec: RunSpec) -> int:
+    """Realtime flooding: steps an account takes to come back (two ticks, plus the injected
+    delay and jitter), so an item in flight is not sent again meanwhile; lockstep: none."""
+    if spec.runtime.clock == "lockstep":
+        return 0
+    faults = spec.faults
+    delay = max([link.delay + link.jitter
+                 for link in (faults.edges, *faults.per_edge.values())] + [0.0])
+    return 2 + int(np.ceil(delay / spec.tick))
 
 
 def spectral_radius(spec: RunSpec) -> float | None:

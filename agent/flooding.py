@@ -90,6 +90,18 @@ class Packet:
     stamp: int = 0
 
 
+def merge_packets(packets: list[Packet]) -> Packet:
+    """Several packets of one neighbour as one: all their items, and the newest account
+    (a realtime agent takes every packet that came since its last round, not the newest
+    alone: each carries items of its own)."""
+    if len(packets) == 1:
+        return packets[0]
+    newest = max((p for p in packets if p.watermark is not None), key=lambda p: p.stamp,
+                 default=packets[-1])
+    items = np.concatenate([p.items for p in packets if len(p.items)] or [packets[0].items])
+    return Packet(items, newest.watermark, newest.beyond, newest.stamp)
+
+
 class ItemTable:
     """What is known of every item ``(origin, step)``: write-once facts, shared by every
     agent of a process (or of the engine).
@@ -151,8 +163,9 @@ class FloodingState:
         Items held beyond the watermark, ``(origin, step)``.
     outbox : object array (A,) of frozenset
         Items to forward at the next send.
-    last_sent : object array (A,) of frozenset
-        The items of the last send (a neighbour's newest account predates them).
+    last_sent : object array (A,) of dict
+        The items sent in the last ``resend_after`` rounds, with the round they went in (a
+        neighbour's account may predate them: they are not sent again yet).
     heard, heard_beyond, heard_known, heard_stamp : (A, slots, N) int, (A, slots) object,
         (A, slots) bool, (A, slots) int
         The in-neighbours' newest accounts, and the rounds they were composed in.
@@ -188,6 +201,13 @@ def _sets(count: int, shape: tuple[int, ...] | None = None) -> np.ndarray:
     array = np.empty(shape or (count,), dtype=object)
     for index in np.ndindex(array.shape):
         array[index] = frozenset()
+    return array
+
+
+def _dicts(count: int) -> np.ndarray:
+    array = np.empty(count, dtype=object)
+    for index in range(count):
+        array[index] = {}
     return array
 
 
@@ -235,6 +255,8 @@ class FloodingConsensus:
         Largest |ftilde| an item may carry (bounds every item's channels).
     steps : int
         Last step of the run.
+    resend_after : int
+        Rounds before an item is sent again to a neighbour whose account lacks it.
     with_centre : bool
         Items carry the origin's circle centre (the consensus formation law).
     direct : bool
@@ -250,6 +272,12 @@ class FloodingConsensus:
     steps: int
     with_centre: bool
     direct: bool
+    #: rounds before an item an account still lacks is sent again (1 in lockstep: the
+    #: next account reflects the last send; more where messages take longer than a round)
+    resend_after: int = 1
+    #: realtime: steps beyond one a hop that an item may take before a neighbour's account
+    #: is taken to lack it (0 in lockstep, where it takes a round a hop)
+    patience: int = 0
     name: str = "flooding"
     cumulative: bool = True
     needs_every_round: bool = False
@@ -321,7 +349,7 @@ class FloodingConsensus:
             agents=np.asarray(agents, dtype=np.intp),
             step=np.full(count, -1, dtype=np.int64),
             watermark=np.full((count, n), -1, dtype=np.int64),
-            beyond=_sets(count), outbox=_sets(count), last_sent=_sets(count),
+            beyond=_sets(count), outbox=_sets(count), last_sent=_dicts(count),
             heard=np.full((count, slots, n), -1, dtype=np.int64),
             heard_beyond=_sets(count, (count, slots)),
             heard_known=np.zeros((count, slots), dtype=bool),
@@ -422,9 +450,12 @@ class FloodingConsensus:
                 items = table.records[list(origins), list(steps)]
             else:
                 items = table.records[:0, 0]
-            packets[a] = Packet(items, state.watermark[a].copy(), state.beyond[a],
-                                max(int(state.step[a]), 0) * self.rounds + rnd)
-            outbox[a], last_sent[a] = outbox[a] - keys, keys
+            now = max(int(state.step[a]), 0) * self.rounds + rnd
+            packets[a] = Packet(items, state.watermark[a].copy(), state.beyond[a], now)
+            recent = {key: sent for key, sent in last_sent[a].items()
+                      if sent > now - self.resend_after}
+            recent.update(dict.fromkeys(keys, now))
+            outbox[a], last_sent[a] = outbox[a] - keys, recent
         return evolve(state, outbox=outbox, last_sent=last_sent), {"flood": packets}
 
     def stand_in(self, state: FloodingState, rnd: int) -> dict[str, np.ndarray]:
@@ -498,7 +529,11 @@ class FloodingConsensus:
                 continue
             theirs, their_beyond = state.heard[a, slot], state.heard_beyond[a, slot]
             # the newest step of each origin the account should hold by now
-            due = (int(state.heard_stamp[a, slot]) - self.distance[:, neighbour]) // self.rounds
+            stamp, hops = int(state.heard_stamp[a, slot]), self.distance[:, neighbour]
+            if self.patience:  # realtime: rounds are cut, an item may take a step a hop
+                due = stamp // self.rounds - hops - self.patience
+            else:
+                due = (stamp - hops) // self.rounds
             upto = np.minimum(state.watermark[a], due)
             for origin in np.flatnonzero(upto > theirs):
                 for step in range(int(theirs[origin]) + 1, int(upto[origin]) + 1):
@@ -509,7 +544,7 @@ class FloodingConsensus:
             owed -= their_beyond
             if len(owed) > MAX_ITEMS_PER_MESSAGE:
                 break
-        return owed - state.last_sent[a]
+        return owed - state.last_sent[a].keys()
 
     def _valid(self, items: np.ndarray) -> np.ndarray:
         """Items within the run: origin, step, link, gap and magnitudes in range."""
@@ -600,16 +635,19 @@ class FloodingConsensus:
 
 def build_flooding(graph: Digraph, rounds: int | None, basis, sigma: np.ndarray,
                    flow_sigma: np.ndarray, dt: float, steps: int, with_centre: bool,
-                   direct: bool) -> FloodingConsensus:
+                   direct: bool, resend_steps: int = 0) -> FloodingConsensus:
     """The flooding method of a run: rounds default to the graph's diameter.
 
     ``max_ftilde``: the vehicle's own speed (1) plus the flow's (< 1), plus 20 standard
     deviations of the measurement noise; a valid measurement is never beyond it.
+    ``resend_steps``: steps before an item is sent again (0: the next round, lockstep).
     """
     variance = np.array([measurement_variance(float(s), dt) for s in sigma])
     noise = float(np.sqrt(2.0 * max(np.max(variance), np.max(flow_sigma) ** 2)))
+    rounds = diameter(graph) if rounds is None else int(rounds)
     return FloodingConsensus(
-        graph=graph, rounds=diameter(graph) if rounds is None else int(rounds), basis=basis,
+        graph=graph, rounds=rounds, basis=basis,
         weight_difference=1.0 / variance, weight_direct=1.0 / np.asarray(flow_sigma) ** 2,
         max_ftilde=2.0 + 20.0 * noise, steps=steps, with_centre=with_centre, direct=direct,
+        resend_after=max(1, resend_steps * rounds), patience=resend_steps,
     )

@@ -29,10 +29,11 @@ from collections import Counter
 
 import numpy as np
 
-from agent.codec import EdgeMessage
+from agent.codec import FLOOD, EdgeMessage
 from agent.consensus import sum_in_slot_order
 from agent.exchange import CENTRE, NeighbourMemory, Outgoing, Received, stamp_of
 from agent.faults import EDGE, LinkSet
+from agent.flooding import merge_packets
 from agent.peer import Peer
 from agent.spec import RunSpec
 
@@ -78,6 +79,9 @@ class ZenohExchange:
         self.memory_key = spec.method.memory_key
         self.rounds = spec.rounds
         self.lockstep = spec.runtime.clock == "lockstep"
+        # realtime flooding: every packet that came between two rounds is taken in
+        self.merges = spec.method.shares_measurements and not self.lockstep
+        self.packets: dict[int, list] = {}
         # after the last step a draining method goes on: D rounds in lockstep (as the
         # engine), in realtime as many as fit in DRAIN_SECONDS (the agents are not in step)
         self.drain_rounds = spec.method.drain_rounds * (1 if self.lockstep else DRAIN_FACTOR)
@@ -119,6 +123,8 @@ class ZenohExchange:
         # lockstep: messages of a step this agent sat out (its fix was lost) are not taken
         # in, as in the engine; realtime keeps the last step's, which may still help
         oldest = step if self.lockstep else step - 1
+        if self.merges:  # every flooding packet carries items of its own: none is dropped
+            oldest = -1
         for key in [key for key in self.buffer if key[0] < oldest]:
             self.counters["unused_skipped_step"] += len(self.buffer.pop(key))
 
@@ -178,12 +184,23 @@ class ZenohExchange:
             self._offer(self.buffer.pop(key))
 
     def _offer(self, bucket: dict[int, EdgeMessage]) -> None:
-        """Offer a round's messages (values and centre) to the memory, by sender slot."""
+        """Offer a round's messages (values and centre) to the memory, by sender slot; a
+        realtime flooding agent keeps every packet for its next round instead."""
         for src, message in bucket.items():
             slot, stamp = self.slot[src], stamp_of(message.step, message.round)
-            self.memory.offer_slot(self.memory_key(message.round), 0, slot, message.values,
-                                   stamp)
+            if self.merges:
+                self.packets.setdefault(slot, []).append(message.values[FLOOD])
+            else:
+                self.memory.offer_slot(self.memory_key(message.round), 0, slot,
+                                       message.values, stamp)
             self.memory.offer_slot(CENTRE, 0, slot, {"centre": message.centre}, stamp)
+
+    def _offer_packets(self, step: int, rnd: int) -> None:
+        """Every packet that came since the last round, one per neighbour, as this round's."""
+        for slot, packets in self.packets.items():
+            self.memory.offer_slot(0, 0, slot, {FLOOD: merge_packets(packets)},
+                                   stamp_of(step, rnd))
+        self.packets.clear()
 
     # -- sending -------------------------------------------------------------------------
     def _send(self, step: int, rnd: int, outgoing: Outgoing) -> None:
@@ -253,6 +270,7 @@ class ZenohExchange:
         self.memory.forget(slots)
         for bucket in self.buffer.values():
             bucket.pop(src, None)
+        self.packets.pop(self.slot[src], None)
 
     def token_lives(self) -> dict[int, set[int]]:
         """In-neighbour -> the lives holding its liveliness token (re-parsed only when
@@ -296,6 +314,8 @@ class ZenohExchange:
                 self.counters["late"] += len(bucket)
                 continue
             self._offer(bucket)
+        if self.merges:
+            self._offer_packets(step, rnd)
         received = self.memory.received(outgoing, step, rnd, self.in_degree, self.out_degree)
         self.counters["missing"] += received.missing
         absent = self.gone | self.silent
