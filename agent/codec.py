@@ -296,14 +296,20 @@ class CommandMessage:
 
     @classmethod
     def parse(cls, message: dict, shapes: Shapes) -> CommandMessage:
-        measured = None if message.get("measured") is None else _int(
-            message, "measured", high=2**MEASURED_BITS - 1)
-        earlier = message.get("earlier") or []
-        if (not isinstance(earlier, list) or len(earlier) > MAX_EARLIER
-                or any(type(s) is not int or s < 0 for s in earlier)):
-            raise WireError("field", f"earlier must be a list of up to {MAX_EARLIER} steps")
+        measured, earlier = _measured(message)
         return cls(message["from"], _int(message, "step"), _float(message, "u", 1e6), measured,
-                   tuple(earlier))
+                   earlier)
+
+
+def _measured(message: dict) -> tuple[int | None, tuple[int, ...]]:
+    """The ``measured`` bits and ``earlier`` steps of a command or a final state."""
+    measured = None if message.get("measured") is None else _int(
+        message, "measured", high=2**MEASURED_BITS - 1)
+    earlier = message.get("earlier") or []
+    if (not isinstance(earlier, list) or len(earlier) > MAX_EARLIER
+            or any(type(s) is not int or s < 0 for s in earlier)):
+        raise WireError("field", f"earlier must be a list of up to {MAX_EARLIER} steps")
+    return measured, tuple(earlier)
 
 
 #: Steps a command's ``measured`` field covers, and most ``earlier`` steps it names.
@@ -445,20 +451,26 @@ class StateMessage:
     average: np.ndarray | None
     counters: dict[str, int] = field(default_factory=dict)
     final: bool = False
+    #: the final state names what the agent measured since its last confirmed command, as a
+    #: command does (a realtime agent's last measurements come after its last command)
+    measured: int | None = None
+    earlier: tuple[int, ...] = ()
 
     def encode(self) -> bytes:
         return _pack(self.kind, self.sender, self.step, {
             "estimate": np.asarray(self.estimate, dtype=complex), "centre": complex(self.centre),
-            "average": self.average, "counters": dict(self.counters), "final": self.final})
+            "average": self.average, "counters": dict(self.counters), "final": self.final,
+            "measured": self.measured, "earlier": list(self.earlier) or None})
 
     @classmethod
     def parse(cls, message: dict, shapes: Shapes) -> StateMessage:
+        measured, earlier = _measured(message)
         return cls(
             message["from"], _int(message, "step"),
             _array(message, "estimate", "<c16", (shapes.basis,)),
             _complex(message, "centre", 1e6),
             _optional_array(message, "average", "<f8", (shapes.filter_channels,), 1e18),
-            _counters(message, "counters"), _bool(message, "final"),
+            _counters(message, "counters"), _bool(message, "final"), measured, earlier,
         )
 
 

@@ -297,10 +297,11 @@ class AgentLoop:
         for links in (self.exchange.send_links, self.commands):
             injected.update(links.counts)
         average = self.spec.method.average(state.consensus)[0, : self.spec.layout.channels]
+        stamp = max(int(state.step[0]), 0) if step is None else step
         payload = StateMessage(
-            self.agent_id, max(int(state.step[0]), 0) if step is None else step,
-            state.estimate[0], complex(state.centre[0]), average,
+            self.agent_id, stamp, state.estimate[0], complex(state.centre[0]), average,
             {**peer.counters, **peer.outbox.bytes_sent, **injected}, final,
+            *(self.measured_steps(stamp) if final else (None, ())),
         ).encode()
         peer.outbox.put(self.joined.state_publisher, payload, "state")
 

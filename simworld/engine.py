@@ -129,9 +129,11 @@ def run(spec: RunSpec, progress: Progress | None = None,
             if flooding else active
         made.pop(step - MEASURED_BITS, None)
         acknowledged.hold(step, result.state.tau0)
+        table = result.state.consensus.table if flooding else None
         centralized = acknowledged.count(
-            centralized, {s: answered & made_then for s, made_then in made.items()},
-            result.state.consensus.table if flooding else None)
+            centralized, {s: answered & made_then for s, made_then in made.items()}, table)
+        if step == steps:  # the final states name what the last commands did not
+            centralized = acknowledged.count(centralized, dict(made), table)
         if step % every == 0 or step == steps:
             latest = recorder.record(truth.time, truth.position, truth.heading, agents.estimate,
                                      centralized, commands, *_consensus_view(spec, agents))

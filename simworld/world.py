@@ -228,6 +228,16 @@ class WorldLoop:
         if step < spec.steps:
             self.truth.advance(state.commands.copy())
 
+    def count_final(self, step: int) -> None:
+        """What the agents' final states name as measured (a realtime agent's last
+        measurements come after its last command) joins the last step's centralized
+        filter."""
+        acknowledged, self.state.acknowledged = self.state.acknowledged, {}
+        self.centralized = self.acknowledged.count(
+            self.centralized, acknowledged,
+            self.observer.consensus.table if self.spec.method.shares_measurements else None)
+        self.outputs.replace_centralized(step, self.centralized)
+
     def await_someone(self, step: int) -> None:
         """With no agent left, wait ``runtime.world_timeout`` for one to come back, then
         abort: a world never flies on alone."""
@@ -342,6 +352,8 @@ def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = T
         if step >= 0:  # agents were running: gather their final states
             peer.peer.pump(time.monotonic() + (10.0 if status == EXIT_DONE else 2.0),
                            lambda: len(state.final_states) == spec.agents)
+            if status == EXIT_DONE:
+                loop.count_final(step)
         peer.close()
     if step >= 0:
         written = outputs.write(state, elapsed, complete=status == EXIT_DONE, reason=reason)

@@ -72,6 +72,11 @@ class Outputs:
                 truth.time, truth.position.copy(), truth.heading.copy(), centralized,
                 targets[:, : self.spec.layout.channels].copy(), commands.copy())
 
+    def replace_centralized(self, step: int, centralized: CentralizedFilter) -> None:
+        """The centralized filter of a step not yet recorded, now that it counts more."""
+        if step in self.snapshots:
+            self.snapshots[step].centralized = centralized
+
     def commands_of(self, step: int, commands: np.ndarray) -> None:
         """The commands the world applies after ``step`` (known once it has waited)."""
         if step in self.snapshots:
@@ -88,6 +93,8 @@ class Outputs:
             stale = step < state.current_step - SETTLE_STEPS * int(self.spec.output.metrics_every)
             if len(states) < self.spec.agents and not (final or stale):
                 return
+            if step >= self.spec.steps and not final:
+                return  # the last step waits for the final states (what they name counts)
             snap = self.snapshots.pop(step)
             for k in range(self.spec.agents):
                 message = states.get(k)

@@ -79,10 +79,7 @@ class WorldState:
             self.commands[agent] = message.u
             self.command_step[agent] = step
             self.responsive[agent] = True
-            if message.measured is not None:
-                for measured in acknowledged_steps(step, message.measured, message.earlier):
-                    self.acknowledged.setdefault(measured, np.zeros(self.spec.agents, bool))[
-                        agent] = True
+            self._acknowledge(agent, step, message.measured, message.earlier)
             if self.stalled[agent]:
                 self.stalled[agent] = False
                 self.incidents.add("back", self.current_step, "answers again", agent)
@@ -99,8 +96,19 @@ class WorldState:
         self.latest_states[agent] = message
         if message.final:
             self.final_states.add(agent)
+            self._acknowledge(agent, message.step, message.measured, message.earlier)
         else:
             self.states.setdefault(message.step, {})[agent] = message
+
+    def _acknowledge(self, agent: int, step: int, measured: int | None,
+                     earlier: tuple[int, ...]) -> None:
+        """The steps an agent's command (or final state) says it measured."""
+        if measured is None:
+            return
+        for named in acknowledged_steps(step, measured, earlier):
+            if 0 <= named <= self.current_step:
+                self.acknowledged.setdefault(named, np.zeros(self.spec.agents, bool))[
+                    agent] = True
 
     def note_command_age(self, step: int) -> None:
         """Count how old each live agent's command is when the world applies it."""

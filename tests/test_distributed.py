@@ -41,7 +41,7 @@ RUNS = [("pi", ()), ("ratio", ()), ("finite_time", ()),
                 "world.sigma=[0.01, 0.02, 0.01, 0.03, 0.01, 0.02]")),
         ("flooding", ()),
         # measurement items under loss and lost fixes: seeded, so still number for number
-        ("flooding", ("faults.loss=0.3", "faults.fixes={loss=0.1}"))]
+        ("flooding", ("faults.loss=0.3", "faults.fixes={loss=0.1}", "faults.commands={loss=0.2}"))]
 
 
 @pytest.fixture(scope="module", params=RUNS, ids=["pi", "ratio", "finite_time", "direct",
