@@ -116,6 +116,8 @@ class JoinedSession:
     state_publisher: object
     subscribers: list
     world_timeout: float
+    #: the final state's publisher: it never drops (the state publisher does in realtime)
+    final_state_publisher: object = None
     token: object = None
     claim: object = None
     world_gone_since: float | None = field(default=None)
@@ -171,10 +173,13 @@ def _declare(session, spec: RunSpec, agent_id: int, life: int) -> JoinedSession:
     edges = {dst: session.declare_publisher(keys.edge(agent_id, dst), **options)
              for dst in spec.graph.out_neighbours[agent_id]}
     command = session.declare_publisher(keys.command(agent_id), **options)
-    # the world's metrics need every state: never drop one
-    state = session.declare_publisher(keys.state(agent_id), **publisher_options("lockstep"))
+    # the world's metrics need every state: in lockstep none is dropped; in realtime a
+    # blocked put would stall a healthy agent while another host's link is down (measured:
+    # agents on the healthy host 6 s behind), so only the final state blocks there
+    state = session.declare_publisher(keys.state(agent_id), **options)
+    final_state = session.declare_publisher(keys.state(agent_id), **publisher_options("lockstep"))
     return JoinedSession(session, peer, life, edges, command, state, subscribers,
-                         float(spec.runtime.world_timeout))
+                         float(spec.runtime.world_timeout), final_state)
 
 
 def _claimed_by_others(session, keys: Keys, agent_id: int, life: int) -> set[int]:

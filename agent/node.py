@@ -303,7 +303,10 @@ class AgentLoop:
             {**peer.counters, **peer.outbox.bytes_sent, **injected}, final,
             *(self.measured_steps(stamp) if final else (None, ())),
         ).encode()
-        peer.outbox.put(self.joined.state_publisher, payload, "state")
+        publisher = self.joined.state_publisher
+        if final and self.joined.final_state_publisher is not None:
+            publisher = self.joined.final_state_publisher
+        peer.outbox.put(publisher, payload, "state")
 
 
 def run_agent(spec: RunSpec, agent_id: int, endpoints: Endpoints) -> int:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
+import os
 import threading
 import time
 from collections import Counter, deque
@@ -189,8 +190,24 @@ def listening_on(session, mode: str = "peer") -> list[str]:
     return []
 
 
+#: Zenoh's receive threads: Zenoh closes a dead TCP link with SO_LINGER = 10 s, a
+#: close() that blocks its receive thread for those 10 s. With the default two, a host
+#: whose link went down (three or more of its agents' links closing at once) stalled
+#: every other link of a healthy peer for 10-25 s (measured with a cut between network
+#: namespaces: the healthy host's agents got no fix). Enough threads for a whole lost
+#: host's links leave the living ones served. ``ZENOH_RUNTIME`` set by the user wins.
+RECEIVE_THREADS = 16
+
+
+def spare_receive_threads() -> str:
+    """Ask Zenoh for :data:`RECEIVE_THREADS` receive threads unless the user's
+    ``ZENOH_RUNTIME`` already says; read once, when the first session opens."""
+    return os.environ.setdefault("ZENOH_RUNTIME", f"(rx: (worker_threads: {RECEIVE_THREADS}))")
+
+
 def open_session(endpoints: Endpoints):
     """``zenoh.open`` with a clear error when an endpoint cannot be used."""
+    spare_receive_threads()
     zenoh.init_log_from_env_or("error")
     try:
         return zenoh.open(zenoh_config(endpoints))

@@ -264,10 +264,13 @@ class WorldLoop:
             peer.pump(self.next_tick, lambda: False)
             peer.counters["late"] += int(np.sum(state.command_step < step))
             state.note_command_age(step)
-            # a live agent silent for a step timeout's worth of ticks has stalled
+            # a live agent silent for a step timeout's worth of ticks has stalled (its
+            # token's changes noted first: one that just came back has not)
+            state.note_liveliness()
             silent = int(np.ceil(float(spec.runtime.step_timeout) / spec.tick))
             stalled = np.flatnonzero((state.command_step >= 0)
                                      & (step - state.command_step > silent)
+                                     & (step - state.back_since > silent)
                                      & state.live_agents())
             state.note_stalled(stalled, f"no command for {silent} steps, its token still up")
             return

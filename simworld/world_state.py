@@ -50,6 +50,8 @@ class WorldState:
         self.incidents = Incidents()
         #: agents with a token that stopped answering (an incident each time they do)
         self.stalled = np.zeros(n, dtype=bool)
+        #: the step each agent's token last came back (a rejoining agent is not stalled)
+        self.back_since = np.zeros(n, dtype=np.int64)
         #: this world's life (its liveliness token), to tell another world on the run id
         self.life = -1
         self.rivals: set[int] = set()
@@ -145,6 +147,8 @@ class WorldState:
                 self.left[agent] = True
                 self.responsive[agent] = False
                 self.stalled[agent] = False
+            else:
+                self.back_since[agent] = self.current_step
 
     def note_membership(self, step: int) -> None:
         """A new membership (an agent gone, or back) starts a new epoch at this step: every

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -251,3 +252,34 @@ def test_two_worlds_on_one_run_id_both_refuse_the_run_and_say_why(swarm_factory,
         assert summary["complete"] is False
         assert "another world" in summary["reason"]
         assert "refused" in [i["kind"] for i in summary["incidents"]]
+
+
+_COUNT_RECEIVE_THREADS = """
+import os, sys, time
+from agent.transport import Endpoints, RECEIVE_THREADS, open_session
+with open_session(Endpoints(listen=(sys.argv[1],))), \
+        open_session(Endpoints(connect=(sys.argv[1],))):
+    time.sleep(1)  # a link, hence the receive runtime, is up
+    tasks = os.listdir("/proc/self/task")
+    names = [open(f"/proc/self/task/{task}/comm").read().strip() for task in tasks]
+    receive = sum(name.startswith("rx-") for name in names)
+    print(receive, RECEIVE_THREADS, os.environ["ZENOH_RUNTIME"])
+"""
+
+
+@pytest.mark.parametrize("runtime, expected", [(None, "spare"), ("(rx: (worker_threads: 3))", 3)])
+def test_sessions_keep_receive_threads_to_spare_for_links_that_close_slowly(runtime, expected):
+    """A dead TCP link's close() blocks a Zenoh receive thread for 10 s (SO_LINGER): a
+    session has enough of them that a lost host's links do not stall the living ones;
+    the user's own ZENOH_RUNTIME wins."""
+    env = environment()
+    env.pop("ZENOH_RUNTIME", None)
+    if runtime is not None:
+        env["ZENOH_RUNTIME"] = runtime
+    result = subprocess.run(
+        [sys.executable, "-c", _COUNT_RECEIVE_THREADS, f"tcp/127.0.0.1:{free_port()}"],
+        env=env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr[-2000:]
+    threads, wanted, setting = result.stdout.split(maxsplit=2)
+    assert int(threads) == (int(wanted) if expected == "spare" else expected)
+    assert int(wanted) >= 8 and "worker_threads" in setting
