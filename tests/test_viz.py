@@ -171,7 +171,8 @@ def test_engine_recording_verifies_and_has_every_entity(engine_rrd):
     printed = subprocess.run([_rerun_cli(), "rrd", "print", str(path)], capture_output=True,
                              text=True, timeout=60)
     assert printed.returncode == 0, printed.stderr
-    live_only = {e.EVENTS, e.NETWORK_TOTAL, *(f"network/{name}" for name in e.COUNTERS)}
+    live_only = {e.EVENTS, e.NETWORK_TOTAL, e.NETWORK_WIRE,
+                 *(f"network/{name}" for name in e.COUNTERS)}
     for entity in e.ENTITY_PATHS:
         if entity not in live_only:
             assert f"/{entity}" in printed.stdout, entity
@@ -435,7 +436,7 @@ def test_dashboard_blueprint_has_the_follow_view_and_log10_series(engine_rrd):
         assert view["legend"] is True  # four entries, whatever N
     for entity in (e.PER_AGENT_LOG_COEF_RMSE, e.PER_AGENT_LOG_FLOW_RMSE_PATH):
         assert views[f"/{entity}"]["legend"] is False  # N entries: named on hover instead
-    assert f"/{e.NETWORK_TOTAL}" in views
+    assert f"/{e.NETWORK_TOTAL}" in views and f"/{e.NETWORK_WIRE}" in views
 
 
 def test_dashboard_without_true_coefficients_has_no_coefficient_views(tmp_path):
@@ -534,6 +535,12 @@ def test_live_viewer_shows_a_real_distributed_run_with_centralized_metrics(live_
     assert len(sent) == 6 and min(sent) > 0
     assert sum(sent) <= summary["network"]["sent"]
     assert rows[f"/{e.NETWORK_TOTAL}"] >= moved - 1
+    # the wire series: the frames' edge bytes per agent-step, around the run's figure
+    wire = np.array(_column(store, f"/{e.NETWORK_WIRE}", "Scalars:scalars"))[:, 0]
+    # (one point per batch of agents' states, every output.metrics_every steps)
+    assert len(wire) >= 3 and np.all(wire > 0)
+    assert np.median(wire) == pytest.approx(summary["wire"]["edge_bytes_per_agent_step"],
+                                            rel=0.02)
 
 
 @pytest.mark.processes

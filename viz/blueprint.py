@@ -102,6 +102,7 @@ def dashboard(
                 contents=["+ /metrics/center_spread", "+ /metrics/radius_error"]),
         _series("Consensus disagreement", "metrics/consensus_disagreement", legend=False),
         _series("Network totals", e.NETWORK_TOTAL, corner="LeftTop"),
+        _series("Wire: edge bytes per agent-step", e.NETWORK_WIRE, legend=False),
         _series("Late, missing, rejected, dropped per agent (hover for the agent)", "network",
                 legend=False, contents=[f"+ /network/{name}" for name in
                                         ("late", "missing", "rejected", "dropped")]),

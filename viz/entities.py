@@ -112,6 +112,9 @@ COUNTERS = (
 )
 NETWORK_TOTAL = "network/total"
 TOTAL_COUNTERS = ("sent", "late", "missing", "rejected")
+#: Edge payload bytes per agent-step between two frames (the agents' ``bytes_sent_edge``),
+#: the figure ``summary.json``'s ``wire`` block gives for the whole run.
+NETWORK_WIRE = "network/wire"
 
 #: Entities every frame of every run writes (engine and live).
 FRAME_ENTITIES = (AGENTS, HEADINGS, VELOCITY, TRAILS, CENTRES, TARGET, GRAPH, FOLLOW)
@@ -119,7 +122,7 @@ ENTITY_PATHS = (
     DOMAIN, TRUE_FLOW, *FRAME_ENTITIES, CENTRE_ESTIMATES, ESTIMATE_FOCUS, ESTIMATE_MEAN,
     ERROR_MAP, ERROR_SCALE_BAR, ERROR_SCALE_LABELS, COEF_RMSE, FLOW_RMSE, FLOW_RMSE_PATH,
     *LOG10_ENTITIES, *(f"metrics/{name}" for name in SCALAR_METRICS),
-    *(f"network/{name}" for name in COUNTERS), NETWORK_TOTAL, EVENTS,
+    *(f"network/{name}" for name in COUNTERS), NETWORK_TOTAL, NETWORK_WIRE, EVENTS,
 )
 
 GREY = (150, 150, 150)
@@ -364,6 +367,8 @@ class SwarmLogger:
         self._pending = 0
         self._last_map = -np.inf
         self._network_styled = False
+        #: ``(step, summed bytes_sent_edge)`` at the last frame with counters
+        self._wire_mark: tuple[int, float] | None = None
         self.frames = 0
         self._log_static()
 
@@ -494,6 +499,10 @@ class SwarmLogger:
         self.recording.log(NETWORK_TOTAL, rr.SeriesLines(
             names=list(TOTAL_COUNTERS), colors=[MEDIAN, (255, 127, 14), WORST, (148, 103, 189)],
             widths=2.0), static=True)
+        rate = float(self.spec.runtime.rate)
+        self.recording.log(NETWORK_WIRE, rr.SeriesLines(
+            names=f"edge bytes per agent-step (x {rate:g} steps/s = bytes/s per agent)",
+            colors=MEDIAN, widths=2.0), static=True)
         self._network_styled = True
 
     # -- frames ----------------------------------------------------------------------
@@ -662,6 +671,21 @@ class SwarmLogger:
             for name in TOTAL_COUNTERS
         ]
         self._row(NETWORK_TOTAL, rr.Scalars, t, step, scalars=np.array(totals))
+        self._log_wire(counters, t, step)
+
+    def _log_wire(self, counters: Mapping[int, Mapping[str, int]], t: float,
+                  step: int) -> None:
+        """Edge bytes per agent-step since the last frame: the change of the swarm's
+        ``bytes_sent_edge`` over the steps between, divided by N."""
+        sent = float(sum(values.get("bytes_sent_edge", 0) for values in counters.values()))
+        mark = self._wire_mark
+        if mark is not None and sent == mark[1]:
+            return  # no agent's state came since: nothing new to say
+        self._wire_mark = (step, sent)
+        if mark is None or step <= mark[0] or sent < mark[1]:
+            return  # the first frame, or a restarted agent's counters began again
+        per_agent_step = (sent - mark[1]) / ((step - mark[0]) * self.agents)
+        self._row(NETWORK_WIRE, rr.Scalars, t, step, scalars=np.array([per_agent_step]))
 
     def _log_maps(self, estimates: np.ndarray, t: float, step: int) -> None:
         """Estimated-flow arrows (focus agent, swarm mean) and the focus agent's error map."""
