@@ -30,7 +30,7 @@ from agent.flooding import MAX_ITEMS_PER_MESSAGE, Packet, item_dtype
 #: centralized estimate, the method-named edge fields and liveliness tokens per life;
 #: 3 the flooding edge fields (``items``, ``mark``, ``beyond``).
 VERSION = 3
-KINDS = ("fix", "cmd", "edge", "state", "truth", "control", "run")
+KINDS = ("fix", "cmd", "edge", "state", "truth", "control", "run", "snapshot")
 #: Reasons a message is rejected, for the counters.
 REASONS = (
     "oversize", "msgpack", "version", "kind", "sender", "not_neighbour", "field", "dtype",
@@ -475,6 +475,40 @@ class StateMessage:
 
 
 @dataclass(frozen=True)
+class SnapshotMessage:
+    """Agent k -> a restarted agent (a query's reply): its filter's information
+    ``I_k`` (l, l, real) and vector ``i_k`` (l, complex: the flow's two components)
+    after step ``step``.
+
+    A PI agent integrates ``I_k += N Cbar_k`` every step, so what the swarm measured
+    while an agent was away (or before it crashed) lives only in the others' ``I``; a
+    restarted agent starts from a neighbour's (``docs/method.md`` section 7d).
+    """
+
+    kind: ClassVar[str] = "snapshot"
+    sender: int
+    step: int
+    information: np.ndarray
+    vector: np.ndarray
+
+    def encode(self) -> bytes:
+        return _pack(self.kind, self.sender, self.step, {
+            "information": np.asarray(self.information, dtype=float),
+            "vector": np.asarray(self.vector, dtype=complex)})
+
+    @classmethod
+    def parse(cls, message: dict, shapes: Shapes) -> SnapshotMessage:
+        size = shapes.basis
+        information = _array(message, "information", "<f8", (size, size), 1e18)
+        scale = max(float(np.max(np.abs(information), initial=0.0)), 1e-300)
+        if not np.allclose(information, information.T, rtol=0.0, atol=1e-9 * scale) or \
+                np.any(np.diag(information) <= 0.0):
+            raise WireError("field", "information must be symmetric with a positive diagonal")
+        return cls(message["from"], _int(message, "step"), information,
+                   _array(message, "vector", "<c16", (size,), 1e18))
+
+
+@dataclass(frozen=True)
 class TruthMessage:
     """World -> anyone: the true state, and the centralized filter's estimate and the
     sum of the agents' consensus inputs at this step (so a viewer that joins late
@@ -556,9 +590,9 @@ class RunMessage:
 
 MESSAGES: dict[str, type] = {cls.kind: cls for cls in (
     FixMessage, CommandMessage, EdgeMessage, StateMessage, TruthMessage, ControlMessage,
-    RunMessage)}
+    RunMessage, SnapshotMessage)}
 Message = (FixMessage | CommandMessage | EdgeMessage | StateMessage | TruthMessage
-           | ControlMessage | RunMessage)
+           | ControlMessage | RunMessage | SnapshotMessage)
 
 
 def unpack(payload: bytes) -> dict:

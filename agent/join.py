@@ -31,6 +31,7 @@ from agent.codec import RunMessage
 from agent.errors import ConfigError
 from agent.keys import Keys, default_prefix
 from agent.peer import Peer
+from agent.snapshot import SnapshotServer
 from agent.spec import RunSpec, differences
 from agent.transport import Endpoints, open_session, publisher_options
 
@@ -120,6 +121,8 @@ class JoinedSession:
     final_state_publisher: object = None
     token: object = None
     claim: object = None
+    #: this agent's filter snapshot, answered on its snapshot key (``agent.snapshot``)
+    snapshots: SnapshotServer | None = None
     world_gone_since: float | None = field(default=None)
 
     def world_lost(self) -> bool:
@@ -169,6 +172,8 @@ def _declare(session, spec: RunSpec, agent_id: int, life: int) -> JoinedSession:
         session.liveliness().declare_subscriber(keys.claims_of(agent_id),
                                                 inbox.liveliness_callback, history=True),
     ]
+    snapshots = SnapshotServer(agent_id, keys.snapshot(agent_id))
+    subscribers.append(session.declare_queryable(keys.snapshot(agent_id), snapshots.reply))
     options = publisher_options(spec.runtime.clock)
     edges = {dst: session.declare_publisher(keys.edge(agent_id, dst), **options)
              for dst in spec.graph.out_neighbours[agent_id]}
@@ -179,7 +184,7 @@ def _declare(session, spec: RunSpec, agent_id: int, life: int) -> JoinedSession:
     state = session.declare_publisher(keys.state(agent_id), **options)
     final_state = session.declare_publisher(keys.state(agent_id), **publisher_options("lockstep"))
     return JoinedSession(session, peer, life, edges, command, state, subscribers,
-                         float(spec.runtime.world_timeout), final_state)
+                         float(spec.runtime.world_timeout), final_state, snapshots=snapshots)
 
 
 def _claimed_by_others(session, keys: Keys, agent_id: int, life: int) -> set[int]:

@@ -69,6 +69,10 @@ class Keys:
     def state(self, agent: int) -> str:
         return f"{self.prefix}/agent/{agent}/state"
 
+    def snapshot(self, agent: int) -> str:
+        """Agent ``agent``'s queryable: its filter's information, for one that rejoins."""
+        return f"{self.prefix}/agent/{agent}/snapshot"
+
     @property
     def truth(self) -> str:
         return f"{self.prefix}/world/truth"
@@ -140,7 +144,8 @@ class Keys:
 
     def parse(self, key: str) -> tuple[str, tuple[int, ...]] | None:
         """``("edge", (src, dst))``, ``("cmd", (k,))``, ``("state", (k,))``, ``("fix", (k,))``,
-        ``("truth", ())``, ``("control", ())``, ``("run", ())``, ``("alive", (k, life))``;
+        ``("snapshot", (k,))``, ``("truth", ())``, ``("control", ())``, ``("run", ())``,
+        ``("alive", (k, life))``;
         ``None`` for anything else."""
         parts = self._tail(key)
         if parts is None:
@@ -153,6 +158,8 @@ class Keys:
                     return "cmd", (_index(k),)
                 case ["agent", k, "state"]:
                     return "state", (_index(k),)
+                case ["agent", k, "snapshot"]:
+                    return "snapshot", (_index(k),)
                 case ["world", "fix", k]:
                     return "fix", (_index(k),)
                 case ["world", "truth"]:

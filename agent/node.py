@@ -37,12 +37,17 @@ from agent.errors import ConfigError
 from agent.faults import COMMAND, LinkSet
 from agent.join import JoinedSession, join, rival_lives, started_before
 from agent.prediction import in_flight_turn_rates
+from agent.snapshot import ask_neighbours
 from agent.spec import RunSpec
 from agent.step import AgentState, Fix, initial_state, interval_information, run_step
 from agent.transport import Endpoints
 from agent.zenoh_exchange import ZenohExchange
 
 log = logging.getLogger("flowswarm.agent")
+
+#: Steps an agent back from away asks its neighbours for a filter snapshot before it
+#: goes on with its own (each ask waits at most ``agent.snapshot.ASK_TIMEOUT``).
+SNAPSHOT_TRIES = 5
 
 #: Fixes kept for the next step (a realtime agent folds in those it skipped).
 MAX_PENDING_FIXES = 1000
@@ -144,6 +149,8 @@ class AgentLoop:
         #: flooding: steps whose item this agent made, until the world confirms a command
         #: that named them
         self.unconfirmed: set[int] = set()
+        #: steps left to ask the neighbours for a filter snapshot (``adopt_snapshot``)
+        self.snapshot_tries = 0
 
     def run(self) -> int:
         """Step until the world says stop; returns the exit status."""
@@ -181,6 +188,13 @@ class AgentLoop:
         rebase = self.rebase(fix)
         if first:
             self.note_first(fix)
+        if first and fix.restarted:
+            # only a restart: a stopped and continued PI agent that took a neighbour's
+            # filter measured worse than one that kept its own (docs/method.md 7d)
+            self.snapshot_tries = SNAPSHOT_TRIES
+        if self.snapshot_tries:
+            # just back, the neighbours' queryables may not be routed to it yet: next step
+            self.snapshot_tries = 0 if self.adopt_snapshot(fix) else self.snapshot_tries - 1
         else:
             self.publish_skipped_states(fix.step)
         extra = folded_information(self.spec, self.state, skipped)
@@ -203,6 +217,9 @@ class AgentLoop:
                           if lead else None)
         self.state = result.state
         method = self.spec.method
+        if not method.cumulative and self.joined.snapshots is not None:
+            self.joined.snapshots.hold(fix.step, self.state.information[0],
+                                       self.state.vector[0])
         if not method.shares_measurements or \
                 method.newest_own_item(self.state.consensus)[0] == fix.step:
             self.unconfirmed.add(fix.step)  # its measurement of this step exists
@@ -234,6 +251,30 @@ class AgentLoop:
         self.state = replace(self.state, consensus=self.spec.method.initial(
             1, len(self.exchange.in_neighbours), self.spec.channels,
             agents=np.array([self.agent_id])))
+        return True
+
+    def adopt_snapshot(self, fix: FixMessage) -> bool:
+        """A restarted PI agent starts from the newest filter among its in-neighbours'
+        (:mod:`agent.snapshot`): what the swarm measured before is in their ``I``, not in
+        its prior. Cumulative methods rebuild ``I`` every step.
+        Returns whether it is done (taken, or nothing to take)."""
+        if self.spec.method.cumulative or self.joined.snapshots is None:
+            return True
+        peer = self.joined.peer
+        # every in-neighbour: one the world still lists as gone may be back already
+        snapshot = ask_neighbours(self.joined.session, peer.keys, peer.shapes,
+                                  list(self.exchange.in_neighbours), peer.reject)
+        if snapshot is None:
+            if self.snapshot_tries <= 1:
+                peer.counters["snapshot_missing"] += 1
+                log.warning("agent %d: no neighbour's filter snapshot came in %d steps; it "
+                            "goes on with its own", self.agent_id, SNAPSHOT_TRIES)
+            return False
+        self.state = replace(self.state, information=snapshot.information[None].copy(),
+                             vector=snapshot.vector[None].copy())
+        peer.counters["snapshot_adopted"] += 1
+        log.info("agent %d: took agent %d's filter of step %d at step %d", self.agent_id,
+                 snapshot.sender, snapshot.step, fix.step)
         return True
 
     def send_command(self, step: int, command: np.ndarray) -> None:

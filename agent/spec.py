@@ -154,8 +154,9 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
     "estimator": (
         Key("measurement", TEXT, "exact", "exact (heading integral), paper (eq. 11), "
             "direct (a noisy flow sensor, eq. 4)", choices=MEASUREMENTS),
+        # bounded so that the prior information 1 / prior_sd^2 is a normal float
         Key("prior_sd", NUMBER, 0.1, "prior standard deviation of every coefficient",
-            low=0, low_open=True),
+            low=1e-100, high=1e100),
         Key("clip", NUMBER, 0.9, "largest |fhat| the steering law uses (< 1)",
             low=0, low_open=True, high=0.999),
     ),
@@ -199,7 +200,7 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
             low=0, low_open=True, high=1e6),
         Key("round_timeout", NUMBER, 5.0, "s an agent waits for a round's messages",
             low=0, low_open=True, high=1e6),
-        Key("world_timeout", NUMBER, 15.0, "s an agent goes on without hearing the world",
+        Key("world_timeout", NUMBER, 60.0, "s an agent goes on without hearing the world",
             low=0, low_open=True, high=1e6),
         Key("truth_every", INTEGER, 2, "steps between the world's truth messages", low=1),
     ),
@@ -296,9 +297,23 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return section, key, value
 
 
+#: Largest run file read: a run description is a few kB; ``/dev/zero`` or a log file
+#: given by mistake would otherwise be read until memory runs out.
+MAX_RUN_FILE_BYTES = 2**20
+
+
 def _read_run_file(path: Path) -> dict:
     try:
-        return tomllib.loads(path.read_text())
+        if not path.is_file():
+            if not path.exists():
+                raise FileNotFoundError
+            raise ConfigError(f"run file {path} is not a regular file")
+        with path.open("rb") as handle:
+            data = handle.read(MAX_RUN_FILE_BYTES + 1)
+        if len(data) > MAX_RUN_FILE_BYTES:
+            raise ConfigError(f"run file {path} is larger than {MAX_RUN_FILE_BYTES:,} bytes "
+                              "(a run description is a few kB)")
+        return tomllib.loads(data.decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"run file {path} does not exist") from None
     except (OSError, UnicodeDecodeError) as error:

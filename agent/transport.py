@@ -190,24 +190,28 @@ def listening_on(session, mode: str = "peer") -> list[str]:
     return []
 
 
-#: Zenoh's receive threads: Zenoh closes a dead TCP link with SO_LINGER = 10 s, a
-#: close() that blocks its receive thread for those 10 s. With the default two, a host
+#: Zenoh's receive and transmit threads: Zenoh closes a dead TCP link with SO_LINGER =
+#: 10 s, a close() that blocks the thread that drops the link (a receive or a transmit
+#: one) for those 10 s. With Zenoh's defaults (two receive threads, one transmit) a host
 #: whose link went down (three or more of its agents' links closing at once) stalled
-#: every other link of a healthy peer for 10-25 s (measured with a cut between network
-#: namespaces: the healthy host's agents got no fix). Enough threads for a whole lost
-#: host's links leave the living ones served. ``ZENOH_RUNTIME`` set by the user wins.
-RECEIVE_THREADS = 16
+#: every other link of a healthy peer for 10-30 s: measured with a cut between network
+#: namespaces, gdb showing the threads in close(), the healthy host's agents got no fix
+#: and one lost its own lease. Enough threads for a whole lost host's links leave the
+#: living ones served. ``ZENOH_RUNTIME`` set by the user wins.
+LINK_THREADS = 16
 
 
-def spare_receive_threads() -> str:
-    """Ask Zenoh for :data:`RECEIVE_THREADS` receive threads unless the user's
+def spare_link_threads() -> str:
+    """Ask Zenoh for :data:`LINK_THREADS` receive and transmit threads unless the user's
     ``ZENOH_RUNTIME`` already says; read once, when the first session opens."""
-    return os.environ.setdefault("ZENOH_RUNTIME", f"(rx: (worker_threads: {RECEIVE_THREADS}))")
+    return os.environ.setdefault(
+        "ZENOH_RUNTIME",
+        f"(rx: (worker_threads: {LINK_THREADS}), tx: (worker_threads: {LINK_THREADS}))")
 
 
 def open_session(endpoints: Endpoints):
     """``zenoh.open`` with a clear error when an endpoint cannot be used."""
-    spare_receive_threads()
+    spare_link_threads()
     zenoh.init_log_from_env_or("error")
     try:
         return zenoh.open(zenoh_config(endpoints))

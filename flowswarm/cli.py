@@ -39,7 +39,7 @@ from agent.cli import (
 from agent.router import run_router
 from agent.spec import RunSpec, dump, schema_markdown, schema_table
 from agent.transport import add_endpoint_options, endpoints_from_args, for_run
-from flowswarm.bench import run_bench
+from flowswarm.bench import TARGETS, run_bench
 from flowswarm.sweep import add_sweep_parser
 from simworld.engine import run
 from simworld.launcher import Viewer, run_agents, run_demo
@@ -201,8 +201,7 @@ def _add_keys(commands) -> None:
 
 def _add_bench(commands) -> None:
     bench = commands.add_parser("bench", help="print speed and memory figures")
-    bench.add_argument("target", choices=["engine", "runtime", "realtime", "faults", "viz",
-                                          "wire"],
+    bench.add_argument("target", choices=list(TARGETS),
                        help="what to measure")
     bench.add_argument("--repeat", type=int, default=3,
                        help="timed runs per case; the best is shown")

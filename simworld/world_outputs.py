@@ -224,6 +224,8 @@ def network_summary(spec: RunSpec, state: WorldState, incomplete: int) -> dict:
                      for name, count in both.items() if name.startswith("injected_")},
         "skipped_steps": int(totals["skipped_steps"]),
         "intervals_folded": int(totals["intervals_folded"]),
+        "snapshots_adopted": int(totals["snapshot_adopted"]),
+        "snapshots_missing": int(totals["snapshot_missing"]),
         "rounds_cut": int(totals["rounds_cut"]),
         "estimate_held": int(totals["estimate_held"]),
         "world_late_ticks": int(world["world_late_ticks"]),

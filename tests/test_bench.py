@@ -15,7 +15,7 @@ import pytest
 from tests.helpers import environment, flowswarm
 
 VERDICTS = ("met", "missed", "not measured")
-TESTED = ("engine", "runtime", "realtime", "faults", "viz", "wire")
+TESTED = ("engine", "runtime", "realtime", "faults", "viz", "wire", "heals")
 
 
 def _bench(target: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -51,6 +51,20 @@ def test_bench_wire_quick_prints_a_row_per_method_and_swarm():
         if method.strip() == "flooding":
             assert float(gap) <= 1e-9 and float(ratio) <= 1.000001
             assert float(size.replace(",", "")) <= 4096
+
+
+@pytest.mark.slow
+@pytest.mark.processes
+def test_bench_heals_quick_prints_a_row_per_fault_and_each_healed():
+    lines = _bench("heals", timeout=900).stdout.strip().splitlines()
+    assert "machine" in json.loads(lines[0])
+    rows = [[cell.strip() for cell in line.split("|")[1:-1]] for line in lines[3:]]
+    assert [row[:3] for row in rows] == [["flooding", "lockstep", "stall"],
+                                         ["flooding", "lockstep", "crash"]]
+    for _method, _clock, fault, _gap, disagreement, ratio, _snaps, incidents, healed in rows:
+        assert float(disagreement) <= 1e-6 and float(ratio) <= 1.05 and healed == "yes"
+        assert "back 3" in incidents, incidents
+        assert ("injected 3" in incidents) == (fault == "crash")
 
 
 @pytest.mark.slow

@@ -14,6 +14,7 @@ from agent.codec import (
     EdgeMessage,
     FixMessage,
     RunMessage,
+    SnapshotMessage,
     StateMessage,
     TruthMessage,
 )
@@ -40,7 +41,13 @@ def _messages() -> dict[str, tuple[object, str | int]]:
                                RNG.normal(size=3) + 1j, RNG.normal(size=5)), "world"),
         "control": (ControlMessage(4, "stop", "done"), "world"),
         "run": (RunMessage("0.1.0", load_spec("fig2").shared_dict(), 4), "world"),
+        "snapshot": (SnapshotMessage(2, 4, _information(), RNG.normal(size=3) + 1j), 2),
     }
+
+
+def _information() -> np.ndarray:
+    factor = RNG.normal(size=(3, 3))
+    return factor @ factor.T + 3 * np.eye(3)
 
 
 def same(a, b) -> bool:
@@ -259,6 +266,19 @@ def test_a_peer_on_another_version_is_told_both_versions():
                             "headings": _array(np.zeros(4)),
                             "centres": _array(np.zeros(4, complex), "<c16")}, "shape"),
         ("fix", "world", {"t": 0.1, "position": [2e6, 0.0], "heading": 0.0}, "nonfinite"),
+        # a snapshot a rejoining agent would adopt: a filter's information, or nothing
+        ("snapshot", 2, {"information": _array(np.ones((3, 3)) + np.triu(np.ones((3, 3)))),
+                         "vector": _array(np.zeros(3, complex), "<c16")}, "field"),  # asymmetric
+        ("snapshot", 2, {"information": _array(-np.eye(3)),
+                         "vector": _array(np.zeros(3, complex), "<c16")},
+         "field"),  # no information on a diagonal
+        ("snapshot", 2, {"information": _array(np.eye(4)),
+                         "vector": _array(np.zeros(3, complex), "<c16")}, "shape"),
+        ("snapshot", 2, {"information": _array(np.full((3, 3), np.inf)),
+                         "vector": _array(np.zeros(3, complex), "<c16")}, "nonfinite"),
+        ("snapshot", 2, {"information": _array(np.eye(3)), "vector": _array(np.zeros(3))},
+         "dtype"),  # a real vector would drop the flow's second component
+        ("snapshot", 2, {"information": _array(np.eye(3))}, "field"),
     ],
 )
 def test_other_kinds_refuse_bad_fields(kind, sender, fields, reason):
@@ -317,6 +337,8 @@ def test_keys_layout_and_parsing():
     assert keys.parse(keys.edge(2, 5)) == ("edge", (2, 5))
     assert keys.parse(keys.command(7)) == ("cmd", (7,))
     assert keys.parse(keys.state(7)) == ("state", (7,))
+    assert keys.snapshot(7) == "flowswarm/r1/agent/7/snapshot"
+    assert keys.parse(keys.snapshot(7)) == ("snapshot", (7,))
     assert keys.parse(keys.fix(0)) == ("fix", (0,))
     assert keys.parse(keys.truth) == ("truth", ())
     assert keys.parse(keys.control) == ("control", ())

@@ -86,3 +86,21 @@ def test_a_crashed_and_restarted_agent_rebuilds_what_it_held(tmp_path):
     assert summary["final"]["estimate_gap"] <= 1e-6
     kinds = [i["kind"] for i in summary["incidents"]]
     assert kinds[0] == "injected" and "back" in kinds
+
+
+def test_a_restarted_pi_agent_takes_a_neighbours_filter_and_the_swarm_stays_sound(tmp_path):
+    """PI integrates I += N Cbar: a restarted process would start from the prior, missing
+    everything measured before. It asks its in-neighbours' snapshot queryables and takes
+    the newest filter; the run ends with every agent near the centralized filter."""
+    out = tmp_path / "pi-crash"
+    demo = _demo(out, "consensus.method=pi", "faults.crashes=[{agent=3,at=4.0,restart=7.0}]",
+                 duration=20)
+    stdout, stderr = finish(demo, 300, "the PI crash run")
+    assert demo.returncode == 0, stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True
+    assert summary["network"]["snapshots_adopted"] == 1
+    assert summary["network"]["snapshots_missing"] == 0
+    log = (out / "agent-3.log").read_text()
+    assert "took agent" in log and "filter of step" in log
+    assert summary["ratios"]["flow_rmse_path_worst"] <= 1.2

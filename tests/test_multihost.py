@@ -359,3 +359,50 @@ def test_a_fleet_in_client_mode_runs_through_a_router(namespaces, processes, tmp
                                [("b", "0-5", ["--zenoh-config", str(client)])])
     assert summary["final"]["center_spread"] is not None
     assert router.poll() is None  # it routes for whoever comes next
+
+
+@pytest.mark.processes
+@pytest.mark.slow
+def test_a_host_cut_off_for_40_s_comes_back_and_the_others_never_waited(
+        namespaces, processes, tmp_path):
+    """Realtime flooding, world on W, agents 0-2 on A, 3-5 on B; B's link down for 40 s.
+    The agents on A never stall (a dead link's slow close must not hold the living links:
+    no `stalled` incident of theirs), B's agents ride the outage out (world_timeout 60 s)
+    and come back, and the swarm ends agreeing on every measurement made."""
+    _check_connectivity(namespaces, processes, tmp_path)
+    endpoint = f"tcp/{HOSTS['w']}:{PORT + 2}"
+    options = ["--scenario", "fig2", "--agents", str(AGENTS), "--duration", "90",
+               "--seed", str(SEED), "--set", f"runtime.run_id=cut-{os.getpid()}",
+               "--set", "runtime.clock=realtime", "--set", "consensus.method=flooding"]
+    run, logs = tmp_path / "run", tmp_path / "logs"
+    logs.mkdir()
+    world = processes.start("world", namespaces.exec("w", _flowswarm(
+        "world", *options, "--listen", endpoint, "--out", str(run), "--quiet")),
+        logs / "world.log")
+    supervisors = [processes.start(f"agents on {host}", namespaces.exec(host, _flowswarm(
+        "agents", "--ids", ids, *options, "--listen", f"tcp/{HOSTS[host]}:0",
+        "--connect", endpoint, "--log-dir", str(logs / host))), logs / f"agents-{host}.log")
+        for host, ids in (("a", "0-2"), ("b", "3-5"))]
+    deadline = time.monotonic() + 60
+    while "agents are up" not in (logs / "world.log").read_text():
+        assert world.poll() is None, _tail(logs / "world.log")
+        assert time.monotonic() < deadline, "the agents never came up"
+        time.sleep(0.2)
+    time.sleep(15)
+    _ip("-n", namespaces["br"], "link", "set", "p-b", "down")
+    time.sleep(40)
+    _ip("-n", namespaces["br"], "link", "set", "p-b", "up")
+    try:
+        assert world.wait(180) == 0, _tail(logs / "world.log", 40)
+        for supervisor, host in zip(supervisors, "ab", strict=True):
+            assert supervisor.wait(60) == 0, _tail(logs / f"agents-{host}.log")
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the run did not end:\n{_tail(logs / 'world.log', 40)}")
+    summary = json.loads((run / "summary.json").read_text())
+    incidents = [(i["kind"], i.get("agent")) for i in summary["incidents"]]
+    assert {("gone", k) for k in (3, 4, 5)} <= set(incidents)
+    assert {("back", k) for k in (3, 4, 5)} <= set(incidents)
+    assert not [i for i in incidents if i[0] == "stalled" and i[1] in (0, 1, 2)], incidents
+    assert summary["complete"] is True
+    assert summary["final"]["estimate_disagreement"] <= 1e-6
+    assert summary["ratios"]["flow_rmse_path_worst"] <= 1.05

@@ -175,7 +175,8 @@ def test_the_world_names_the_missing_agent_not_the_ones_that_are_up_or_a_duplica
 
 
 def test_agents_exit_on_their_own_when_the_world_is_killed(swarm_factory):
-    swarm = swarm_factory("--duration", "600", "--set", "runtime.clock=realtime")
+    swarm = swarm_factory("--duration", "600", "--set", "runtime.clock=realtime",
+                          "--set", "runtime.world_timeout=15")
     world = swarm.world()
     swarm.wait_for("world.log", "listening on")
     agents = [swarm.agent(k) for k in range(AGENTS)]
@@ -254,32 +255,35 @@ def test_two_worlds_on_one_run_id_both_refuse_the_run_and_say_why(swarm_factory,
         assert "refused" in [i["kind"] for i in summary["incidents"]]
 
 
-_COUNT_RECEIVE_THREADS = """
+_COUNT_LINK_THREADS = """
 import os, sys, time
-from agent.transport import Endpoints, RECEIVE_THREADS, open_session
+from agent.transport import Endpoints, LINK_THREADS, open_session
 with open_session(Endpoints(listen=(sys.argv[1],))), \
         open_session(Endpoints(connect=(sys.argv[1],))):
     time.sleep(1)  # a link, hence the receive runtime, is up
     tasks = os.listdir("/proc/self/task")
     names = [open(f"/proc/self/task/{task}/comm").read().strip() for task in tasks]
     receive = sum(name.startswith("rx-") for name in names)
-    print(receive, RECEIVE_THREADS, os.environ["ZENOH_RUNTIME"])
+    transmit = sum(name.startswith("tx-") for name in names)
+    print(receive, transmit, LINK_THREADS, os.environ["ZENOH_RUNTIME"])
 """
 
 
-@pytest.mark.parametrize("runtime, expected", [(None, "spare"), ("(rx: (worker_threads: 3))", 3)])
-def test_sessions_keep_receive_threads_to_spare_for_links_that_close_slowly(runtime, expected):
-    """A dead TCP link's close() blocks a Zenoh receive thread for 10 s (SO_LINGER): a
-    session has enough of them that a lost host's links do not stall the living ones;
-    the user's own ZENOH_RUNTIME wins."""
+@pytest.mark.parametrize("runtime, expected", [
+    (None, "spare"), ("(rx: (worker_threads: 3), tx: (worker_threads: 3))", 3)])
+def test_sessions_keep_link_threads_to_spare_for_links_that_close_slowly(runtime, expected):
+    """A dead TCP link's close() blocks a Zenoh receive or transmit thread for 10 s
+    (SO_LINGER): a session has enough of both that a lost host's links do not stall the
+    living ones; the user's own ZENOH_RUNTIME wins."""
     env = environment()
     env.pop("ZENOH_RUNTIME", None)
     if runtime is not None:
         env["ZENOH_RUNTIME"] = runtime
     result = subprocess.run(
-        [sys.executable, "-c", _COUNT_RECEIVE_THREADS, f"tcp/127.0.0.1:{free_port()}"],
+        [sys.executable, "-c", _COUNT_LINK_THREADS, f"tcp/127.0.0.1:{free_port()}"],
         env=env, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr[-2000:]
-    threads, wanted, setting = result.stdout.split(maxsplit=2)
-    assert int(threads) == (int(wanted) if expected == "spare" else expected)
+    receive, transmit, wanted, setting = result.stdout.split(maxsplit=3)
+    for threads in (receive, transmit):
+        assert int(threads) == (int(wanted) if expected == "spare" else expected)
     assert int(wanted) >= 8 and "worker_threads" in setting

@@ -167,7 +167,7 @@ def test_topology_file_is_found_next_to_the_run_file(tmp_path) -> None:
         ("run.agents=0", r"run\.agents must be >= 1"),
         ("run.dt=0", r"run\.dt must be > 0"),
         ("estimator.clip=1.0", r"estimator\.clip must be <= 0\.999"),
-        ("estimator.prior_sd=0", r"estimator\.prior_sd must be > 0"),
+        ("estimator.prior_sd=0", r"estimator\.prior_sd must be >= 1e-100"),
         ("consensus.k_i=nan", r"consensus\.k_i must be finite"),
         ("formation.omega0=0", r"formation\.omega0 must be non-zero"),
         ("world.sigma=0", r"world\.sigma must be > 0"),
@@ -453,3 +453,25 @@ def test_a_used_spec_pickles_and_copies_to_an_equal_spec():
     for copied in (pickle.loads(pickle.dumps(spec)), copy.deepcopy(spec)):
         assert copied == spec and copied.consensus.k_p == 7.0 and copied.steps == 1500
     assert pickle.loads(pickle.dumps(spec.consensus)).k_p == 7.0
+
+
+def test_a_run_file_must_be_a_regular_file_of_at_most_a_mebibyte(tmp_path) -> None:
+    """`--scenario /dev/zero` once read until the OOM killer came (24 GB)."""
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_spec("/dev/zero")
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_spec(str(tmp_path))
+    big = tmp_path / "big.toml"
+    big.write_text("# padding\n" * (2**20 // 10 + 1))
+    with pytest.raises(ConfigError, match="larger than 1,048,576 bytes"):
+        load_spec(str(big))
+    small = tmp_path / "small.toml"
+    small.write_text('[run]\nscenario = "fig2"\n' + "# padding\n" * 1000)
+    assert load_spec(str(small)).agents == load_spec("fig2").agents
+
+
+@pytest.mark.parametrize("value", ["1e308", "0", "1e-200"])
+def test_a_prior_whose_information_is_no_normal_float_is_refused_naming_the_key(value):
+    """1 / prior_sd^2 once overflowed into "(34, 'Numerical result out of range')"."""
+    with pytest.raises(ConfigError, match="estimator.prior_sd must be"):
+        load_spec("fig2", [f"estimator.prior_sd={value}"])

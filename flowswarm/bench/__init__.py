@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from importlib import import_module
 
-TARGETS = ("engine", "runtime", "realtime", "faults", "viz", "wire")
+TARGETS = ("engine", "runtime", "realtime", "faults", "viz", "wire", "heals")
 
 
 def run_bench(target: str, repeat: int = 3, quick: bool = False) -> str:
