@@ -100,9 +100,9 @@ def _case(method: str, clock: str, fault: str, duration: float, out: Path) -> di
 
 
 def bench(repeat: int = 1, quick: bool = False) -> str:
-    """The table of every case (``quick``: flooding, lockstep, 45 s runs)."""
+    """The table of every case (``quick``: flooding, lockstep, 90 s runs)."""
     cases = [(m, c, f) for m in METHODS for c in CLOCKS for f in FAULTS]
-    duration = 45.0 if quick else 150.0
+    duration = 90.0 if quick else 150.0
     if quick:
         cases = [(m, c, f) for m, c, f in cases if m == "flooding" and c == "lockstep"]
     progress = CaseProgress("bench heals", len(cases))
