@@ -36,7 +36,10 @@ class Acknowledged:
         if not self.method.shares_measurements:
             self.rows[step] = rows
             self.rows.pop(step - KEPT_STEPS, None)
-        self.counted.pop(step - KEPT_STEPS, None)
+            self.counted.pop(step - KEPT_STEPS, None)
+        # a flooding item can be acknowledged any time later (an agent stopped for longer
+        # than KEPT_STEPS steps names it when it is back): what was counted is kept for the
+        # whole run (N booleans a step), so it is counted once, never twice or not at all
 
     def count(self, centralized: CentralizedFilter, acknowledged: dict[int, np.ndarray],
               table=None) -> CentralizedFilter:

@@ -161,3 +161,30 @@ def test_a_flooding_packet_round_trips_and_a_malformed_one_is_refused():
         with pytest.raises(codec.WireError) as error:
             codec.decode(msgpack.packb(bad, use_bin_type=True), "edge", 2, shapes)
         assert error.value.reason == reason, name
+
+
+def test_an_item_named_again_long_after_it_was_counted_counts_once():
+    """An item named again long after it was counted (an agent stopped for longer than
+    the world's window of other methods' inputs names what it has no confirmation of)
+    is not counted a second time."""
+    from agent.flooding import ItemTable
+    from agent.information import CentralizedFilter
+    from simworld.acknowledged import KEPT_STEPS, Acknowledged
+
+    spec = load_spec("fig2", ["consensus.method=flooding"], duration=60)
+    method, n = spec.method, spec.agents
+    table = ItemTable(n, spec.steps, with_centre=False)
+    item = _items(method, 1, np.random.default_rng(3))  # origin 0, step 0
+    table.admit(item)
+    acknowledged = Acknowledged(n, method)
+    start = CentralizedFilter.start(spec.layout, spec.prior_information)
+    named = {0: np.eye(n, dtype=bool)[0]}
+    acknowledged.hold(0, None)
+    once = acknowledged.count(start, named, table)
+    assert np.array_equal(once.information, start.update(method.item_channels(item)
+                                                          ).information)
+    # named again (its command's confirmation was lost) after the world's window
+    for step in range(1, KEPT_STEPS + 50):
+        acknowledged.hold(step, None)
+    again = acknowledged.count(once, named, table)
+    assert np.array_equal(again.information, once.information)

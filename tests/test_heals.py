@@ -91,7 +91,8 @@ def test_a_crashed_and_restarted_agent_rebuilds_what_it_held(tmp_path):
 def test_a_restarted_pi_agent_takes_a_neighbours_filter_and_the_swarm_stays_sound(tmp_path):
     """PI integrates I += N Cbar: a restarted process would start from the prior, missing
     everything measured before. It asks its in-neighbours' snapshot queryables and takes
-    the newest filter; the run ends with every agent near the centralized filter."""
+    the newest filter; the run ends with every agent near the others and the centralized
+    filter."""
     out = tmp_path / "pi-crash"
     demo = _demo(out, "consensus.method=pi", "faults.crashes=[{agent=3,at=4.0,restart=7.0}]",
                  duration=20)
@@ -103,4 +104,7 @@ def test_a_restarted_pi_agent_takes_a_neighbours_filter_and_the_swarm_stays_soun
     assert summary["network"]["snapshots_missing"] == 0
     log = (out / "agent-3.log").read_text()
     assert "took agent" in log and "filter of step" in log
-    assert summary["ratios"]["flow_rmse_path_worst"] <= 1.2
+    # measured on this 20 s run: disagreement 0.01-0.014 and worst/centralized 1.18-1.22
+    # with the snapshot, 0.33 and 2.97 without (the 150 s gate of 1.2 is docs/benchmarks.md's)
+    assert summary["final"]["estimate_disagreement"] <= 0.1
+    assert summary["ratios"]["flow_rmse_path_worst"] <= 1.5
