@@ -190,23 +190,24 @@ def listening_on(session, mode: str = "peer") -> list[str]:
     return []
 
 
-#: Zenoh's receive and transmit threads: Zenoh closes a dead TCP link with SO_LINGER =
-#: 10 s, a close() that blocks the thread that drops the link (a receive or a transmit
-#: one) for those 10 s. With Zenoh's defaults (two receive threads, one transmit) a host
-#: whose link went down (three or more of its agents' links closing at once) stalled
-#: every other link of a healthy peer for 10-30 s: measured with a cut between network
+#: Zenoh's threads: Zenoh closes a dead TCP link with SO_LINGER = 10 s, a close() that
+#: blocks the thread that drops the link (a receive, transmit or network one) for those
+#: 10 s. With Zenoh's defaults (two receive threads, one of each other kind) a host whose
+#: link went down (three or more of its agents' links closing at once) stalled every
+#: other link of a healthy peer for 10-30 s: measured with a cut between network
 #: namespaces, gdb showing the threads in close(), the healthy host's agents got no fix
-#: and one lost its own lease. Enough threads for a whole lost host's links leave the
+#: and lost their own leases. Enough threads for a whole lost host's links leave the
 #: living ones served. ``ZENOH_RUNTIME`` set by the user wins.
 LINK_THREADS = 16
+ZENOH_RUNTIME = "(" + ", ".join(f"{pool}: (worker_threads: {LINK_THREADS})"
+                                for pool in ("rx", "tx", "net", "acc")) + ")"
 
 
 def spare_link_threads() -> str:
-    """Ask Zenoh for :data:`LINK_THREADS` receive and transmit threads unless the user's
-    ``ZENOH_RUNTIME`` already says; read once, when the first session opens."""
-    return os.environ.setdefault(
-        "ZENOH_RUNTIME",
-        f"(rx: (worker_threads: {LINK_THREADS}), tx: (worker_threads: {LINK_THREADS}))")
+    """Ask Zenoh for :data:`LINK_THREADS` receive, transmit, network and accept threads
+    unless the user's ``ZENOH_RUNTIME`` already says; read once, when the first session
+    opens."""
+    return os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
 
 
 def open_session(endpoints: Endpoints):

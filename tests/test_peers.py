@@ -263,18 +263,18 @@ with open_session(Endpoints(listen=(sys.argv[1],))), \
     time.sleep(1)  # a link, hence the receive runtime, is up
     tasks = os.listdir("/proc/self/task")
     names = [open(f"/proc/self/task/{task}/comm").read().strip() for task in tasks]
-    receive = sum(name.startswith("rx-") for name in names)
-    transmit = sum(name.startswith("tx-") for name in names)
-    print(receive, transmit, LINK_THREADS, os.environ["ZENOH_RUNTIME"])
+    counts = [sum(name.startswith(f"{pool}-") for name in names) for pool in ("rx", "tx", "net")]
+    print(*counts, LINK_THREADS, os.environ["ZENOH_RUNTIME"])
 """
 
 
 @pytest.mark.parametrize("runtime, expected", [
-    (None, "spare"), ("(rx: (worker_threads: 3), tx: (worker_threads: 3))", 3)])
+    (None, "spare"),
+    ("(rx: (worker_threads: 3), tx: (worker_threads: 3), net: (worker_threads: 3))", 3)])
 def test_sessions_keep_link_threads_to_spare_for_links_that_close_slowly(runtime, expected):
-    """A dead TCP link's close() blocks a Zenoh receive or transmit thread for 10 s
-    (SO_LINGER): a session has enough of both that a lost host's links do not stall the
-    living ones; the user's own ZENOH_RUNTIME wins."""
+    """A dead TCP link's close() blocks a Zenoh receive, transmit or network thread for
+    10 s (SO_LINGER): a session has enough of each that a lost host's links do not stall
+    the living ones; the user's own ZENOH_RUNTIME wins."""
     env = environment()
     env.pop("ZENOH_RUNTIME", None)
     if runtime is not None:
@@ -283,7 +283,10 @@ def test_sessions_keep_link_threads_to_spare_for_links_that_close_slowly(runtime
         [sys.executable, "-c", _COUNT_LINK_THREADS, f"tcp/127.0.0.1:{free_port()}"],
         env=env, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr[-2000:]
-    receive, transmit, wanted, setting = result.stdout.split(maxsplit=3)
-    for threads in (receive, transmit):
-        assert int(threads) == (int(wanted) if expected == "spare" else expected)
+    receive, transmit, network, wanted, setting = result.stdout.split(maxsplit=4)
+    for threads in (receive, transmit, network):  # a pool may start one more, never less
+        if expected == "spare":
+            assert int(threads) >= int(wanted), (receive, transmit, network)
+        else:
+            assert expected <= int(threads) <= expected + 1, (receive, transmit, network)
     assert int(wanted) >= 8 and "worker_threads" in setting

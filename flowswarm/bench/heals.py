@@ -10,8 +10,8 @@ Two faults, in lockstep and in realtime, under flooding and under the default PI
 
 Printed per case: the final ``estimate_gap`` and ``estimate_disagreement``, the
 worst agent's path flow error over the centralized filter's, the incidents the
-run listed, and the verdict against the bounds of docs/method.md 7d (flooding:
-disagreement <= 1e-6 and worst/centralized <= 1.05; PI: worst/centralized <= 1.2).
+run listed, and the verdict against the issue's bounds (flooding: disagreement <=
+1e-6 and worst/centralized <= 1.05; PI: worst/centralized <= 1.2).
 A host's link outage needs network namespaces (root): that case is the test
 ``tests/test_multihost.py::test_a_host_cut_off_for_40_s_comes_back_and_the_others_never_waited``.
 """
@@ -35,7 +35,7 @@ CLOCKS = ("lockstep", "realtime")
 FAULTS = ("stall", "crash")
 STALL_AFTER_STEP = 300
 STALL_SECONDS = 20.0
-#: docs/method.md 7d: what each method must end within
+#: what each method must end within (docs/benchmarks.md, "Heals")
 BOUNDS = {"flooding": {"estimate_disagreement": 1e-6, "worst_over_centralized": 1.05},
           "pi": {"worst_over_centralized": 1.2}}
 
@@ -99,6 +99,10 @@ def _case(method: str, clock: str, fault: str, duration: float, out: Path) -> di
     return row
 
 
+def _shown(value: float | None, style: str = ".2g") -> str:
+    return "n/a" if value is None else format(value, style)
+
+
 def bench(repeat: int = 1, quick: bool = False) -> str:
     """The table of every case (``quick``: flooding, lockstep, 90 s runs)."""
     cases = [(m, c, f) for m in METHODS for c in CLOCKS for f in FAULTS]
@@ -122,8 +126,9 @@ def bench(repeat: int = 1, quick: bool = False) -> str:
                          f"{row['failed']} | | | | | |")
             continue
         lines.append(
-            f"| {row['method']} | {row['clock']} | {row['fault']} | {row['estimate_gap']:.2g} | "
-            f"{row['estimate_disagreement']:.2g} | {row['worst_over_centralized']:.4f} | "
+            f"| {row['method']} | {row['clock']} | {row['fault']} | "
+            f"{_shown(row['estimate_gap'])} | {_shown(row['estimate_disagreement'])} | "
+            f"{_shown(row['worst_over_centralized'], '.4f')} | "
             f"{row['snapshots_adopted']} | {', '.join(row['incidents'])} | "
             f"{'yes' if row['healed'] else 'NO'} |")
     return "\n".join(lines)
