@@ -48,6 +48,8 @@ log = logging.getLogger("flowswarm.agent")
 #: Steps an agent back from away asks its neighbours for a filter snapshot before it
 #: goes on with its own (each ask waits at most ``agent.snapshot.ASK_TIMEOUT``).
 SNAPSHOT_TRIES = 5
+#: Steps a restarted flooding agent names its earlier life's items to the world.
+RESTART_NAMING = 50
 
 #: Fixes kept for the next step (a realtime agent folds in those it skipped).
 MAX_PENDING_FIXES = 1000
@@ -151,6 +153,10 @@ class AgentLoop:
         self.unconfirmed: set[int] = set()
         #: steps left to ask the neighbours for a filter snapshot (``adopt_snapshot``)
         self.snapshot_tries = 0
+        #: flooding, restarted: the first step of this process (its earlier life's items
+        #: come before), named to the world for RESTART_NAMING steps (``name_earlier_life``)
+        self.earlier_life_until: int | None = None
+        self.naming_left = 0
 
     def run(self) -> int:
         """Step until the world says stop; returns the exit status."""
@@ -209,6 +215,8 @@ class AgentLoop:
                    MAX_LEAD) if realtime else 0
         if lead:
             peer.counters["steps_predicted"] += lead
+        if self.earlier_life_until is not None:  # before the command goes out (realtime)
+            self.name_earlier_life()
         result = run_step(self.spec, self.state, fix.step,
                           as_fix(fix, self.spec.agents, rebase), self.exchange, extra,
                           steer_first=(lambda u: self.send_command(fix.step, u)) if realtime
@@ -305,8 +313,23 @@ class AgentLoop:
         if commanded is not None and self.unconfirmed:
             self.unconfirmed = {s for s in self.unconfirmed if s >= commanded}
 
+    def name_earlier_life(self) -> None:
+        """A restarted flooding agent names its earlier life's last items to the world: the
+        killed process made them and its neighbours hold them, but the commands that would
+        have named them may never have gone out, so the centralized filter would lack them.
+        The items are learnt from the neighbours' resends, so it names what it holds, every
+        step for :data:`RESTART_NAMING` steps (the world counts each item once)."""
+        table = self.state.consensus.table
+        held = np.flatnonzero(table.exists[self.agent_id, : self.earlier_life_until])
+        self.unconfirmed.update(int(s) for s in held[-MAX_EARLIER:])
+        self.naming_left -= 1
+        if self.naming_left <= 0:
+            self.earlier_life_until = None
+
     def note_first(self, fix: FixMessage) -> None:
         """A restarted process (the world says so) or a late start, noted once."""
+        if fix.restarted and self.spec.method.shares_measurements:
+            self.earlier_life_until, self.naming_left = fix.step, RESTART_NAMING
         if fix.restarted:
             log.info("agent %d joins the run at step %d as a restarted process",
                      self.agent_id, fix.step)
