@@ -286,3 +286,19 @@ def test_report_without_matplotlib_says_what_to_install(monkeypatch, tmp_path):
         make_report(tmp_path)
     with pytest.raises(ReportDependencyError):
         make_comparison([tmp_path, tmp_path], tmp_path)
+
+
+@pytest.mark.parametrize("damaged", ["timeseries.npz", "summary.json"])
+def test_report_on_a_damaged_run_is_one_line_and_status_2(fig2_runs, tmp_path, capsys, damaged):
+    """A timeseries.npz cut short (a run killed while writing) once gave a BadZipFile
+    traceback."""
+    from flowswarm.cli import main
+
+    run = tmp_path / "damaged"
+    shutil.copytree(fig2_runs["pi"], run)
+    path = run / damaged
+    path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
+    assert main(["report", str(run), "--out", str(tmp_path / "figures")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds a damaged run" in err[0] and "Traceback" not in err[0]
+    assert not list(tmp_path.glob("figures/*.png"))  # nothing drawn from half a run

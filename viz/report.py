@@ -32,6 +32,7 @@ used through its object API (no pyplot, no global backend change).
 from __future__ import annotations
 
 import json
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -84,9 +85,14 @@ class RunData:
                 f"{run_dir} is not a run directory: missing {', '.join(missing)}{sweep} "
                 "(write one with flowswarm sim --out DIR)"
             )
-        self.summary = json.loads((run_dir / "summary.json").read_text())
-        with np.load(run_dir / "timeseries.npz") as data:
-            self.series = {name: data[name] for name in data.files}
+        try:
+            self.summary = json.loads((run_dir / "summary.json").read_text())
+            with np.load(run_dir / "timeseries.npz") as data:
+                self.series = {name: data[name] for name in data.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+            # a run killed while writing, or a file cut short in a copy
+            raise ConfigError(f"{run_dir} holds a damaged run: {type(error).__name__}: "
+                              f"{str(error)[:200]}") from None
         self.spec = load_spec(run_dir / "run.toml")
         self.flow = build_flow(self.spec)
         self.width = float(self.spec.domain.width)
