@@ -159,7 +159,9 @@ def test_the_world_names_the_missing_agent_not_the_ones_that_are_up_or_a_duplica
     """Two processes say --id 1 and none --id 2: the second agent 1 is refused, and the
     world names agent 2 as missing, and agents 0 and 1 as joined but waiting for their
     routes to agent 2 (it once said that every agent from 1 on had not announced itself)."""
-    swarm = swarm_factory("--duration", "5", "--set", "runtime.join_timeout=10")
+    # 20 s: the duplicate must be refused before the world gives up (under CI load its
+    # start once took longer than 10 s, and it saw the run aborted instead: status 3)
+    swarm = swarm_factory("--duration", "5", "--set", "runtime.join_timeout=20")
     world = swarm.world()
     swarm.wait_for("world.log", "listening on")
     agents = [swarm.agent(0), swarm.agent(1)]
@@ -169,7 +171,7 @@ def test_the_world_names_the_missing_agent_not_the_ones_that_are_up_or_a_duplica
     assert "another process already runs agent 1" in swarm.log("duplicate.log")
     assert world.wait(60) == 3
     log = swarm.log("world.log")
-    assert "agents [2] did not announce themselves within 10 s (0 of 3 are up" in log
+    assert "agents [2] did not announce themselves within 20 s (0 of 3 are up" in log
     assert "agents [0, 1] joined but are not ready: they wait for routes" in log
     assert all(agent.wait(30) in (0, 3) for agent in agents)
 
