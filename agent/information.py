@@ -218,6 +218,17 @@ class CentralizedFilter:
         """``ahat = I^{-1} i`` (complex, shape ``(l,)``)."""
         return solve(self.information, self.vector)
 
+    def discounted(self, discount: float, prior_information: float) -> CentralizedFilter:
+        """Old information discounted (``docs/method.md`` 6b), the prior kept whole:
+        ``I <- I_0 + lambda (I - I_0)``, ``i <- lambda i`` (``i_0 = 0``). Itself at
+        ``lambda = 1``."""
+        if discount == 1.0:
+            return self
+        prior_matrix = prior_information * np.eye(self.layout.size)
+        return CentralizedFilter(self.layout,
+                                 prior_matrix + discount * (self.information - prior_matrix),
+                                 discount * self.vector)
+
     def update(self, inputs: np.ndarray) -> CentralizedFilter:
         """Add the filter channels of every agent's input (``(A, d)`` or more channels)."""
         matrix, vector = split_channels(inputs[:, : self.layout.channels].sum(axis=0),

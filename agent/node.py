@@ -90,6 +90,13 @@ class FixIntake:
     def on_control(self, message: ControlMessage, ids: tuple[int, ...]) -> None:
         self.stop_reason = message.reason or "stop"
 
+    def left_behind(self) -> bool:
+        """Lockstep: a fix two or more steps past the one being stepped on is waiting. The
+        world sends step ``t + 1`` once it has every command it waits for of ``t``, and the
+        neighbours wait for this agent's rounds, so it is that far ahead only if it went
+        on without this agent (it was stopped, or cut off)."""
+        return bool(self.pending) and max(self.pending) >= self.current + 2
+
     def take(self) -> tuple[FixMessage, list[FixMessage]]:
         """The newest pending fix, and the older ones this agent will not step on."""
         newest = max(self.pending)
@@ -140,6 +147,8 @@ class AgentLoop:
         peer.on("control", self.intake.on_control)
         self.exchange = ZenohExchange(spec, agent_id, peer, joined.edge_publishers,
                                       joined.life)
+        if spec.runtime.clock == "lockstep":
+            self.exchange.left_behind = self.intake.left_behind
         self.commands = LinkSet(spec.faults, COMMAND, [(agent_id, -1)])
         self.state = initial_state(spec, np.array([agent_id]), len(self.exchange.in_neighbours))
         self.interrupted = threading.Event()
@@ -243,15 +252,21 @@ class AgentLoop:
         """A fix announcing a new membership epoch: the exchange counts gone neighbours as
         the method's stand-in, and the consensus state starts afresh where the method needs
         it (``rebase_all``: every agent, at the epoch everyone knows) or where this agent
-        was away itself (it missed steps: its state is stale). Flooding holds measurements,
-        not a consensus state, and needs none of it."""
-        if fix.epoch == self.exchange.epoch and fix.gone == self.exchange.gone:
-            return False
+        was away itself and its state is one of running totals (they no longer match the
+        others'). Flooding holds measurements, not a consensus state, and needs none of
+        it."""
+        if fix.epoch == self.exchange.epoch and \
+                fix.gone.intersection(self.exchange.in_neighbours) == self.exchange.gone:
+            return False  # (the exchange keeps only its in-neighbours of the gone)
         self.exchange.rebase(fix.epoch, fix.gone)
         method, last = self.spec.method, int(self.state.step[0])
         if method.shares_measurements or last < 0:
             return False  # a process's first step starts afresh anyway
-        if not (method.rebase_all or fix.step > last + 1):
+        if not (method.rebase_all or (fix.step > last + 1 and method.cumulative)):
+            # a PI tracker that was away keeps its tau and eta: started afresh at its own
+            # measurement, its disagreement with the others ran through every neighbour's
+            # filter (measured: a realtime 20 s stall ended 2.1-4.1 times the centralized
+            # error, 1.2 kept; docs/method.md 7d)
             return False
         log.info("agent %d: consensus re-based at step %d (gone: %s)", self.agent_id,
                  fix.step, sorted(fix.gone) or "none")

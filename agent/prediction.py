@@ -16,7 +16,10 @@ commands arriving in order ``m`` steps late): without prediction, 0.052 at
 ``m = 1`` and flown apart (19) at ``m = 5``; predicting with the last command
 held, 0.021 at ``m = 1`` but flown apart (16) at ``m = 4``; predicting with
 the commands in flight, 0.021, 0.020, 0.022 and 0.029 at ``m`` = 1, 4, 6 and
-4 to 8.
+4 to 8. With the command held at the step's middle (``docs/method.md`` (3.5);
+finite_time, median after t = 40 s of a 60 s run): held, 0.025 at ``m = 4`` and
+flown apart (6.1) at ``m = 5``; in flight, 0.017, 0.025, 0.025 and 0.093 at
+``m`` = 4, 5, 6 and 8.
 
 Over one step with the turn rate ``u`` held (``docs/method.md``, section 2)::
 

@@ -104,7 +104,7 @@ INTEGER = (int,)
 TEXT = (str,)
 
 #: Preset names a run may start from (``run.scenario``); ``custom`` starts from the defaults.
-SCENARIOS = ("fig2", "fig3", "custom")
+SCENARIOS = ("fig2", "fig3", "fig2-turn", "fig2-drift", "custom")
 CONSENSUS_METHODS = ("pi", "ratio", "finite_time", "flooding", "centralized")
 MEASUREMENTS = ("exact", "paper", "direct")
 LAWS = ("laplacian", "all_to_all", "consensus")
@@ -159,6 +159,9 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
             low=1e-100, high=1e100),
         Key("clip", NUMBER, 0.9, "largest |fhat| the steering law uses (< 1)",
             low=0, low_open=True, high=0.999),
+        Key("half_life", NUMBER, 0.0, "s after which old information weighs half (a filter "
+            "that forgets, for a flow that changes); 0: off, the note's filter",
+            low=0, high=1e9),
     ),
     "formation": (
         Key("omega0", NUMBER, 1.0, "turn rate of the circle; radius 1/|omega0|"),
@@ -228,7 +231,10 @@ RETIRED = {
     "the old default eps = 1e-3 (sd 31.6) let unobserved modes run wild, use prior_sd = 0.1",
 }
 
-#: The note's two experiments; values not named take the defaults above.
+#: the fig2-drift preset's half-life (s), chosen by measurement (docs/method.md 6b)
+HALF_LIFE_DRIFT = 10.0
+
+#: The note's two experiments, and two beyond it; values not named take the defaults above.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "fig2": {
         "run": {"scenario": "fig2"},
@@ -240,6 +246,20 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "basis": {"mbar": 10, "nbar": 10},
         "flow": {"kind": "fourier", "modes": 8, "max_speed": 0.5},
         "output": {"metrics_every": 10},
+    },
+    # beyond the note (docs/method.md 4b, 6b): fig2's flow changes while the swarm flies,
+    # and the filter forgets; the half-life is chosen in docs/method.md 6b
+    "fig2-turn": {
+        "run": {"scenario": "fig2-turn"},
+        "basis": {"mbar": 2, "nbar": 5},
+        "flow": {"kind": "basis", "max_speed": 0.5, "turn": {"at": 75.0, "degrees": 90.0}},
+        "estimator": {"half_life": 5.0},
+    },
+    "fig2-drift": {
+        "run": {"scenario": "fig2-drift"},
+        "basis": {"mbar": 2, "nbar": 5},
+        "flow": {"kind": "basis", "max_speed": 0.5, "strength": [1.0, 0.5]},
+        "estimator": {"half_life": HALF_LIFE_DRIFT},
     },
 }
 
@@ -572,6 +592,13 @@ class RunSpec:
         """``1 / sigma_a^2``: the prior information of every coefficient."""
         return 1.0 / float(self.values["estimator"]["prior_sd"]) ** 2
 
+    @cached_property
+    def discount(self) -> float:
+        """``lambda = 2^(-dt / half_life)``: the weight a step's old information keeps
+        (``docs/method.md`` 6b); exactly 1 with ``estimator.half_life = 0`` (off)."""
+        half_life = float(self.values["estimator"]["half_life"])
+        return 1.0 if half_life == 0 else float(2.0 ** (-self.dt / half_life))
+
     # -- checks across sections -------------------------------------------------------
     def _check_together(self, where: str) -> None:
         run = self.values["run"]
@@ -585,6 +612,11 @@ class RunSpec:
                 raise ConfigError(f"{where}: zenoh.{name} must be a list of endpoint strings")
         self._check_graph_and_law()
         self.method  # noqa: B018 - builds and checks the method (stability, schedule)
+        if self.discount != 1.0 and self.method.shares_measurements:
+            raise ConfigError(
+                f"{where}: estimator.half_life with consensus.method = flooding is not built "
+                "yet (its exact sums would need each item discounted by its age); use pi, "
+                "ratio or finite_time, or half_life = 0")
         self.faults  # noqa: B018
         self.credentials  # noqa: B018
         self._check_kernel(where)

@@ -37,7 +37,7 @@ from agent.errors import ShapeError
 from agent.evolve import evolve
 from agent.exchange import Exchange, Outgoing
 from agent.flooding import DIRECT, EMPTY
-from agent.measurement import flow_measurement, measurement_variance
+from agent.measurement import flow_measurement, heading_integral_factor, measurement_variance
 from agent.prediction import predict_motion
 from agent.spec import RunSpec
 
@@ -285,21 +285,34 @@ def begin_step(
         consensus = method.measure(state.consensus, items, made)
     else:
         tau0 = _measure(spec, state, step, fix)
+    measured = tau0
     if extra is not None:
         tau0 = tau0 + extra
     fresh = ~state.started
-    total = np.where(fresh[:, None], tau0, state.total + tau0)
+    # a forgetting filter discounts the running totals before this step's input joins
+    # them (docs/method.md 6b): T <- lambda T + tau0, linear, so every average stays exact
+    kept = state.total if spec.discount == 1.0 else spec.discount * state.total
+    total = np.where(fresh[:, None], tau0, kept + tau0)
     members = state.members
     if not method.shares_measurements:
-        target = total if method.cumulative else tau0
-        if spec.formation.law == "consensus":
-            target = np.concatenate([target, centre.real[:, None], centre.imag[:, None]],
-                                    axis=1)
+        def with_centre(target: np.ndarray) -> np.ndarray:
+            if spec.formation.law != "consensus":
+                return target
+            return np.concatenate([target, centre.real[:, None], centre.imag[:, None]], axis=1)
+
+        target = with_centre(total if method.cumulative else tau0)
         if fix.rebase:
             # a new membership: every agent there starts the consensus afresh at this step
             # from what it holds (the caller gave it a new consensus state)
             fresh = np.ones(state.count, dtype=bool)
-        consensus = method.begin(state.consensus, target, fresh)
+        consensus = state.consensus
+        if extra is not None and not method.cumulative and fresh.any():
+            # a fresh tracker starts at the step's own measurement: the folded intervals
+            # are an impulse its dynamics carry in (started at it, the tracked mean's lag
+            # would count it about 1 / (xi dt) times over)
+            consensus = method.begin(consensus, with_centre(measured), fresh)
+            fresh = np.zeros(state.count, dtype=bool)
+        consensus = method.begin(consensus, target, fresh)
     if fix.members is not None:
         members = np.full(state.count, fix.members, dtype=np.int64)
     return evolve(
@@ -398,8 +411,11 @@ def finish_step(
     A cumulative method's average is of the running totals, so
     ``I_k = I_0 + N Cbar_k`` (an input not yet mixed in shifts only the newest
     information, and an error is never integrated); the PI consensus tracks
-    each step's inputs, so ``I_k += N Cbar_k``. An incomplete step (its rounds
-    cut short of what the method needs) keeps the previous estimate.
+    each step's inputs, so ``I_k += N Cbar_k``. A forgetting filter
+    (``estimator.half_life``, ``docs/method.md`` 6b) discounts the measurements'
+    part by ``lambda`` first, ``I_k <- I_0 + lambda (I_k - I_0) + N Cbar_k`` (the
+    cumulative methods' totals are discounted in :func:`begin_step`). An incomplete
+    step (its rounds cut short of what the method needs) keeps the previous estimate.
 
     Returns
     -------
@@ -417,6 +433,10 @@ def finish_step(
                                               state.count)
         else:
             base_matrix, base_vector = state.information, state.vector
+            if spec.discount != 1.0:  # the old measurements' part forgets; the prior stays
+                prior_matrix, _ = _prior(spec.basis.size, spec.prior_information, state.count)
+                base_matrix = prior_matrix + spec.discount * (base_matrix - prior_matrix)
+                base_vector = spec.discount * base_vector
         agents = state.members.astype(float)
         information_matrix, vector = information.accumulate(
             base_matrix, base_vector, agents[:, None, None] * mean_information,
@@ -451,6 +471,11 @@ def _centre(spec: RunSpec, estimate: np.ndarray, position: np.ndarray,
     return steering.circle_centre(position, course_unit, spec.omega0)
 
 
+#: substitutions of the midpoint turn rate's fixed point (:func:`_command`): 1 left the
+#: centres drifting 0.06-0.09 radii on fig2 seeds 0-3, 2 0.015-0.05, 3 0.006-0.038
+MIDPOINT_ITERATIONS = 3
+
+
 @lru_cache(maxsize=8)
 def _prior(size: int, value: float, count: int) -> tuple[np.ndarray, np.ndarray]:
     """The prior of ``count`` agents, made once (read-only: every use makes new arrays)."""
@@ -461,19 +486,55 @@ def _prior(size: int, value: float, count: int) -> tuple[np.ndarray, np.ndarray]
 
 def _command(spec: RunSpec, state: AgentState, average: np.ndarray,
              neighbour_centre_sum: np.ndarray, in_degree: np.ndarray) -> np.ndarray:
-    """The formation law's turn rate on the estimated flow (``docs/method.md``, section 3)."""
-    flow, flow_x, flow_y = estimated_flow(spec, state.estimate, state.position)
-    speed, course_unit = steering.course(state.heading, flow)
+    """The turn rate to hold over the step: the formation law taken at the step's middle.
+
+    The law (:func:`_law`) gives the turn rate ``u(x)`` that keeps a centre still at
+    the state ``x``; held over ``dt`` from the step's start it is right only there,
+    and in a flow the centres drift by ``O(dt^2)`` a step. Held at the midpoint value,
+
+        u = u(x(t + dt/2; u)),
+
+    (the state half a step on under ``u`` itself, in the estimated flow; a fixed
+    point found by :data:`MIDPOINT_ITERATIONS` substitutions) it is second order in
+    ``dt``. Measured on fig2, seeds 0-9 (PI): the common centre moved 0.29-1.03
+    radii from t = 50 s to 150 s held at the start, 0.006-0.038 at the midpoint, and
+    the centre spread fell from 0.012-0.022 to 0.007-0.014 (docs/method.md,
+    section 3).
+    """
+    flows = estimated_flow(spec, state.estimate, state.position)
+    rate = _law(spec, state.heading, state.centre, flows, average, neighbour_centre_sum,
+                in_degree)
+    half = 0.5 * spec.dt
+    for _ in range(MIDPOINT_ITERATIONS):
+        # half a step on under ``rate``, the heading integral exact, the flow of the start
+        # (its change over the half step moves the midpoint by O(dt^2) only)
+        heading = state.heading + rate * half
+        position = state.position + half * (
+            np.exp(1j * state.heading) * heading_integral_factor(rate * half) + flows[0])
+        middle = estimated_flow(spec, state.estimate, position)
+        _, course_unit = steering.course(heading, middle[0])
+        centre = steering.circle_centre(position, course_unit, spec.omega0)
+        rate = _law(spec, heading, centre, middle, average, neighbour_centre_sum, in_degree)
+    return rate
+
+
+def _law(spec: RunSpec, heading: np.ndarray, centre: np.ndarray,
+         flows: tuple[np.ndarray, np.ndarray, np.ndarray], average: np.ndarray,
+         neighbour_centre_sum: np.ndarray, in_degree: np.ndarray) -> np.ndarray:
+    """The formation law's turn rate (``docs/method.md``, section 3) at the heading and
+    centre given, on the estimated flow ``flows`` there (``fhat`` and its gradient)."""
+    flow, flow_x, flow_y = flows
+    speed, course_unit = steering.course(heading, flow)
     degree = np.asarray(in_degree, dtype=float)
     law = spec.formation.law
     if law == "laplacian":
-        offset = steering.laplacian_offset(state.centre, neighbour_centre_sum, degree)
+        offset = steering.laplacian_offset(centre, neighbour_centre_sum, degree)
     elif law == "all_to_all":
         # on the complete graph (L c)_k = N (c_k - mean c)
-        offset = steering.laplacian_offset(state.centre, neighbour_centre_sum, degree) / (
+        offset = steering.laplacian_offset(centre, neighbour_centre_sum, degree) / (
             degree + 1.0)
     else:
-        offset = state.centre - (average[:, -2] + 1j * average[:, -1])
+        offset = centre - (average[:, -2] + 1j * average[:, -1])
     nu = steering.course_rate(speed, course_unit, offset, spec.omega0,
                               float(spec.formation.gain))
     return steering.turn_rate(speed, course_unit, nu, flow, flow_x, flow_y)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
+from collections.abc import Callable
 
 import numpy as np
 
@@ -48,6 +49,8 @@ DRAIN_SECONDS = 2.0
 DRAIN_FACTOR = 20
 #: How many steps ahead of this agent a neighbour's message may be.
 EDGE_WINDOW = 10
+#: realtime: steps without a message after which an in-neighbour counts as absent
+QUIET_STEPS = 3
 
 
 class ZenohExchange:
@@ -106,6 +109,9 @@ class ZenohExchange:
         self.started = 0.0
         self.share = ROUND_SHARE * spec.tick if not self.lockstep else float("inf")
         self.round_timeout = float(spec.runtime.round_timeout)
+        #: lockstep: whether the world has gone on without this agent's command (the caller
+        #: sets it): no neighbour is waited for then, the step ends at once
+        self.left_behind: Callable[[], bool] = lambda: False
         self._lives: dict[int, set[int]] = {}
         self._live_generation = -1
         peer.on("edge", self.on_edge, allowed=frozenset(self.in_neighbours))
@@ -116,6 +122,10 @@ class ZenohExchange:
         # "in step" is judged against the last step this agent ran: if it sat steps out
         # itself (its fixes were lost) it never heard which neighbours sat them out too
         self.previous, self.step, self.started = self.step, step, started
+        if self.lockstep and self.previous >= 0 and step > self.previous + EDGE_WINDOW:
+            # back from far behind: the neighbours' messages of the steps between were
+            # refused as too far ahead, so what was heard says nothing about who is in step
+            self.heard_step.clear()
         self.fixless = fixless.intersection(self.in_neighbours)
         for src in self.fixless:  # a neighbour without a fix still counts as in step
             if self._in_step(src):
@@ -147,6 +157,9 @@ class ZenohExchange:
         (after the last step, a draining method's rounds run for :data:`DRAIN_SECONDS`)."""
         if self._draining(step):
             return time.monotonic() < self.started + DRAIN_SECONDS
+        if rnd > 0 and self.left_behind():
+            self.counters["rounds_cut"] += self.rounds - rnd
+            return False
         if rnd > 0 and time.monotonic() >= self.started + self.share:
             self.counters["rounds_cut"] += self.rounds - rnd
             return False
@@ -161,8 +174,8 @@ class ZenohExchange:
         deadline = min(now + self.round_timeout, max(slot_end, now))
         awaited = self._awaited(step, rnd)
         if not self.peer.pump(deadline,
-                              lambda: awaited <= self.buffer.get((step, rnd), {}).keys()) \
-                and self.lockstep:
+                              lambda: awaited <= self.buffer.get((step, rnd), {}).keys()
+                              or self.left_behind()) and self.lockstep:
             # who did not answer within the round timeout is not waited for again until it
             # is heard from: a stopped or cut-off neighbour costs one timeout, not one a
             # round (realtime rounds end with their slot of the tick anyway)
@@ -319,6 +332,11 @@ class ZenohExchange:
         received = self.memory.received(outgoing, step, rnd, self.in_degree, self.out_degree)
         self.counters["missing"] += received.missing
         absent = self.gone | self.silent
+        if not self.lockstep:
+            # realtime: a neighbour not heard for a few steps has stopped (the world names
+            # it gone only later); it adds what a gone one adds, not its last values
+            absent = absent | {src for src in self.in_neighbours
+                               if self.heard_step.get(src, step) < step - QUIET_STEPS}
         if absent and not self.spec.method.shares_measurements:
             # a gone or silent neighbour's last values are stale: it adds what the method's
             # stand-in adds (nothing), not a frozen state

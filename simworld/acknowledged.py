@@ -42,9 +42,11 @@ class Acknowledged:
         # whole run (N booleans a step), so it is counted once, never twice or not at all
 
     def count(self, centralized: CentralizedFilter, acknowledged: dict[int, np.ndarray],
-              table=None) -> CentralizedFilter:
+              table=None, now: int | None = None, discount: float = 1.0) -> CentralizedFilter:
         """Add what ``acknowledged`` (step -> bool per agent) newly names, oldest step
-        first, one update per step; ``table`` holds a flooding run's items."""
+        first, one update per step; ``table`` holds a flooding run's items. With a
+        forgetting filter (``discount`` < 1) a measurement of step ``s`` counted at step
+        ``now`` weighs ``discount^(now - s)``."""
         for step in sorted(acknowledged):
             counted = self.counted.setdefault(step, np.zeros(self.agents, dtype=bool))
             new = acknowledged[step] & ~counted
@@ -59,6 +61,8 @@ class Acknowledged:
                 rows[new] = self.method.item_channels(table.records[np.flatnonzero(new), step])
             else:
                 rows = self.rows[step] * new[:, None]
+            if discount != 1.0 and now is not None and step < now:
+                rows = rows * discount ** (now - step)
             centralized = centralized.update(rows)
             counted |= new
         return centralized

@@ -69,6 +69,7 @@ def step_vehicles(
     u: np.ndarray | float,
     dt: float,
     flow: Flowfield,
+    t: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Advance all vehicles by ``dt`` with the commands ``u`` held (see the module docstring).
 
@@ -84,7 +85,10 @@ def step_vehicles(
     dt : float
         Step length, ``> 0``.
     flow : Flowfield
-        The true flow.
+        The true flow; one that changes is taken at the RK4 stage times ``t``,
+        ``t + dt/2`` and ``t + dt`` (docs/method.md, section 4b).
+    t : float
+        Time at the start of the step (s).
 
     Returns
     -------
@@ -101,10 +105,11 @@ def step_vehicles(
     e_half = heading_displacement(theta, u, half)
     # the second half-step turns the first one by u dt / 2: E(dt) = E(dt/2) (1 + e^{i u dt/2})
     e_full = e_half * (1.0 + np.exp(1j * (u * half)))
-    k1 = flow.velocity(r)
-    k2 = flow.velocity(r + e_half + half * k1)
-    k3 = flow.velocity(r + e_half + half * k2)
-    k4 = flow.velocity(r + e_full + dt * k3)
+    start, middle, end = flow.at(t), flow.at(t + half), flow.at(t + dt)
+    k1 = start.velocity(r)
+    k2 = middle.velocity(r + e_half + half * k1)
+    k3 = middle.velocity(r + e_half + half * k2)
+    k4 = end.velocity(r + e_full + dt * k3)
     r_next = r + e_full + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return r_next, theta + u * dt
 

@@ -130,10 +130,14 @@ def run(spec: RunSpec, progress: Progress | None = None,
         made.pop(step - MEASURED_BITS, None)
         acknowledged.hold(step, result.state.tau0)
         table = result.state.consensus.table if flooding else None
+        if step > 0:  # the forgetting filter's discount, once a step (docs/method.md 6b)
+            centralized = centralized.discounted(spec.discount, spec.prior_information)
         centralized = acknowledged.count(
-            centralized, {s: answered & made_then for s, made_then in made.items()}, table)
+            centralized, {s: answered & made_then for s, made_then in made.items()}, table,
+            step, spec.discount)
         if step == steps:  # the final states name what the last commands did not
-            centralized = acknowledged.count(centralized, dict(made), table)
+            centralized = acknowledged.count(centralized, dict(made), table, step,
+                                             spec.discount)
         if step % every == 0 or step == steps:
             latest = recorder.record(truth.time, truth.position, truth.heading, agents.estimate,
                                      centralized, commands, *_consensus_view(spec, agents))

@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -78,11 +78,17 @@ class Flowfield(ABC):
 
     name: ClassVar[str] = "flow"
     in_span: ClassVar[bool] = False
+    #: whether the flow changes in time (:meth:`at` gives it at a time)
+    changes: ClassVar[bool] = False
 
     @property
     def coefficients(self) -> np.ndarray | None:
         """Basis coefficients; None for flows outside any basis span."""
         return None
+
+    def at(self, t: float) -> Flowfield:
+        """The flow at time ``t`` (s), a steady flow; a steady flow is its own."""
+        return self
 
     @abstractmethod
     def velocity(self, r: np.ndarray | complex) -> np.ndarray:
@@ -311,7 +317,7 @@ class UniformFlow(Flowfield):
 
 @dataclass(frozen=True)
 class DoubleGyre(Flowfield):
-    """The steady double gyre on ``[0, X] x [0, Y]``.
+    """The double gyre on ``[0, X] x [0, Y]``, steady or periodic.
 
     Stream function ``psi = A sin(2 pi x / X) sin(pi y / Y)`` (the classic
     ``A sin(pi x) sin(pi y)`` on ``[0, 2] x [0, 1]`` of Shadden, Lekien and
@@ -322,16 +328,43 @@ class DoubleGyre(Flowfield):
 
     The left gyre turns clockwise for ``A > 0``; the flow is divergence-free
     and has no normal component on the boundary.
+
+    With ``epsilon != 0`` it is the classic periodic gyre: ``psi = A sin(pi g(s, t))
+    sin(pi y / Y)`` with ``s = 2 x / X`` and ``g = e(t) s^2 + (1 - 2 e(t)) s``,
+    ``e(t) = epsilon sin(2 pi t / period)``: the boundary between the gyres sways
+    about ``x = X / 2``, and the flow is not in the span of any cosine basis.
+    ``time`` is the instant of this (steady) copy; :meth:`at` gives another.
     """
 
     amplitude: float
     width: float = 10.0
     height: float = 10.0
+    epsilon: float = 0.0
+    period: float = 10.0
+    time: float = 0.0
 
     name: ClassVar[str] = "double_gyre"
 
+    @property
+    def changes(self) -> bool:  # type: ignore[override]
+        return self.epsilon != 0.0
+
+    def at(self, t: float) -> DoubleGyre:
+        return self if not self.changes else replace(self, time=float(t))
+
+    def _sway(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """``g``, ``dg/dx`` and ``d2g/dx2`` in the domain's ``x``."""
+        e = self.epsilon * math.sin(2 * math.pi * self.time / self.period)
+        s, ds = 2 * x / self.width, 2 / self.width
+        return e * s**2 + (1 - 2 * e) * s, (2 * e * s + 1 - 2 * e) * ds, 2 * e * ds**2
+
     def velocity(self, r: np.ndarray | complex) -> np.ndarray:
         r = np.asarray(r)
+        if self.changes:
+            g, dg, _ = self._sway(r.real)
+            ky, a = np.pi / self.height, self.amplitude
+            sy, cy = np.sin(ky * r.imag), np.cos(ky * r.imag)
+            return -a * ky * np.sin(np.pi * g) * cy + 1j * (a * np.pi * np.cos(np.pi * g) * dg * sy)
         kx, ky = 2 * np.pi / self.width, np.pi / self.height
         sx, cx = np.sin(kx * r.real), np.cos(kx * r.real)
         sy, cy = np.sin(ky * r.imag), np.cos(ky * r.imag)
@@ -340,6 +373,15 @@ class DoubleGyre(Flowfield):
 
     def jacobian(self, r: np.ndarray | complex) -> Jacobian:
         r = np.asarray(r)
+        if self.changes:
+            g, dg, d2g = self._sway(r.real)
+            ky, a = np.pi / self.height, self.amplitude
+            sy, cy = np.sin(ky * r.imag), np.cos(ky * r.imag)
+            sg, cg = np.sin(np.pi * g), np.cos(np.pi * g)
+            u_x, u_y = -a * ky * np.pi * cg * dg * cy, a * ky**2 * sg * sy
+            v_x = a * np.pi * (cg * d2g - np.pi * sg * dg**2) * sy
+            v_y = a * np.pi * cg * dg * ky * cy
+            return u_x + 1j * v_x, u_y + 1j * v_y
         kx, ky = 2 * np.pi / self.width, np.pi / self.height
         sx, cx = np.sin(kx * r.real), np.cos(kx * r.real)
         sy, cy = np.sin(ky * r.imag), np.cos(ky * r.imag)
@@ -355,10 +397,12 @@ class DoubleGyre(Flowfield):
             "amplitude": float(self.amplitude),
             "width": float(self.width),
             "height": float(self.height),
+            **({"epsilon": float(self.epsilon), "period": float(self.period)}
+               if self.changes else {}),
         }
 
     def scaled_by(self, factor: float) -> DoubleGyre:
-        return DoubleGyre(self.amplitude * factor, self.width, self.height)
+        return replace(self, amplitude=self.amplitude * factor)
 
 
 # ------------------------------------------------------------------------ vortices
@@ -655,6 +699,9 @@ _SCHEMA: dict[str, dict[str, tuple[_Checker, str, Any]]] = {
     "double_gyre": {
         "amplitude": (_is_number, "number", 0.3),
         "max_speed": (_positive, "positive number (instead of amplitude)", None),
+        "epsilon": (lambda v: _is_number(v) and 0 <= v <= 0.5,
+                    "number in [0, 0.5] (the periodic gyre's sway; 0: steady)", 0.0),
+        "period": (_positive, "positive number (s, the sway's period)", 10.0),
     },
     "rankine": {
         "center": (_point, "[x, y] numbers (default: domain centre)", None),
@@ -745,7 +792,8 @@ def build_flow(
     elif kind == "double_gyre":
         if "amplitude" in spec and p["max_speed"] is not None:
             raise ConfigError("double_gyre takes amplitude or max_speed, not both")
-        flow = DoubleGyre(float(p["amplitude"]), width, height)
+        flow = DoubleGyre(float(p["amplitude"]), width, height, float(p["epsilon"]),
+                          float(p["period"]))
         if p["max_speed"] is not None:
             flow = scaled(flow, float(p["max_speed"]), width, height)
     else:

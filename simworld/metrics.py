@@ -109,12 +109,28 @@ class FlowGrid:
         return percent.reshape(self.shape)
 
 
+def true_centres(position: np.ndarray, heading: np.ndarray, flow: Flowfield,
+                 omega0: float) -> np.ndarray:
+    """The agents' true circle centres ``c_k = r_k + (i / omega0) e^{i gamma_k}`` (3.1)."""
+    _, course_unit = course(heading, flow.velocity(position))
+    return circle_centre(position, course_unit, omega0)
+
+
+def center_drift(t: np.ndarray, centres: np.ndarray, omega0: float) -> float | None:
+    """How far the mean of the true centres moved from ``t = T/3`` to the end, in radii
+    ``1 / |omega0|`` (``docs/metrics.md``); None with fewer than two rows."""
+    if len(t) < 2:
+        return None
+    first = int(np.searchsorted(t, t[-1] / 3.0))
+    means = centres.mean(axis=1)
+    return float(abs(means[-1] - means[min(first, len(t) - 1)]) * abs(omega0))
+
+
 def formation_metrics(
     position: np.ndarray, heading: np.ndarray, flow: Flowfield, omega0: float
 ) -> tuple[float, float]:
     """``(center_spread, radius_error)`` from the true state."""
-    speed, course_unit = course(heading, flow.velocity(position))
-    centres = circle_centre(position, course_unit, omega0)
+    centres = true_centres(position, heading, flow, omega0)
     mean_centre = centres.mean()
     spread = float(np.max(np.abs(centres - mean_centre)))
     radius = float(np.max(np.abs(np.abs(position - mean_centre) - 1.0 / abs(omega0))))

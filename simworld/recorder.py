@@ -36,12 +36,15 @@ class Recorder:
 
     def __init__(self, spec: RunSpec, flow: Flowfield) -> None:
         self.spec, self.flow = spec, flow
+        #: the grid and coefficients of the truth at the newest recorded time (a flow that
+        #: changes is compared with its truth at each row's own time)
         self.grid = metrics.FlowGrid.build(spec.basis, flow, int(spec.output.grid))
         self.truth_coefficients = flow.coefficients if flow.in_span else None
+        self._truth_rows: list[np.ndarray] = []
         self.rows: dict[str, list] = {name: [] for name in ("t", *metrics.SERIES)}
         self.states: dict[str, list] = {
             "positions": [], "headings": [], "estimates": [], "estimate_centralized": [],
-            "commands": [],
+            "commands": [], "centres": [],
         }
         self.maps: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.orbit = 2.0 * np.pi / abs(spec.omega0)
@@ -50,7 +53,8 @@ class Recorder:
 
     def _path_points(self, t: float, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Basis and true flow where the swarm flew over the last orbit (up to ``t``)."""
-        self._path.append((t, self.spec.basis.evaluate(positions), self.flow.velocity(positions)))
+        self._path.append((t, self.spec.basis.evaluate(positions),
+                           self.flow.at(t).velocity(positions)))
         while self._path and self._path[0][0] < t - self.orbit:
             self._path.popleft()
         return (np.concatenate([psi for _, psi, _ in self._path]),
@@ -74,6 +78,7 @@ class Recorder:
         know them.
         """
         spec = self.spec
+        self._truth_at(t, row=True)
         observable = None
         if self.truth_coefficients is not None:
             observable = metrics.observable_directions(centralized.information,
@@ -81,7 +86,8 @@ class Recorder:
         latest = metrics.estimation_metrics(
             estimates, centralized.estimate, self.truth_coefficients, self.grid,
             self._path_points(t, positions), observable)
-        spread, radius = metrics.formation_metrics(positions, headings, self.flow, spec.omega0)
+        spread, radius = metrics.formation_metrics(positions, headings, self.flow.at(t),
+                                                   spec.omega0)
         latest["center_spread"], latest["radius_error"] = spread, radius
         latest["consensus_disagreement"] = None if averages is None else \
             metrics.consensus_disagreement(averages, targets, spec.agents)
@@ -94,7 +100,21 @@ class Recorder:
         self.states["estimates"].append(estimates.copy())
         self.states["estimate_centralized"].append(centralized.estimate.copy())
         self.states["commands"].append(np.asarray(commands, dtype=float).copy())
+        self.states["centres"].append(metrics.true_centres(positions, headings, self.flow.at(t),
+                                                           spec.omega0))
         return latest
+
+    def _truth_at(self, t: float, row: bool = False) -> None:
+        """Move the grid and the true coefficients to the truth of time ``t`` (``row``: and
+        keep its coefficients as a row's)."""
+        if not self.flow.changes:
+            return
+        now = self.flow.at(t)
+        self.grid = metrics.FlowGrid.build(self.spec.basis, now, int(self.spec.output.grid))
+        if now.in_span:
+            self.truth_coefficients = now.coefficients
+            if row:
+                self._truth_rows.append(np.asarray(now.coefficients).copy())
 
     def map_steps(self) -> set[int]:
         """Steps at which :meth:`record_map` is due: :data:`MAP_TIMES` and the last."""
@@ -103,6 +123,7 @@ class Recorder:
 
     def record_map(self, t: float, estimates: np.ndarray, centralized: np.ndarray) -> None:
         focus = self.spec.focus_agent
+        self._truth_at(t)
         self.maps.append((t, self.grid.percent_error(estimates[focus]),
                           self.grid.percent_error(centralized)))
 
@@ -114,6 +135,7 @@ class Recorder:
         copied.rows = {name: list(values) for name, values in self.rows.items()}
         copied.states = {name: list(values) for name, values in self.states.items()}
         copied.maps = list(self.maps)
+        copied._truth_rows = list(self._truth_rows)
         return copied
 
     def series(self) -> dict[str, np.ndarray]:
@@ -125,7 +147,9 @@ class Recorder:
             out["map_percent_error_centralized"] = np.stack([m[2] for m in self.maps])
             out["map_x"] = self.grid.points.reshape(self.grid.shape)[0].real
             out["map_y"] = self.grid.points.reshape(self.grid.shape)[:, 0].imag
-        if self.truth_coefficients is not None:
+        if self._truth_rows:  # a flow that changes: its coefficients per row (rows x l)
+            out["true_coefficients"] = np.stack(self._truth_rows)
+        elif self.truth_coefficients is not None:
             out["true_coefficients"] = np.asarray(self.truth_coefficients)
         return out
 
@@ -160,6 +184,8 @@ def build_summary(spec: RunSpec, recorder: Recorder, elapsed: float, **extra) ->
     """
     rows = recorder.rows
     final = {name: _jsonable(rows[name][-1]) for name in metrics.SERIES}
+    final["center_drift"] = metrics.center_drift(
+        np.asarray(rows["t"]), np.asarray(recorder.states["centres"]), spec.omega0)
     positions = recorder.states["positions"][-1]
     mean_centre = complex(np.mean(positions + 0j))
     method = spec.method
@@ -176,7 +202,9 @@ def build_summary(spec: RunSpec, recorder: Recorder, elapsed: float, **extra) ->
         "steps_done": int(round(rows["t"][-1] / spec.dt)) if rows["t"] else 0,
         "final": final,
         "ratios": _ratios(final),
-        "consensus": spec.consensus.method,
+        # what ran: a method that fell back says so in its name too
+        "consensus": spec.consensus.method if method.name == spec.consensus.method else
+        f"{method.name} ({spec.consensus.method} fell back)",
         "consensus_rounds": method.rounds,
         "consensus_fallback": getattr(method, "fallback", None),
         "messages_per_step": method.messages_per_step(spec.graph),

@@ -37,8 +37,11 @@ def figures_text(summary: dict) -> str:
         f"(no-flow estimate {_fmt(final.get('flow_rmse_zero'))}), largest |fhat| "
         f"{_fmt(final.get('flow_estimate_max'))}")
     lines.append(
-        f"  centre spread {_fmt(final['center_spread'])}, radius error "
-        f"{_fmt(final['radius_error'])}, estimate gap {_fmt(final.get('estimate_gap'))}, "
+        f"  centre spread {_fmt(final['center_spread'])} (the common centre drifted "
+        f"{_fmt(final.get('center_drift'))} radii since T/3), radius error "
+        f"{_fmt(final['radius_error'])}")
+    lines.append(
+        f"  estimate gap {_fmt(final.get('estimate_gap'))}, "
         f"consensus {summary.get('consensus')} ({rounds} round{'' if rounds == 1 else 's'}/step)")
     if summary.get("consensus_fallback"):
         lines.append(f"  note: {summary['consensus_fallback']}")

@@ -11,6 +11,7 @@ import numpy as np
 from agent.spec import RunSpec
 from agent.steering import circle_centre, course
 from agent.step import Fix
+from simworld.changing import CHANGE_KEYS, with_changes
 from simworld.dynamics import initial_conditions, measure_positions, step_vehicles
 from simworld.flowfields import Flowfield
 from simworld.flowfields import build_flow as build_flow_from_section
@@ -36,8 +37,12 @@ def build_flow(spec: RunSpec) -> Flowfield:
         cannot fly in.
     """
     domain = spec.domain
-    return build_flow_from_section(dict(spec.flow), spec.basis, float(domain.width),
-                                   float(domain.height), stream_rng(spec.seed, "flow"))
+    width, height = float(domain.width), float(domain.height)
+    section = dict(spec.flow)
+    steady = {key: value for key, value in section.items() if key not in CHANGE_KEYS}
+    flow = build_flow_from_section(steady, spec.basis, width, height,
+                                   stream_rng(spec.seed, "flow"))
+    return with_changes(flow, section, spec.steps * spec.dt, width, height)
 
 
 class Truth:
@@ -70,6 +75,11 @@ class Truth:
     def time(self) -> float:
         return self.step * self.dt
 
+    @property
+    def now(self) -> Flowfield:
+        """The true flow at this step's time."""
+        return self.flow.at(self.time)
+
     def fixes(self) -> Fix:
         """This step's measured positions ``r + g`` (``g ~ CN(0, 2 sigma_k^2)``) and headings,
         with the previous step's fixes, and the direct flow sensor's readings if asked for."""
@@ -77,7 +87,7 @@ class Truth:
         heading = self.heading.copy()
         flow = None
         if self._direct:
-            flow = measure_positions(self.flow.velocity(self.position), self.spec.flow_sigma,
+            flow = measure_positions(self.now.velocity(self.position), self.spec.flow_sigma,
                                      self._flow_noise)
         previous = self._previous
         self._previous = (position, heading)
@@ -89,15 +99,15 @@ class Truth:
         """Integrate one step with each agent's turn rate held constant (zero-order hold)."""
         commands = np.asarray(commands, dtype=float)
         self.position, self.heading = step_vehicles(
-            self.position, self.heading, commands, self.dt, self.flow
+            self.position, self.heading, commands, self.dt, self.flow, self.time
         )
         self.step += 1
 
     def velocity(self) -> np.ndarray:
         """Inertial velocities ``e^{i theta} + f(r)``."""
-        return np.exp(1j * self.heading) + self.flow.velocity(self.position)
+        return np.exp(1j * self.heading) + self.now.velocity(self.position)
 
     def centres(self) -> np.ndarray:
         """True circle centres ``c_k = r_k + (i / omega0) e^{i gamma_k}``."""
-        _, course_unit = course(self.heading, self.flow.velocity(self.position))
+        _, course_unit = course(self.heading, self.now.velocity(self.position))
         return circle_centre(self.position, course_unit, self.spec.omega0)

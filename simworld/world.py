@@ -56,6 +56,10 @@ log = logging.getLogger("flowswarm.world")
 
 #: The file of its run directory where the world writes the endpoints it listens on.
 ENDPOINTS_FILE = "world.endpoints"
+#: realtime: an agent whose newest command is this many seconds old no longer takes part
+#: in the membership the fixes announce (no incident: a stall is one after
+#: ``runtime.step_timeout``); the others stop counting it at once rather than after that
+QUIET_SECONDS = 1.0
 #: Exit statuses: done / agents missing or run aborted / interrupted.
 EXIT_DONE, EXIT_ABORTED, EXIT_INTERRUPTED = 0, 3, 130
 
@@ -218,9 +222,13 @@ class WorldLoop:
         # the centralized filter counts what the agents said they measured (their commands
         # name it): none of an agent that is down, stalled or whose fix was dropped
         acknowledged, state.acknowledged = state.acknowledged, {}
+        if step > 0:  # the forgetting filter's discount, once a step (docs/method.md 6b)
+            self.centralized = self.centralized.discounted(spec.discount,
+                                                           spec.prior_information)
         self.centralized = self.acknowledged.count(
             self.centralized, acknowledged,
-            self.observer.consensus.table if spec.method.shares_measurements else None)
+            self.observer.consensus.table if spec.method.shares_measurements else None,
+            step, spec.discount)
         self.outputs.snapshot(step, self.truth, self.centralized, targets, state.commands)
         self.outputs.commands_of(step, state.commands)
         if step % int(spec.runtime.truth_every) == 0 or step == spec.steps:
@@ -235,7 +243,8 @@ class WorldLoop:
         acknowledged, self.state.acknowledged = self.state.acknowledged, {}
         self.centralized = self.acknowledged.count(
             self.centralized, acknowledged,
-            self.observer.consensus.table if self.spec.method.shares_measurements else None)
+            self.observer.consensus.table if self.spec.method.shares_measurements else None,
+            step, self.spec.discount)
         self.outputs.replace_centralized(step, self.centralized)
 
     def await_someone(self, step: int) -> None:
@@ -273,6 +282,9 @@ class WorldLoop:
                                      & (step - state.back_since > silent)
                                      & state.live_agents())
             state.note_stalled(stalled, f"no command for {silent} steps, its token still up")
+            quiet = int(np.ceil(QUIET_SECONDS / spec.tick))
+            state.quiet = ((state.command_step >= 0) & (step - state.command_step > quiet)
+                           & (step - state.back_since > quiet))
             return
         timeout = float(spec.runtime.step_timeout)
         if not peer.pump(time.monotonic() + timeout, lambda: bool(np.all(

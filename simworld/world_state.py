@@ -52,6 +52,9 @@ class WorldState:
         self.stalled = np.zeros(n, dtype=bool)
         #: the step each agent's token last came back (a rejoining agent is not stalled)
         self.back_since = np.zeros(n, dtype=np.int64)
+        #: realtime: agents whose newest command is older than ``QUIET_SECONDS`` (the loop
+        #: sets it): not members until they answer again
+        self.quiet = np.zeros(n, dtype=bool)
         #: this world's life (its liveliness token), to tell another world on the run id
         self.life = -1
         self.rivals: set[int] = set()
@@ -153,8 +156,12 @@ class WorldState:
     def note_membership(self, step: int) -> None:
         """A new membership (an agent gone, or back) starts a new epoch at this step: every
         agent re-bases its consensus there (``docs/method.md``, section 7d)."""
-        live = self.live_agents()
-        gone = frozenset(int(k) for k in np.flatnonzero(~live))
+        # a member takes part: it holds a token and answers. One whose token is back but
+        # that has not commanded yet (still catching up), that stalled or (realtime) went
+        # quiet is not counted, or the others would scale the network mean by agents that
+        # are not in it
+        members = self.live_agents() & self.responsive & ~self.stalled & ~self.quiet
+        gone = frozenset(int(k) for k in np.flatnonzero(~members))
         if gone == self.gone:
             return
         self.gone, self.epoch = gone, step

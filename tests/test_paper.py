@@ -96,7 +96,8 @@ def test_finite_time_under_message_loss_falls_back_to_ratio_consensus_and_says_s
     summary = run(load_spec("fig2", ["consensus.method=finite_time", *faults],
                             duration=5.0)).summary
     ratio = run(load_spec("fig2", ["consensus.method=ratio", *faults], duration=5.0)).summary
-    assert summary["consensus"] == "finite_time" and summary["consensus_rounds"] == 10
+    assert summary["consensus"] == "ratio (finite_time fell back)"
+    assert summary["consensus_rounds"] == 10
     assert "falls back to ratio consensus" in summary["consensus_fallback"]
     assert summary["final"] == ratio["final"]
     clean = run(load_spec("fig2", ["consensus.method=finite_time", "faults.duplicate=0.2"],

@@ -103,8 +103,9 @@ def test_a_delayed_command_loop_holds_the_formation_only_with_prediction(lead):
 
 
 def test_a_long_delay_needs_the_commands_in_flight_not_the_last_one_held():
-    """Four steps late, assuming the last command held over the lead mispredicts the
-    vehicle enough to lose the formation; the commands in flight keep it."""
-    in_flight = _delayed_swarm_spread(4, "in_flight")
+    """Five steps late, assuming the last command held over the lead mispredicts the
+    vehicle enough to lose the formation; the commands in flight keep it (measured:
+    6.1 against 0.025)."""
+    in_flight = _delayed_swarm_spread(5, "in_flight")
     assert in_flight < 0.05
-    assert _delayed_swarm_spread(4, "held") > 3 * in_flight
+    assert _delayed_swarm_spread(5, "held") > 3 * in_flight

@@ -11,6 +11,7 @@ from agent import spec as spec_module
 from agent import steering
 from agent.basis import CosineBasis
 from agent.errors import ConfigError
+from agent.measurement import heading_integral_factor
 from agent.spec import load_spec
 from agent.step import finish_step, initial_state
 from simworld.dynamics import initial_conditions, step_vehicles
@@ -205,9 +206,20 @@ def test_the_run_description_knows_the_same_laws() -> None:
         load_spec("fig2", ["formation.law=ring"])
 
 
-def test_the_agents_command_is_the_turn_rate_law_on_their_estimate() -> None:
+def _law_at(r, theta, flow, sums, graph, omega0, gain):
+    f = flow.velocity(r)
+    fx, fy = flow.jacobian(r)
+    speed, unit = steering.course(theta, f)
+    centre = steering.circle_centre(r, unit, omega0)
+    offset = steering.laplacian_offset(centre, sums, graph.in_degree)
+    nu = steering.course_rate(speed, unit, offset, omega0, gain)
+    return steering.turn_rate(speed, unit, nu, f, fx, fy)
+
+
+def test_the_agents_command_is_the_turn_rate_law_at_the_steps_middle() -> None:
     """With the true coefficients as its estimate, an agent's command is the Laplacian
-    law of this module (the step only adds the estimate and the neighbours' centres)."""
+    law of this module taken at the step's middle (docs/method.md (3.5)): the state half
+    a step on under the command itself, the neighbours' centres of the step's start."""
     spec = load_spec("fig2", duration=1.0)
     flow = random_basis_flow(spec.basis, np.random.default_rng(30), max_speed=0.5)
     graph = spec.graph
@@ -223,4 +235,18 @@ def test_the_agents_command_is_the_turn_rate_law_on_their_estimate() -> None:
     state = replace(state, centre=centre)
     # complete=False: the estimate is kept as it is, and the command computed from it
     _, command = finish_step(spec, state, sums, graph.in_degree, complete=False)
-    np.testing.assert_allclose(command, u, rtol=1e-10, atol=1e-12)
+    omega0, gain, half = spec.omega0, spec.formation.gain, 0.5 * spec.dt
+
+    def middle(rate):
+        return (r + half * (np.exp(1j * theta) * heading_integral_factor(rate * half) + f),
+                theta + rate * half)
+
+    rate = u  # the law at the step's start
+    for _ in range(3):
+        rate = _law_at(*middle(rate), flow, sums, graph, omega0, gain)
+    np.testing.assert_allclose(command, rate, rtol=1e-10, atol=1e-12)
+    # a fixed point: the command is the law where it puts the vehicle half a step on,
+    # and not the law at the step's start
+    at_middle = _law_at(*middle(command), flow, sums, graph, omega0, gain)
+    assert np.abs(at_middle - command).max() < 1e-4 * np.abs(command).max()
+    assert np.abs(u - command).max() > 1e-3 * np.abs(command).max()

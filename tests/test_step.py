@@ -190,6 +190,30 @@ def test_extra_information_is_added_to_the_step() -> None:
     np.testing.assert_allclose(more.tau0, plain.tau0 + extra, rtol=1e-15)
 
 
+def test_a_fresh_pi_state_carries_folded_intervals_in_once() -> None:
+    """An agent that starts afresh with skipped intervals folded into its step (a realtime
+    agent back from a stall) adds their information once: over the steps that follow the
+    network mean of ``tau`` carries ``E`` in, not ``E / (1 - (1 - h xi)^p)`` (ten times
+    over on fig2), as a tracker started at the impulse would."""
+    spec = load_spec("fig2", EVERY_STEP, duration=1.0)
+    extra = np.random.default_rng(4).uniform(0.5, 1.0, size=(12, spec.layout.channels))
+
+    def carried(folded: np.ndarray | None) -> np.ndarray:
+        truth, exchange = Truth(spec, build_flow(spec)), exchange_of(spec)
+        state = initial_state(spec, np.arange(12), exchange.index.shape[1])
+        total = np.zeros(spec.layout.channels)
+        for step in range(150):
+            result = run_step(spec, state, step, truth.fixes(), exchange,
+                              folded if step == 0 else None)
+            state = result.state
+            total += state.consensus.tau.mean(axis=0)
+            truth.advance(np.zeros(12))  # the same path (and measurements) either way
+        return total
+
+    difference = carried(extra) - carried(None)
+    np.testing.assert_allclose(difference, extra.mean(axis=0), rtol=1e-5)
+
+
 def test_interval_information_sums_the_intervals() -> None:
     spec = load_spec("fig2", EVERY_STEP, duration=1.0)
     rng = np.random.default_rng(3)

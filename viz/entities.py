@@ -287,7 +287,8 @@ class _PathWindow:
             self.samples.clear()
         if self.samples and self.samples[-1][0] == t:
             return
-        self.samples.append((t, self.basis.evaluate(positions), self.flow.velocity(positions)))
+        self.samples.append((t, self.basis.evaluate(positions),
+                             self.flow.at(t).velocity(positions)))
         while self.samples and self.samples[0][0] < t - self.orbit:
             self.samples.popleft()
 
@@ -539,7 +540,7 @@ class SwarmLogger:
 
     def _log_swarm(self, frame: Frame, t: float, step: int) -> None:
         """The true state: agents, headings, velocities, trails, centres, graph, follow."""
-        flow = self.flow
+        flow = self.flow.at(t)
         positions = np.asarray(frame.positions, dtype=complex).copy()
         headings = np.asarray(frame.headings, dtype=float)
         local_flow = flow.velocity(positions)

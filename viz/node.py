@@ -130,6 +130,10 @@ class LiveRun:
 
     def _estimation(self, estimates: np.ndarray, truth: TruthMessage) -> dict:
         grid, coefficients = self.grid, self.truth_coefficients
+        if self.flow.changes:  # compared with the truth of the message's own time
+            now = self.flow.at(truth.t)
+            grid = FlowGrid.build(self.spec.basis, now, int(self.spec.output.grid))
+            coefficients = now.coefficients if now.in_span else None
         out: dict = {"flow_rmse": grid.flow_rmse(estimates), "flow_rmse_zero": grid.zero_rmse}
         centralized = truth.centralized
         if centralized is not None:

@@ -137,13 +137,14 @@ class RunData:
     def index_at(self, t: float) -> int:
         return int(np.argmin(np.abs(self.t - t)))
 
-    def grid(self, samples: int):
-        """A ``samples x samples`` grid: points, basis values, true flow."""
+    def grid(self, samples: int, t: float | None = None):
+        """A ``samples x samples`` grid: points, basis values, true flow (at ``t``, else at
+        the end: a flow may change in time)."""
         x = np.linspace(0.0, self.width, samples)
         y = np.linspace(0.0, self.height, samples)
         points = (x[None, :] + 1j * y[:, None]).reshape(-1)
         psi = self.spec.basis.evaluate(points)
-        return points, psi, self.flow.velocity(points)
+        return points, psi, self.flow.at(self.t[-1] if t is None else t).velocity(points)
 
 
 def _colours(agents: int):
@@ -175,9 +176,10 @@ def draw_2a(run: RunData):
     colours = _colours(run.agents)
     points, _, truth = run.grid(17)
     final = positions[-1]
-    velocity = np.exp(1j * headings[-1]) + run.flow.velocity(final)
+    now = run.flow.at(run.t[-1])
+    velocity = np.exp(1j * headings[-1]) + now.velocity(final)
     omega0 = run.spec.omega0
-    _, unit = course(headings[-1], run.flow.velocity(final))
+    _, unit = course(headings[-1], now.velocity(final))
     centre = circle_centre(final, unit, omega0).mean()
     circle = centre + np.exp(1j * np.linspace(0.0, 2.0 * np.pi, 200)) / abs(omega0)
     span = 2.2 / abs(omega0)
@@ -308,8 +310,10 @@ def _flow_errors(ax, run: RunData, focus: int | None) -> None:
 def draw_2b(run: RunData, focus: int):
     """On log axes: the focus agent's coefficient errors and RMSE beside the centralized
     filter's; every agent's RMSE; the flow errors and the no-flow line."""
-    truth = run.series["true_coefficients"]
     estimates = run.series["estimates"][:, focus]
+    # a flow that changes has its true coefficients per row (rows x l)
+    rows = np.broadcast_to(run.series["true_coefficients"], estimates.shape)
+    truth = rows[-1]
     t = run.t
     figure = new_figure(12.0, 10.5)
     top, middle, bottom = figure.subplots(3, 1, sharex=True)
@@ -318,7 +322,7 @@ def draw_2b(run: RunData, focus: int):
     cmap = _coefficient_colours(truth.size)
     for j in range(truth.size):
         m, n = divmod(j, basis.nbar)
-        top.plot(t, _floor(np.abs(estimates[:, j] - truth[j])), lw=0.9, color=cmap[j],
+        top.plot(t, _floor(np.abs(estimates[:, j] - rows[:, j])), lw=0.9, color=cmap[j],
                  label=f"$|\\hat a_{{{focus},{m + first}{n + first}}} - a_{{{m + first}"
                  f"{n + first}}}|$" if truth.size <= 24 else None)
     top.plot(t, _floor(run.series["coef_rmse"][:, focus]), color="C3", lw=2.2,
@@ -419,8 +423,12 @@ def smooth_paths(run: RunData, upto: int, per_sample: int = 8) -> np.ndarray:
     t = run.t[: upto + 1]
     if len(t) < 2 or float(np.median(np.diff(t))) * abs(run.spec.omega0) <= 0.15:
         return positions
-    velocity = np.exp(1j * headings) + run.flow.velocity(positions.ravel()).reshape(
-        positions.shape)
+    if run.flow.changes:  # each row's flow at its own time
+        local = np.array([run.flow.at(time).velocity(row)
+                          for time, row in zip(t, positions, strict=True)])
+    else:
+        local = run.flow.velocity(positions.ravel()).reshape(positions.shape)
+    velocity = np.exp(1j * headings) + local
     s = np.linspace(0.0, 1.0, per_sample, endpoint=False)[None, :, None]
     h = np.diff(t)[:, None, None]
     s2, s3 = s * s, s * s * s

@@ -171,17 +171,41 @@ def filter_update(m: Model, I, i, tau) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 
 def command(m: Model, r, theta, ahat, c) -> np.ndarray:
+    """The turn rate held over the step: the law at the step's middle (docs/method.md,
+    (3.5)), ``u = law(r_m, theta_m)`` with, three times over from ``u = law(r, theta)``,
+
+        theta_m = theta + u dt/2,
+        r_m = r + (dt/2) (e^{i theta} (e^{i u dt/2} - 1) / (i u dt/2) + fhat(r)),
+
+    the neighbours' centres those of this step's round 0 and the agent's own its centre
+    at ``(r_m, theta_m)``.
+    """
+    f_start = estimated_flow(m, ahat, r)
+    u = law(m, r, theta, ahat, c, c)
+    half = 0.5 * m.dt
+    for _ in range(3):
+        x = u * half
+        factor = np.where(x == 0, 1.0 + 0j, (np.exp(1j * x) - 1) / (1j * np.where(x == 0, 1, x)))
+        r_m = r + half * (np.exp(1j * theta) * factor + f_start)
+        theta_m = theta + x
+        _, _, own = centres(m, r_m, theta_m, estimated_flow(m, ahat, r_m))
+        u = law(m, r_m, theta_m, ahat, c, own)
+    return u
+
+
+def law(m: Model, r, theta, ahat, c, own) -> np.ndarray:
     """Turn rate of the Laplacian law on the estimated flow (docs/method.md, section 3)::
 
         nu = omega0 (s + K <(L c)_k, e^{i gamma}>),
         u = (s nu - <i e^{i gamma}, fdot>) / (s - <e^{i gamma}, f>),
         fdot = f_x Re(rdot) + f_y Im(rdot),     rdot = s e^{i gamma},
 
-    with ``<a, b> = Re(conj(a) b)`` (1.1) and ``c`` the centres of this step's round 0.
+    with ``<a, b> = Re(conj(a) b)`` (1.1), ``c`` the centres of this step's round 0 and
+    ``own`` the agent's own centre in ``(L c)_k = deg_k own_k - sum_j c_j``.
     """
     f, f_x, f_y = estimated_flow(m, ahat, r, gradient=True)
     speed, course, _ = centres(m, r, theta, f)
-    offset = m.laplacian @ c
+    offset = m.laplacian @ c + np.diag(m.laplacian) * (own - c)
     nu = m.omega0 * (speed + m.gain * (offset.real * course.real + offset.imag * course.imag))
     rdot = speed * course
     fdot = f_x * rdot.real + f_y * rdot.imag
