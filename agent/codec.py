@@ -490,11 +490,16 @@ class SnapshotMessage:
     step: int
     information: np.ndarray
     vector: np.ndarray
+    #: its PI ``tau`` (channels,): where a restarted agent's tracker starts, at the
+    #: network mean rather than at its own first measurement (nil: start there)
+    tau: np.ndarray | None = None
 
     def encode(self) -> bytes:
-        return _pack(self.kind, self.sender, self.step, {
-            "information": np.asarray(self.information, dtype=float),
-            "vector": np.asarray(self.vector, dtype=complex)})
+        fields = {"information": np.asarray(self.information, dtype=float),
+                  "vector": np.asarray(self.vector, dtype=complex)}
+        if self.tau is not None:
+            fields["tau"] = np.asarray(self.tau, dtype=float)
+        return _pack(self.kind, self.sender, self.step, fields)
 
     @classmethod
     def parse(cls, message: dict, shapes: Shapes) -> SnapshotMessage:
@@ -504,8 +509,10 @@ class SnapshotMessage:
         if not np.allclose(information, information.T, rtol=0.0, atol=1e-9 * scale) or \
                 np.any(np.diag(information) <= 0.0):
             raise WireError("field", "information must be symmetric with a positive diagonal")
+        tau = None if message.get("tau") is None else \
+            _array(message, "tau", "<f8", (shapes.channels,), 1e18)
         return cls(message["from"], _int(message, "step"), information,
-                   _array(message, "vector", "<c16", (size,), 1e18))
+                   _array(message, "vector", "<c16", (size,), 1e18), tau)
 
 
 @dataclass(frozen=True)

@@ -236,7 +236,7 @@ class AgentLoop:
         method = self.spec.method
         if not method.cumulative and self.joined.snapshots is not None:
             self.joined.snapshots.hold(fix.step, self.state.information[0],
-                                       self.state.vector[0])
+                                       self.state.vector[0], self.state.consensus.tau[0])
         if not method.shares_measurements or \
                 method.newest_own_item(self.state.consensus)[0] == fix.step:
             self.unconfirmed.add(fix.step)  # its measurement of this step exists
@@ -295,6 +295,14 @@ class AgentLoop:
             return False
         self.state = replace(self.state, information=snapshot.information[None].copy(),
                              vector=snapshot.vector[None].copy())
+        if snapshot.tau is not None and not bool(self.state.started[0]):
+            # its tracker starts at the neighbour's tau, near the network mean: started at
+            # its own first measurement, the swarm's tracked mean would carry that one
+            # measurement's difference from the mean for the PI's lag, into every I
+            # (measured, realtime crash: worst/centralized 1.74 twice)
+            self.state = replace(self.state, started=np.ones(1, dtype=bool),
+                                 consensus=replace(self.state.consensus,
+                                                   tau=snapshot.tau[None].copy()))
         peer.counters["snapshot_adopted"] += 1
         log.info("agent %d: took agent %d's filter of step %d at step %d", self.agent_id,
                  snapshot.sender, snapshot.step, fix.step)

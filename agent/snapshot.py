@@ -39,22 +39,23 @@ class SnapshotServer:
 
     def __init__(self, agent_id: int, key: str) -> None:
         self.agent_id, self.key = agent_id, key
-        self._held: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._held: tuple[int, np.ndarray, np.ndarray, np.ndarray | None] | None = None
         self._lock = threading.Lock()
         self.served = 0
 
-    def hold(self, step: int, information: np.ndarray, vector: np.ndarray) -> None:
+    def hold(self, step: int, information: np.ndarray, vector: np.ndarray,
+             tau: np.ndarray | None = None) -> None:
         with self._lock:
-            self._held = (int(step), information, vector)
+            self._held = (int(step), information, vector, tau)
 
     def reply(self, query) -> None:
         with self._lock:
             held = self._held
         if held is None:
             return  # nothing yet: the asker tries another neighbour
-        step, information, vector = held
+        step, information, vector, tau = held
         query.reply(self.key, SnapshotMessage(self.agent_id, step, information,
-                                              vector).encode())
+                                              vector, tau).encode())
         self.served += 1
 
 

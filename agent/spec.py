@@ -232,7 +232,7 @@ RETIRED = {
 }
 
 #: the fig2-drift preset's half-life (s), chosen by measurement (docs/method.md 6b)
-HALF_LIFE_DRIFT = 10.0
+HALF_LIFE_DRIFT = 5.0
 
 #: The note's two experiments, and two beyond it; values not named take the defaults above.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {

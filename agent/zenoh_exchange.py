@@ -172,7 +172,7 @@ class ZenohExchange:
         if self._draining(step):  # the run is over: the rounds share the drain's seconds
             slot_end = self.started + (rnd + 1) / self.last_round * DRAIN_SECONDS
         deadline = min(now + self.round_timeout, max(slot_end, now))
-        awaited = self._awaited(step, rnd)
+        awaited = self.awaited(step, rnd)
         if not self.peer.pump(deadline,
                               lambda: awaited <= self.buffer.get((step, rnd), {}).keys()
                               or self.left_behind()) and self.lockstep:
@@ -304,7 +304,9 @@ class ZenohExchange:
         or rejoined, and is not waited for until it has caught up)."""
         return self.previous < 0 or self.heard_step.get(src, -1) >= self.previous
 
-    def _awaited(self, step: int, rnd: int) -> set[int]:
+    def awaited(self, step: int, rnd: int) -> set[int]:
+        """The in-neighbours round ``(step, rnd)`` waits for: alive, in step, with a fix,
+        not silent, and (lockstep) not dropped on purpose by the fault plan."""
         awaited = {src for src in self.live_neighbours()
                    if (step == 0 or self._in_step(src)) and src not in self.fixless
                    and src not in self.silent}

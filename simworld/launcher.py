@@ -157,6 +157,13 @@ def _launch_and_follow(spec: RunSpec, out: Path, run_file: Path, listen: str | N
     return status, reason
 
 
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:
+        return "unknown"
+
+
 def _world_endpoint(world: Child, out: Path, host: str, interrupted) -> str:
     """The endpoint the world listens on, once it has written it (``world.endpoints``)."""
     path = out / ENDPOINTS_FILE
@@ -242,6 +249,10 @@ def _follow(spec: RunSpec, children: list[Child], listen: str, progress: bool,
                         for child in agents:
                             exits_within(child.process, 15.0)
                         return 0, "done"
+                    if code < 0:  # killed by a signal: a status a shell would show as 128+n
+                        name = _signal_name(-code)
+                        return 1, (f"the world was killed by signal {-code} ({name}) before "
+                                   f"the run ended; stopped every process. {world.tail()}")
                     return code, f"the world exited with status {code}: {world.tail()}"
                 dead = first_death(agents)
                 if dead is not None:

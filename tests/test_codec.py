@@ -92,6 +92,14 @@ def test_round_trip_of_every_kind(kind):
     assert same(decoded, message), (decoded, message)
 
 
+def test_a_snapshot_carries_the_pi_tau_when_it_has_one():
+    message = SnapshotMessage(2, 4, _information(), RNG.normal(size=3) + 1j, RNG.normal(size=7))
+    decoded = codec.decode(message.encode(), "snapshot", 2, SHAPES)
+    assert same(decoded, message)
+    assert codec.decode(SnapshotMessage(2, 4, _information(), np.zeros(3, complex)).encode(),
+                        "snapshot", 2, SHAPES).tau is None
+
+
 def test_round_trip_preserves_values_exactly():
     tau = RNG.normal(size=7)
     payload = EdgeMessage(1, 9, 2, 5, 0.1 + 0.2j, {"tau": tau, "eta": -tau}).encode()
@@ -279,6 +287,12 @@ def test_a_peer_on_another_version_is_told_both_versions():
         ("snapshot", 2, {"information": _array(np.eye(3)), "vector": _array(np.zeros(3))},
          "dtype"),  # a real vector would drop the flow's second component
         ("snapshot", 2, {"information": _array(np.eye(3))}, "field"),
+        ("snapshot", 2, {"information": _array(np.eye(3)),
+                         "vector": _array(np.zeros(3, complex), "<c16"),
+                         "tau": _array(np.zeros(5))}, "shape"),  # tau is one per channel
+        ("snapshot", 2, {"information": _array(np.eye(3)),
+                         "vector": _array(np.zeros(3, complex), "<c16"),
+                         "tau": _array(np.full(7, np.nan))}, "nonfinite"),
     ],
 )
 def test_other_kinds_refuse_bad_fields(kind, sender, fields, reason):

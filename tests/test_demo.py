@@ -56,6 +56,23 @@ def test_a_dying_agent_stops_every_process_and_says_why(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_killed_world_ends_the_demo_with_status_1_naming_the_signal(tmp_path):
+    """kill -9 of the world: the demo stops every process and exits 1 (docs/outputs.md),
+    saying the world was killed by SIGKILL, not 247 (a negative status wrapped)."""
+    process = _start_demo(tmp_path)
+    try:
+        children = _wait_running(process, tmp_path)
+        subprocess.run(["kill", "-9", str(children[0])], check=True)
+        _, stderr = process.communicate(timeout=60)
+    except BaseException:
+        kill_tree(process)
+        raise
+    assert process.returncode == 1, stderr[-2000:]
+    assert "the world was killed by signal 9 (SIGKILL)" in stderr
+    assert wait_gone(children, 10) == []
+
+
+@pytest.mark.slow
 def test_a_dying_agent_does_not_wait_for_the_viewer(tmp_path):
     """The viewer only stops when the world says stop; after a failure the launcher
     must stop everything at once, not give the viewer its grace (75 s in save mode)."""

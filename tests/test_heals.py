@@ -108,3 +108,38 @@ def test_a_restarted_pi_agent_takes_a_neighbours_filter_and_the_swarm_stays_soun
     # with the snapshot, 0.33 and 2.97 without (the 150 s gate of 1.2 is docs/benchmarks.md's)
     assert summary["final"]["estimate_disagreement"] <= 0.1
     assert summary["ratios"]["flow_rmse_path_worst"] <= 1.5
+
+
+def test_a_stalled_pi_agent_comes_back_without_holding_the_world_or_skewing_the_swarm(
+        tmp_path):
+    """Lockstep PI, agent 3 stopped for 14 s (its token goes) and continued. It steps on
+    the newest fix at once (it had waited out a round timeout per round and held the world
+    for 30 s), it is a member again only from its first command (until then the others
+    averaged over 5 but counted 6), and it keeps its PI state: the run ends near the
+    centralized filter (measured before: 2.3 and 9.3 times its error on 150 s runs)."""
+    out = tmp_path / "pi-stall"
+    demo = _demo(out, "consensus.method=pi", duration=60)
+    try:
+        deadline = time.monotonic() + 120
+        while _reached(out) < 100 and time.monotonic() < deadline and demo.poll() is None:
+            time.sleep(0.2)
+        pid = _agent_pid(demo, 3)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(14)
+        os.kill(pid, signal.SIGCONT)
+        stdout, stderr = finish(demo, 300, "the PI stall run")
+    finally:
+        kill_tree(demo)
+    assert demo.returncode == 0, stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True
+    incidents = summary["incidents"]
+    kinds = [(i["kind"], i.get("agent")) for i in incidents]
+    assert ("gone", 3) in kinds and ("back", 3) in kinds
+    # a stall after it is back would mean it held the world up while catching up
+    back = next(i["step"] for i in incidents if i["kind"] == "back" and i.get("agent") == 3)
+    assert not [i for i in incidents if i["kind"] == "stalled" and i["step"] > back], incidents
+    rebased = [i["step"] for i in incidents if i["kind"] == "rebased"]
+    assert len(rebased) == 2 and rebased[1] >= back
+    assert summary["ratios"]["flow_rmse_path_worst"] <= 1.2
+    assert summary["final"]["estimate_disagreement"] <= 0.2

@@ -163,11 +163,11 @@ def test_a_neighbour_without_a_fix_is_not_waited_for_that_step_only(session):
     exchange.heard_step = {k: 4 for k in neighbours}
     exchange.step = 4  # the agent ran step 4
     exchange.begin(5, frozenset({neighbour, 0}), 0.0)  # the list may name this agent too
-    assert exchange._awaited(5, 0) == neighbours - {neighbour}
+    assert exchange.awaited(5, 0) == neighbours - {neighbour}
     for k in neighbours - {neighbour}:
         exchange.heard_step[k] = 5  # the others sent their step-5 values
     exchange.begin(6, frozenset(), 0.0)  # the one without a fix at 5 counts as in step
-    assert exchange._awaited(6, 0) == neighbours
+    assert exchange.awaited(6, 0) == neighbours
 
 
 @pytest.mark.processes
@@ -182,7 +182,7 @@ def test_an_agent_that_sat_steps_out_still_waits_for_a_neighbour_that_did_too(se
     exchange.heard_step = {k: 4 for k in neighbours}
     exchange.step = 4
     exchange.begin(6, frozenset(), 0.0)
-    assert exchange._awaited(6, 0) == neighbours
+    assert exchange.awaited(6, 0) == neighbours
 
 
 @pytest.mark.processes
@@ -199,7 +199,7 @@ def test_messages_dropped_on_purpose_are_not_awaited_and_keep_the_sender_in_step
     exchange.begin(3, frozenset(), 0.0)
     on_time = exchange.receive_links.decide(3, 0, count=False).on_time
     expected = {src for src in neighbours if on_time[exchange.slot[src]]}
-    assert exchange._awaited(3, 0) == expected
+    assert exchange.awaited(3, 0) == expected
     assert all(exchange.heard_step[src] == 3 for src in neighbours - expected)
 
 

@@ -302,3 +302,32 @@ def test_report_on_a_damaged_run_is_one_line_and_status_2(fig2_runs, tmp_path, c
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds a damaged run" in err[0] and "Traceback" not in err[0]
     assert not list(tmp_path.glob("figures/*.png"))  # nothing drawn from half a run
+
+
+def test_a_run_that_stopped_early_says_so_in_every_title(fig2_runs, tmp_path):
+    """An interrupted run (``"complete": false``) is drawn with where it stopped in its
+    name, so that "at the end" reads as the end of what was flown."""
+    from viz.report import RunData, draw_2b
+
+    run = tmp_path / "stopped"
+    shutil.copytree(fig2_runs["pi"], run)
+    summary = json.loads((run / "summary.json").read_text())
+    summary["complete"] = False
+    (run / "summary.json").write_text(json.dumps(summary))
+    data = RunData(run)
+    assert data.name == "fig2 (stopped early at t = 12 s of 12 s)"
+    figure = draw_2b(data, 5)
+    assert all("stopped early" in ax.get_title() for ax in figure.axes[:1])
+    assert "stopped early" not in RunData(fig2_runs["pi"]).name
+
+
+def test_the_turn_is_marked_on_the_tracking_figure(tmp_path):
+    """fig2-turn's coefficient and flow errors carry a line where the flow turned."""
+    from viz.report import RunData, draw_2b
+
+    run = _sim(tmp_path / "turn", "fig2-turn", 8.0, "flow.turn={at=4.0,degrees=90.0}")
+    figure = draw_2b(RunData(run), 5)
+    for ax in figure.axes:
+        assert any(list(line.get_xdata()) == [4.0, 4.0] for line in ax.get_lines())
+    labels = figure.axes[-1].get_legend_handles_labels()[1]
+    assert "the flow turns 90 deg (t = 4 s)" in labels

@@ -99,6 +99,10 @@ class RunData:
         self.height = float(self.spec.domain.height)
         self.name = str(self.summary.get("scenario", self.spec.scenario))
         self.t = self.series["t"]
+        if self.summary.get("complete") is False and self.t.size:
+            # every title then says that "the end" is where the run stopped
+            self.name += (f" (stopped early at t = {float(self.t[-1]):g} s of "
+                          f"{float(self.spec.run.duration):g} s)")
         self.agents = self.series["positions"].shape[1]
         self.run_dir = run_dir
         method = self.spec.method
@@ -361,6 +365,7 @@ def draw_2b(run: RunData, focus: int):
     bottom.set_ylabel(r"flow error RMS $|\hat f - f|$")
     bottom.set_title("flow error on the last orbit's path (the headline figure) and over the "
                      "whole domain", fontsize=10)
+    _mark_the_turn((top, middle, bottom), run)
     _legend_outside(bottom)
     return figure
 
@@ -368,6 +373,18 @@ def draw_2b(run: RunData, focus: int):
 def figure_2b(run: RunData, focus: int, path: Path) -> Path:
     """:func:`draw_2b` saved to ``path``."""
     return _save(draw_2b(run, focus), path)
+
+
+def _mark_the_turn(axes, run: RunData) -> None:
+    """A vertical line where the flow turns (``flow.turn``), labelled on the last axes."""
+    turn_at = getattr(run.flow, "turn_at", None)
+    if turn_at is None or not run.t.size or turn_at > run.t[-1]:
+        return
+    degrees = float(run.flow.turn_degrees)
+    for index, ax in enumerate(axes):
+        ax.axvline(turn_at, color="0.25", ls="-.", lw=1.0,
+                   label=f"the flow turns {degrees:g} deg (t = {turn_at:g} s)"
+                   if index == len(axes) - 1 else None)
 
 
 def draw_flow_rmse(run: RunData, focus: int):
@@ -396,6 +413,7 @@ def draw_flow_rmse(run: RunData, focus: int):
     lower.set_xlabel("t (s)")
     lower.set_ylabel(r"RMS $|\hat f - f|$ over the domain")
     lower.set_title("flow RMSE over the whole domain (most of it never visited)", fontsize=10)
+    _mark_the_turn((upper, lower), run)
     _legend_outside(lower)
     return figure
 
