@@ -59,7 +59,7 @@ from typing import Any, TextIO
 from agent import __version__
 from agent.errors import ConfigError, UnstableConsensusError
 from agent.spec import RunSpec, load_spec, parse_override
-from simworld.metrics import SERIES
+from simworld.metrics import FINAL_ONLY, SERIES
 from simworld.recorder import RATIO_FIGURES
 from viz.sweep_report import MAIN_FIGURES
 
@@ -442,6 +442,7 @@ def figure_columns() -> list[str]:
     columns = []
     for name in SERIES:
         columns += [f"{name}_worst", f"{name}_median"] if name in PER_AGENT else [name]
+    columns += list(FINAL_ONLY)
     columns += [f"ratio_{name}_worst" for name in RATIO_FIGURES]
     return [*columns, "consensus_rounds", "messages_per_step", "edge_messages_per_step",
             "wall_s"]

@@ -50,6 +50,8 @@ SERIES = (
     "estimate_gap",
     "estimate_disagreement",
 )
+#: Figures of ``final`` that are not series: computed once, from the whole run.
+FINAL_ONLY = ("center_drift",)
 #: Metrics that need the true coefficients (a flow in the span of the basis).
 COEFFICIENT_SERIES = ("coef_rmse", "coef_rmse_centralized", "coef_rmse_observable",
                       "coef_rmse_observable_centralized")
