@@ -739,3 +739,25 @@ def test_viz_and_report_commands_parse(tmp_path):
     args = parser.parse_args(["report", str(tmp_path), "--out", str(tmp_path / "png")])
     with pytest.raises(ConfigError, match="not a run directory"):
         args.handler(args)
+
+
+def test_a_flow_that_turns_is_drawn_as_it_is_at_each_time(tmp_path):
+    """fig2-turn: the grey true-flow arrows are on the timeline, turned after the turn."""
+    from simworld.engine import run
+    from simworld.truth import build_flow
+    from viz.engine_view import engine_recording
+
+    spec = _spec("fig2-turn", 2.0, ["flow.turn={at=1.0,degrees=90.0}"])
+    path = tmp_path / "turn.rrd"
+    with engine_recording(spec, ["save", str(path)], tmp_path) as observer:
+        run(spec, observer=observer)
+    _, _, _, store, _ = _read(path)
+    vectors = _column(store, "/flow/true", "Arrows2D:vectors", True)
+    assert vectors, "the true flow is logged on the timeline"
+    before = np.array(next(v for t, v in vectors if t < 1.0))
+    after = np.array(next(v for t, v in vectors if t >= 1.0))
+    assert build_flow(spec).changes
+    # turned by 90 degrees: each arrow's (u, -v) screen vector rotates with the flow
+    u0 = before[:, 0] - 1j * before[:, 1]
+    u1 = after[:, 0] - 1j * after[:, 1]
+    np.testing.assert_allclose(u1, 1j * u0, atol=1e-5)

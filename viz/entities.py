@@ -6,7 +6,8 @@ the in-process engine (:func:`viz.engine_view.engine_observer`) or from Zenoh
 (:data:`ENTITY_PATHS`)::
 
     swarm/domain                 static   LineStrips2D  the domain boundary
-    flow/true                    static   Arrows2D      the true flow on a grid (grey)
+    flow/true                    static   Arrows2D      the true flow on a grid (grey; on the
+                                                       timeline when the flow changes)
     swarm/agents                          Points2D      true positions, one batch, labels, colours
     swarm/headings                        Arrows2D      unit headings e^{i theta}
     swarm/velocity                        Arrows2D      inertial velocities e^{i theta} + f(r)
@@ -394,14 +395,18 @@ class SwarmLogger:
             rr.LineStrips2D([[[0, 0], [w, 0], [w, h], [0, h], [0, 0]]], colors=GREY, radii=0.02),
             static=True,
         )
-        rec.log(
-            TRUE_FLOW,
-            rr.Arrows2D(
-                origins=self.xy(self.arrows.points), vectors=self.uv(self.arrows.truth),
-                colors=GREY, radii=0.03, draw_order=1.0,
-            ),
-            static=True,
-        )
+        if self.flow.changes:  # the arrows follow the truth on the timeline (_log_swarm)
+            rec.log(TRUE_FLOW, rr.Arrows2D.from_fields(colors=GREY, radii=0.03,
+                                                        draw_order=1.0), static=True)
+        else:
+            rec.log(
+                TRUE_FLOW,
+                rr.Arrows2D(
+                    origins=self.xy(self.arrows.points), vectors=self.uv(self.arrows.truth),
+                    colors=GREY, radii=0.03, draw_order=1.0,
+                ),
+                static=True,
+            )
         radii = np.full(n, 0.09, dtype=np.float32)
         radii[self.focus] = 0.16
         # every agent labelled up to LABELLED agents; beyond, only the focus agent (the
@@ -549,6 +554,9 @@ class SwarmLogger:
             _, unit = course(headings, local_flow)
             centres = circle_centre(positions, unit, self.spec.omega0)
         points = self.xy(positions)
+        if self.flow.changes:
+            self._row(TRUE_FLOW, rr.Arrows2D, t, step, origins=self.xy(self.arrows.points),
+                      vectors=self.uv(flow.velocity(self.arrows.points)))
         self._row(AGENTS, rr.Points2D, t, step, positions=points)
         self._row(HEADINGS, rr.Arrows2D, t, step, origins=points,
                   vectors=self.uv(0.35 * np.exp(1j * headings)))
