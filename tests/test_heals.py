@@ -141,7 +141,7 @@ def test_a_stalled_pi_agent_comes_back_without_holding_the_world_or_skewing_the_
     assert not [i for i in incidents if i["kind"] == "stalled" and i["step"] > back], incidents
     rebased = [i["step"] for i in incidents if i["kind"] == "rebased"]
     assert len(rebased) == 2 and rebased[1] >= back
-    # on this 60 s run (10 s before the stall, 36 after it) measured 1.03 and, in CI, 1.33;
+    # on this 60 s run (10 s before the stall, 36 after it) measured 1.33 once, in CI;
     # 2.3 and 9.3 before the fixes on 150 s runs (the 150 s gate of 1.2 is
     # docs/benchmarks.md's "Heals", met there); the final path ratio is of two errors of
     # about 5e-4, so this bound is loose on purpose
