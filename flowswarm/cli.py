@@ -48,6 +48,7 @@ from simworld.processes import check_listen, parse_ids
 from simworld.progress import ProgressLine
 from simworld.rundir import prepare_run_dir, write_atomically
 from simworld.summary_text import sim_text
+from simworld.truth import build_flow
 from simworld.world import run_world
 from viz.modes import MODES, default_mode, parse_mode, viewer_url
 
@@ -217,6 +218,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     spec = spec_from_args(args)
     rerun = parse_mode(args.rerun) if args.rerun else ("off", None)
     out: Path = args.out
+    build_flow(spec)  # a flow that cannot be flown is refused before OUT is touched
     note = prepare_run_dir(out, spec.runtime.run_id)
     if note:
         print(f"flowswarm sim: {note}", file=sys.stderr)

@@ -154,3 +154,20 @@ def test_a_half_life_is_refused_with_flooding_and_below_zero() -> None:
         load_spec("fig2", ["consensus.method=flooding", "estimator.half_life=5"])
     with pytest.raises(ConfigError, match="half_life"):
         load_spec("fig2", ["estimator.half_life=-1"])
+
+
+def test_a_refused_flow_leaves_the_earlier_run_where_it_was(tmp_path, capsys):
+    """flowswarm sim refuses a malformed change before it touches OUT: the earlier run in
+    it is not moved aside (twice over, it would be gone)."""
+    from flowswarm.cli import main
+
+    out = tmp_path / "run"
+    assert main(["sim", "--scenario", "fig2", "--duration", "1", "--out", str(out),
+                 "--quiet"]) == 0
+    before = (out / "summary.json").read_bytes()
+    for _ in range(2):
+        assert main(["sim", "--scenario", "fig2", "--duration", "1", "--out", str(out),
+                     "--quiet", "--set", "flow.turn={at=-3,degrees=90}"]) == 2
+    assert "flow.turn" in capsys.readouterr().err
+    assert (out / "summary.json").read_bytes() == before
+    assert not (tmp_path / "run.previous").exists()

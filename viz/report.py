@@ -492,7 +492,7 @@ def draw_3(run: RunData, focus: int, samples: int = 101):
     figure = new_figure(5.0 * (1 + len(map_t)) + 1.0, 5.8)
     axes = figure.subplots(1, 1 + len(map_t))
     clip = float(run.spec.estimator.clip)
-    points, psi, truth = run.grid(15)
+    points, psi, truth = run.grid(15, float(map_t[-1]))
     end = run.index_at(map_t[-1])
     estimate = _clipped(psi @ series["estimates"][end, focus], clip)
     ax = axes[0]
@@ -504,7 +504,6 @@ def draw_3(run: RunData, focus: int, samples: int = 101):
     _domain_axes(ax, run, f"{run.name}: true (dark, thin) and estimated (gold) flow\n"
                  f"of agent {focus} at t = {map_t[-1]:g} s; red: paths flown")
     ax.legend(loc="upper right", fontsize=7)
-    fine, fine_psi, fine_truth = run.grid(samples)
     x = np.linspace(0.0, run.width, samples)
     y = np.linspace(0.0, run.height, samples)
     near = run.summary.get("flow_error_maps", {}).get("median_percent_error") or []
@@ -512,6 +511,8 @@ def draw_3(run: RunData, focus: int, samples: int = 101):
     image = None
     for number, (ax, when) in enumerate(zip(axes[1:], map_t, strict=True)):
         index = run.index_at(when)
+        # against the truth of the map's own time (a flow may change)
+        _, fine_psi, fine_truth = run.grid(samples, float(when))
         error = np.abs(fine_psi @ series["estimates"][index, focus] - fine_truth)
         with np.errstate(divide="ignore", invalid="ignore"):
             percent = (100.0 * error / np.abs(fine_truth)).reshape(samples, samples)
