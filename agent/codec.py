@@ -552,6 +552,10 @@ class TruthMessage:
         )
 
 
+#: the reason of the world's stop after the last step (a run that ended as planned)
+RUN_COMPLETE = "run complete"
+
+
 @dataclass(frozen=True)
 class ControlMessage:
     """World -> everyone: ``stop`` (the run is over, or aborted: ``reason`` says why)."""

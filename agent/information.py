@@ -179,6 +179,28 @@ def solve_each(information: np.ndarray, vector: np.ndarray) -> tuple[np.ndarray,
     return estimate, ok.reshape(lead)
 
 
+def floor_eigenvalues(information: np.ndarray, floor: float) -> np.ndarray:
+    """The nearest symmetric matrix to ``I`` with ``I >= floor Id``: ``V max(Lambda, floor) V^T``.
+
+    ``I = V Lambda V^T`` (its symmetric part's eigendecomposition). The set
+    ``{I : I >= I_0}`` with ``I_0 = floor Id`` (the prior, :func:`prior`) is convex
+    and holds every true information matrix ``I_0 + sum C`` (each ``C`` positive
+    semidefinite), and this is the Frobenius projection onto it, so it never
+    moves a consensus estimate of ``I`` farther from the true one
+    (``docs/method.md``, section 6).
+
+    Parameters
+    ----------
+    information : float array (..., l, l)
+    floor : float
+        ``1 / sigma_a^2``, the prior's information.
+    """
+    symmetric = 0.5 * (information + np.swapaxes(information, -1, -2))
+    values, vectors = np.linalg.eigh(symmetric)
+    raised = np.maximum(values, floor)
+    return (vectors * raised[..., None, :]) @ np.swapaxes(vectors, -1, -2)
+
+
 def solve(information: np.ndarray, vector: np.ndarray) -> np.ndarray:
     """``ahat = I^{-1} i`` by Cholesky (:func:`solve_each`).
 

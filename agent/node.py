@@ -28,6 +28,7 @@ import numpy as np
 from agent.codec import (
     MAX_EARLIER,
     MEASURED_BITS,
+    RUN_COMPLETE,
     CommandMessage,
     ControlMessage,
     FixMessage,
@@ -188,6 +189,14 @@ class AgentLoop:
             peer.drain()  # an agent that fell behind steps on the newest fix waiting
             if intake.pending and intake.stop_reason is None:
                 self.step()
+        if intake.stop_reason == RUN_COMPLETE and self.spec.method.drain_rounds and \
+                intake.pending and max(intake.pending) >= self.spec.steps and \
+                not self.interrupted.is_set():
+            # the world's stop overtook this agent's last fix (it ran a few steps behind):
+            # the last step still runs, so that what it measured is relayed and it drains
+            # with the others (without it, one laggard's last items were never sent and
+            # the run ended with an estimate gap of 0.02-0.04 at speed 10)
+            self.step()
         if intake.stop_reason is not None:
             log.info("agent %d stopping: %s", self.agent_id, intake.stop_reason)
         self.publish_state(final=True)

@@ -85,6 +85,9 @@ class AgentState:
     solve_failures, held : int arrays (A,)
         Steps where ``I`` could not be factorised, or the rounds were cut short of
         an exact average, and the previous estimate was kept.
+    projected : int array (A,)
+        Steps where ``I`` had lost positive definiteness and was projected onto
+        ``I >= I_0`` (:func:`_solve`).
     consensus : the method's state (:mod:`agent.consensus`)
     members : int array (A,)
         The agents the consensus averages over (``N`` but while some are gone).
@@ -103,6 +106,7 @@ class AgentState:
     centre: np.ndarray
     started: np.ndarray
     solve_failures: np.ndarray
+    projected: np.ndarray
     held: np.ndarray
     consensus: Any
     #: how many agents' information the consensus averages over (N, or fewer while some
@@ -136,6 +140,7 @@ def initial_state(spec: RunSpec, agents: np.ndarray, slots: int) -> AgentState:
         centre=np.zeros(count, dtype=complex),
         started=np.zeros(count, dtype=bool),
         solve_failures=np.zeros(count, dtype=np.int64),
+        projected=np.zeros(count, dtype=np.int64),
         held=np.zeros(count, dtype=np.int64),
         members=np.full(count, spec.agents, dtype=np.int64),
         consensus=spec.method.initial(count, slots, spec.channels, agents=agents),
@@ -441,9 +446,11 @@ def finish_step(
         information_matrix, vector = information.accumulate(
             base_matrix, base_vector, agents[:, None, None] * mean_information,
             agents[:, None] * mean_vector)
-        estimate, failures = _solve_or_keep(information_matrix, vector, state.estimate)
+        estimate, projected, failures = _solve(spec, information_matrix, vector,
+                                               state.estimate)
         state = evolve(state, information=information_matrix, vector=vector,
-                        estimate=estimate, solve_failures=state.solve_failures + failures)
+                        estimate=estimate, solve_failures=state.solve_failures + failures,
+                        projected=state.projected + projected)
     else:
         state = evolve(state, held=state.held + 1)
     if not steer:  # the command went out before the rounds (``run_step``'s steer_first)
@@ -540,12 +547,35 @@ def _law(spec: RunSpec, heading: np.ndarray, centre: np.ndarray,
     return steering.turn_rate(speed, course_unit, nu, flow, flow_x, flow_y)
 
 
-def _solve_or_keep(
-    information_matrix: np.ndarray, vector: np.ndarray, previous: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Solve every agent's filter; an agent whose ``I`` fails keeps its last estimate."""
+def _solve(spec: RunSpec, information_matrix: np.ndarray, vector: np.ndarray,
+           previous: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Solve every agent's filter, ``ahat_k = I_k^{-1} i_k``, projecting an indefinite ``I_k``.
+
+    A PI agent's ``I_k`` sums ``N tau_k``, a tracked average that is not yet exact;
+    on a slowly mixing graph (48 agents on the ring: 738 failed factorisations on
+    fig2 seed 7) its error can leave ``I_k`` indefinite. Where the factorisation
+    fails, the solve uses ``I_k`` projected onto ``I_k >= I_0``
+    (:func:`agent.information.floor_eigenvalues`), which is nearer every true
+    information matrix; the agent's ``I_k`` itself is kept as it is, since
+    clipping it step after step would ratchet its negative errors up and keep the
+    positive ones (measured: the estimate gap of that run went from 0.28 to 5.9).
+    A run whose factorisations never fail is unchanged bit for bit. An agent whose
+    projected ``I_k`` still fails keeps its last estimate.
+
+    Returns
+    -------
+    estimate : complex array (A, l)
+    projected, failures : int arrays (A,)
+        1 where ``I_k`` was projected, and where even that did not solve.
+    """
     estimate, ok = information.solve_each(information_matrix, vector)
-    return np.where(ok[:, None], estimate, previous), (~ok).astype(np.int64)
+    projected = ~ok
+    if projected.any():
+        estimate[projected], ok[projected] = information.solve_each(
+            information.floor_eigenvalues(information_matrix[projected],
+                                          spec.prior_information), vector[projected])
+    estimate = np.where(ok[:, None], estimate, previous)
+    return estimate, projected.astype(np.int64), (~ok).astype(np.int64)
 
 
 def keep_where(active: np.ndarray, new: Any, old: Any) -> Any:

@@ -168,9 +168,16 @@ class ZenohExchange:
     def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received:
         now = time.monotonic()
         self._send(step, rnd, outgoing)
+        if self._draining(step):
+            # the run is over: the rounds share the drain's seconds, and each waits out its
+            # slot, whoever is awaited. What is in flight (delayed, or relayed by a
+            # neighbour) comes in meanwhile; a drain that ended when no neighbour was
+            # awaited (all a tick behind, under a delay of a tick) raced through its rounds
+            # in 0.4 s and left the farthest origins' last 8 steps unheard (estimate gap 0.2)
+            self.peer.pump(self.started + (rnd + 1) / self.last_round * DRAIN_SECONDS,
+                           lambda: False)
+            return self._received(step, rnd, outgoing)
         slot_end = self.started + (rnd + 1) / self.rounds * self.share
-        if self._draining(step):  # the run is over: the rounds share the drain's seconds
-            slot_end = self.started + (rnd + 1) / self.last_round * DRAIN_SECONDS
         deadline = min(now + self.round_timeout, max(slot_end, now))
         awaited = self.awaited(step, rnd)
         if not self.peer.pump(deadline,

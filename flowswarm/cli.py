@@ -41,6 +41,7 @@ from agent.spec import RunSpec, dump, schema_markdown, schema_table
 from agent.transport import add_endpoint_options, endpoints_from_args, for_run
 from flowswarm.bench import TARGETS, run_bench
 from flowswarm.sweep import add_sweep_parser
+from simworld.changing import CHANGE_KEYS
 from simworld.engine import run
 from simworld.launcher import Viewer, run_agents, run_demo
 from simworld.outputs import write_summary, write_timeseries
@@ -353,6 +354,11 @@ def _cmd_keys(args: argparse.Namespace) -> int:
         print(f"{key:<{width}}  {kind:<17} {default:<22} {meaning}")
     print("\n[flow] and [topology] take more keys by their kind (e.g. flow.max_speed, "
           "topology.degree): docs/configuration.md lists them")
+    print("A flow that changes in time (docs/method.md 4b), on any flow kind:")
+    for name, (form, meaning) in CHANGE_KEYS.items():
+        print(f"  flow.{name:<9} {form:<36} {meaning}")
+    print(f"  {'(double_gyre) flow.epsilon, flow.period':<51} the periodic gyre, "
+          "e(t) = epsilon sin(2 pi t / period)")
     return 0
 
 

@@ -27,13 +27,18 @@ from typing import ClassVar
 
 import numpy as np
 
-from agent.errors import ConfigError
-from simworld.flowfields import Flowfield, Jacobian, check_flow
+from agent.errors import ConfigError, FlowTooStrongError
+from simworld.flowfields import Flowfield, Jacobian, check_flow, max_speed_on_domain
 
 __all__ = ["CHANGE_KEYS", "ChangingFlow", "Rotated", "with_changes"]
 
-#: keys any ``[flow]`` kind takes for a change in time
-CHANGE_KEYS = ("turn", "strength")
+#: keys any ``[flow]`` kind takes for a change in time, with what they mean (``flowswarm keys``)
+CHANGE_KEYS = {
+    "turn": ("{ at = <s>, degrees = <number> }",
+             "a front: from t >= at the flow is turned by degrees"),
+    "strength": ("[a, b], both >= 0",
+                 "a drift: the flow scaled by a at t = 0, linearly to b at the run's end"),
+}
 
 
 @dataclass(frozen=True)
@@ -148,15 +153,16 @@ class ChangingFlow(Flowfield):
     def scaled_by(self, factor: float) -> ChangingFlow:
         return replace(self, base=self.base.scaled_by(factor))
 
-    def extremes(self) -> list[Flowfield]:
-        """Steady flows whose speeds bound the run's: the strength is linear in time and a
-        turn keeps every speed, so the two ends (and the periodic base over a period)."""
+    def extremes(self) -> list[tuple[float, Flowfield]]:
+        """``(t, flow at t)`` whose speeds bound the run's: the strength is linear in time
+        and a turn keeps every speed, so the two ends (and the periodic base over a
+        period)."""
         times = [0.0, self.duration]
         if self.base.changes:
             period = float(getattr(self.base, "period", self.duration))
             samples = min(400, int(np.ceil(16 * self.duration / period)) + 1)
             times += list(np.linspace(0.0, self.duration, samples))
-        return [self.at(t) for t in times]
+        return [(t, self.at(t)) for t in times]
 
 
 def _number(value: object) -> bool:
@@ -197,6 +203,16 @@ def with_changes(flow: Flowfield, section: dict, duration: float, width: float,
         None if turn is None else float(turn["at"]),
         0.0 if turn is None else float(turn["degrees"]),
         (1.0, 1.0) if strength is None else (float(strength[0]), float(strength[1])))
-    for instant in changing.extremes():
-        check_flow(instant, width, height)
+    for time, instant in changing.extremes():
+        try:
+            check_flow(instant, width, height)
+        except FlowTooStrongError:
+            if strength is None:
+                raise
+            scale = changing.scale(time)
+            speed = max_speed_on_domain(instant, width, height)
+            raise FlowTooStrongError(
+                f"flow.strength = {list(strength)}: at t = {time:g} s (strength {scale:g}) "
+                f"max |f| = {speed:.3g} >= 1, which the unit-speed vehicles cannot beat; keep "
+                f"both strengths below {scale / speed:.3g}") from None
     return changing

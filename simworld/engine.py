@@ -155,6 +155,7 @@ def run(spec: RunSpec, progress: Progress | None = None,
         wire.count_fault_free(steps, spec.rounds, spec.graph.out_degree)
     summary = build_summary(
         spec, recorder, elapsed, solve_failures=int(agents.solve_failures.sum()),
+        information_projected=int(agents.projected.sum()),
         estimate_held=int(agents.held.sum()), engine_kernel=spec.kernel,
         edge_messages_delivered=exchange.delivered,
         edge_messages_per_step=exchange.delivered / (steps + 1),  # steps 0..steps exchange

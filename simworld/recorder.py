@@ -41,6 +41,8 @@ class Recorder:
         self.grid = metrics.FlowGrid.build(spec.basis, flow, int(spec.output.grid))
         self.truth_coefficients = flow.coefficients if flow.in_span else None
         self._truth_rows: list[np.ndarray] = []
+        #: the directions observed at the newest row (:meth:`series` uses them for all rows)
+        self._observed: np.ndarray | None = None
         self.rows: dict[str, list] = {name: [] for name in ("t", *metrics.SERIES)}
         self.states: dict[str, list] = {
             "positions": [], "headings": [], "estimates": [], "estimate_centralized": [],
@@ -83,6 +85,7 @@ class Recorder:
         if self.truth_coefficients is not None:
             observable = metrics.observable_directions(centralized.information,
                                                        spec.prior_information)
+            self._observed = observable
         latest = metrics.estimation_metrics(
             estimates, centralized.estimate, self.truth_coefficients, self.grid,
             self._path_points(t, positions), observable)
@@ -139,7 +142,15 @@ class Recorder:
         return copied
 
     def series(self) -> dict[str, np.ndarray]:
+        """Every row as arrays; the observed-subspace errors in the newest row's subspace.
+
+        Each row's own subspace (eigenvalues above a threshold) gains a direction
+        when one crosses it, and the curve jumped (4x at t = 58 s on fig2); taken
+        in the subspace observed at the end for every row, it does not. Its last
+        row is the same either way, so ``final`` agrees with it.
+        """
         out = {name: _stack(values) for name, values in self.rows.items()}
+        out.update(self._observed_at_end())
         out.update({name: _stack(values) for name, values in self.states.items()})
         if self.maps:
             out["map_t"] = np.array([m[0] for m in self.maps])
@@ -152,6 +163,25 @@ class Recorder:
         elif self.truth_coefficients is not None:
             out["true_coefficients"] = np.asarray(self.truth_coefficients)
         return out
+
+    def _observed_at_end(self) -> dict[str, np.ndarray]:
+        """``coef_rmse_observable(_centralized)`` of every row in :attr:`_observed`."""
+        if self._observed is None or not self.states["estimates"]:
+            return {}
+        estimates = np.concatenate([np.stack(self.states["estimates"]),
+                                    np.stack(self.states["estimate_centralized"])[:, None]],
+                                   axis=1)
+        truth = (np.stack(self._truth_rows) if self._truth_rows
+                 else np.asarray(self.truth_coefficients))
+        if self._truth_rows and len(self._truth_rows) != len(estimates):
+            return {}
+        if not self._observed.shape[1]:
+            errors = np.full(estimates.shape[:2], np.nan)
+        else:
+            errors = metrics.rms((estimates - np.reshape(truth, (-1, 1, truth.shape[-1])))
+                                 @ self._observed)
+        return {"coef_rmse_observable": errors[:, :-1],
+                "coef_rmse_observable_centralized": errors[:, -1]}
 
     def near_formation_error(self, centre: complex, radius: float) -> dict[str, list[float]]:
         """Median percent flow error on grid points within ``radius`` of the formation."""
@@ -213,6 +243,7 @@ def build_summary(spec: RunSpec, recorder: Recorder, elapsed: float, **extra) ->
         "topology": spec.graph.name,
         "consensus_spectral_radius": spectral_radius(spec),
         "solve_failures": 0,
+        "information_projected": 0,
         "wall_time_s": elapsed,
         "config": spec.to_dict(),
     }

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from agent import __version__, codec
-from agent.codec import ControlMessage, FixMessage, RunMessage, TruthMessage
+from agent.codec import RUN_COMPLETE, ControlMessage, FixMessage, RunMessage, TruthMessage
 from agent.faults import COMMAND, FIX, LinkSet
 from agent.incidents import injected_incidents
 from agent.information import CentralizedFilter
@@ -336,7 +336,7 @@ def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = T
     state = WorldState(spec)
     injected_incidents(spec, state.incidents)
     outputs = Outputs(spec, flow, out)
-    status, reason, elapsed, step = EXIT_DONE, "run complete", 0.0, -1
+    status, reason, elapsed, step = EXIT_DONE, RUN_COMPLETE, 0.0, -1
     with open_session(endpoints) as session:
         peer = WorldPeer(session, spec, keys, state)
         log.info("world of run %s %s", spec.runtime.run_id, _where(session, endpoints))

@@ -157,7 +157,7 @@ class Outputs:
                  reason: str = "run complete") -> dict:
         summary = build_summary(
             self.spec, self.recorder, elapsed, mode="distributed", complete=complete,
-            clock=self.spec.runtime.clock, solve_failures=None,
+            clock=self.spec.runtime.clock, solve_failures=None, information_projected=None,
             network=network_summary(self.spec, state, self.incomplete),
             wire=process_wire(self.spec, state, self.recorded),
             incidents=state.incidents.as_list(),

@@ -87,7 +87,9 @@ def test_a_malformed_change_is_refused_naming_the_key(section: dict, match: str)
 
 
 def test_a_flow_too_strong_at_the_end_of_its_drift_is_refused() -> None:
-    with pytest.raises(FlowTooStrongError):
+    # the refusal names the key, the time, and the largest strength that flies
+    with pytest.raises(FlowTooStrongError,
+                       match=r"flow.strength = \[1.0, 2.5\]: at t = 150 s .* below 2\b"):
         with_changes(UniformFlow(0.5), {"strength": [1.0, 2.5]}, 150.0, X, Y)
     with pytest.raises(ConfigError, match="flow.turn"):  # as the world and the sim build it
         build_flow(load_spec("fig2", ["flow.turn={at=1.0}"]))
@@ -171,3 +173,20 @@ def test_a_refused_flow_leaves_the_earlier_run_where_it_was(tmp_path, capsys):
     assert "flow.turn" in capsys.readouterr().err
     assert (out / "summary.json").read_bytes() == before
     assert not (tmp_path / "run.previous").exists()
+
+
+
+
+def test_the_observed_subspace_errors_use_the_subspace_of_the_end_on_every_row() -> None:
+    """In the subspace observed at the end, the worst agent's curve has no jump where a
+    direction crosses the threshold (each row's own subspace jumped 3.0x from one row
+    to the next at t = 62.5 s on fig2 seed 1; now at most 1.04x after t = 20 s), and
+    its last row is final's value."""
+    result = run(load_spec("fig2", seed=1))
+    series, final = result.series, result.summary["final"]
+    np.testing.assert_allclose(series["coef_rmse_observable"][-1],
+                               final["coef_rmse_observable"], rtol=1e-12)
+    worst = series["coef_rmse_observable"].max(axis=1)
+    later = series["t"] >= 20.0
+    steps = worst[later][1:] / worst[later][:-1]
+    assert 1 / 1.2 < steps.min() and steps.max() < 1.2

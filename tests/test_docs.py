@@ -66,6 +66,15 @@ def test_the_readme_shows_what_flowswarm_sim_prints(tmp_path, capsys):
         re.sub(r"wall=\S+", "", line) for line in expected]
 
 
+def test_flowswarm_keys_names_the_keys_of_a_flow_that_changes(capsys):
+    assert main(["keys"]) == 0
+    out = capsys.readouterr().out
+    for key in ("flow.turn", "flow.strength", "flow.epsilon", "flow.period"):
+        assert key in out
+    page = (REPO / "docs" / "configuration.md").read_text()
+    assert "| `turn` |" in page and "| `strength` |" in page
+
+
 def test_the_configuration_page_holds_the_schemas_table_of_every_key(capsys):
     page = (REPO / "docs" / "configuration.md").read_text()
     assert schema_markdown() in page, "regenerate the table: flowswarm keys --markdown"

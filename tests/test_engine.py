@@ -80,9 +80,11 @@ def test_series_hold_every_metric(seed0_runs) -> None:
     assert np.all(series["flow_estimate_max"][1:] <= 0.9 * 5 + 1e-12)
     # at step 0 nobody has measured: estimates and the maximum estimated flow are zero
     assert series["flow_estimate_max"][0] == 0.0
-    # the observed subspace appears once the swarm has measured
-    assert np.isnan(series["coef_rmse_observable"][0]).all()
-    assert np.isfinite(series["coef_rmse_observable"][-1]).all()
+    # every row is measured in the subspace observed at the end: at step 0 (estimates
+    # still zero) the error there is that of the prior, the same for every agent
+    observed = series["coef_rmse_observable"]
+    assert np.isfinite(observed).all()
+    assert np.all(observed[0] == observed[0, 0]) and observed[0, 0] > observed[-1].max()
     assert np.isfinite(series["flow_rmse_path"]).all()
     final = result.summary["final"]
     assert len(final["flow_rmse_path"]) == 12

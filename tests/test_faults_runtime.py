@@ -82,6 +82,20 @@ def test_loss_and_delay_ratio_consensus_still_converges(tmp_path):
     assert summary["network"]["missing"] > 0  # the faults really bit
 
 
+def test_flooding_under_a_delay_of_a_tick_ends_drained(tmp_path):
+    """50 ms delay on every edge at speed 2 (a tick of 50 ms) with 20 % loss: every
+    neighbour's messages come a tick late, so none is awaited in the rounds. The drain
+    after the last step still waits out its seconds, and every agent ends holding every
+    measurement (it raced through its rounds in 0.4 s before, estimate gap 0.2)."""
+    summary, _ = _demo(
+        tmp_path, "--duration", "10", "--clock", "realtime", "--speed", "2", "--loss", "0.2",
+        "--delay", "0.05", "--set", "consensus.method=flooding",
+    )
+    assert summary["network"]["injected"]["delay"] > 0
+    assert summary["final"]["estimate_disagreement"] < 1e-9
+    assert summary["final"]["estimate_gap"] < 1e-9
+
+
 def test_lost_fixes_in_lockstep_neither_stall_nor_break_the_swarm(tmp_path):
     """5 % of the world's fixes dropped, lockstep, ratio consensus. Nobody may wait for
     an agent that has no fix (the fix's no_fix says who), an agent that lost one is

@@ -11,6 +11,7 @@ from agent.information import (
     CentralizedFilter,
     ChannelLayout,
     accumulate,
+    floor_eigenvalues,
     measurement_channels,
     pack_upper,
     prior,
@@ -296,3 +297,30 @@ def test_centralized_filter_ignores_channels_past_the_filters() -> None:
     b = CentralizedFilter.start(layout, 1.0).update(wider)
     np.testing.assert_array_equal(a.information, b.information)
     np.testing.assert_array_equal(a.estimate, b.estimate)
+
+
+def test_floor_eigenvalues_projects_onto_the_set_above_the_prior() -> None:
+    """The result is >= floor Id, leaves a matrix already there alone, and is never
+    farther (Frobenius) from any true information matrix I_0 + sum C than its input."""
+    rng = np.random.default_rng(3)
+    floor, size = 100.0, 6
+    for _ in range(20):
+        factor = rng.standard_normal((size, 3))
+        truth = floor * np.eye(size) + 50.0 * factor @ factor.T
+        corrupted = truth + 80.0 * random_symmetric(rng, size)
+        assert np.linalg.eigvalsh(corrupted).min() < floor  # the case worth testing
+        projected = floor_eigenvalues(corrupted, floor)
+        assert np.linalg.eigvalsh(projected).min() >= floor * (1 - 1e-12)
+        assert np.linalg.norm(projected - truth) <= np.linalg.norm(corrupted - truth)
+        np.testing.assert_allclose(floor_eigenvalues(truth, floor), truth, rtol=1e-12)
+
+
+def test_a_slowly_mixing_pi_swarm_solves_every_step() -> None:
+    """48 agents on the ring: the PI's first steps leave I_k indefinite (719 times on
+    seed 7, 10 s); each such solve is projected, and no agent keeps a stale estimate."""
+    from simworld.engine import run
+
+    spec = load_spec("fig2", agents=48, duration=10.0, seed=7)
+    summary = run(spec).summary
+    assert summary["information_projected"] > 100
+    assert summary["solve_failures"] == 0

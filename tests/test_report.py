@@ -126,6 +126,12 @@ def test_fig3_maps_show_the_paths_flown(fig2_runs):
         assert np.isnan(x).sum() == N and len(x) == N * (len(flown) + 1)
         np.testing.assert_allclose(x[: len(flown)], flown[:, 0].real)
         assert np.nanmin(x) > -0.1 and np.nanmax(x) < 10.1  # on the domain (arcs may graze)
+    # above each map, the estimated flow of that time (the note's Fig. 3a and 3b)
+    arrows = [ax for ax in figure.axes if "estimated (gold) flow" in ax.get_title()]
+    assert [ax.get_title().split("\n")[1].split(";")[0] for ax in arrows] == [
+        "of agent 5 at t = 10 s", "of agent 5 at t = 12 s"]
+    early, late = (ax.collections[0].U + 1j * ax.collections[0].V for ax in arrows)
+    assert not np.allclose(early, late)  # each from its own time's estimate
 
 
 def test_coarse_series_paths_are_the_curves_flown(tmp_path):
@@ -192,8 +198,12 @@ def test_methods_are_compared(fig2_runs, tmp_path):
     runs = [RunData(d) for d in dirs]
     figure = draw_methods(runs)
     figure.canvas.draw()
-    gap, bars, excess = figure.axes
-    assert gap.get_yscale() == "log" and excess.get_yscale() == "log"
+    gap, bars, ratio = figure.axes
+    assert gap.get_yscale() == "log" and ratio.get_yscale() == "linear"
+    # the ratio itself, with its sign: the centralized baseline is 1, not |1 - 1| = 0
+    drawn = {line.get_label(): line.get_ydata() for line in ratio.get_lines()}
+    np.testing.assert_allclose(np.asarray(drawn["centralized"], dtype=float)[1:], 1.0)
+    assert ratio.get_ylabel() == "worst / centralized"
     labels = [text.get_text() for text in gap.get_legend().get_texts()]
     assert [label.split(":")[0] for label in labels] == ["pi", "ratio", "finite_time",
                                                           "centralized"]
@@ -322,8 +332,9 @@ def test_a_run_that_stopped_early_says_so_in_every_title(fig2_runs, tmp_path):
 
 
 def test_the_turn_is_marked_on_the_tracking_figure(tmp_path):
-    """fig2-turn's coefficient and flow errors carry a line where the flow turned."""
-    from viz.report import RunData, draw_2b
+    """fig2-turn's coefficient and flow errors, and the methods figure, carry a line where
+    the flow turned."""
+    from viz.report import RunData, draw_2b, draw_methods
 
     run = _sim(tmp_path / "turn", "fig2-turn", 8.0, "flow.turn={at=4.0,degrees=90.0}")
     figure = draw_2b(RunData(run), 5)
@@ -331,3 +342,8 @@ def test_the_turn_is_marked_on_the_tracking_figure(tmp_path):
         assert any(list(line.get_xdata()) == [4.0, 4.0] for line in ax.get_lines())
     labels = figure.axes[-1].get_legend_handles_labels()[1]
     assert "the flow turns 90 deg (t = 4 s)" in labels
+    methods = draw_methods([RunData(run)])
+    gap, _, ratio = methods.axes
+    for ax in (gap, ratio):
+        assert any(list(line.get_xdata()) == [4.0, 4.0] for line in ax.get_lines())
+    assert "the flow turns 90 deg (t = 4 s)" in gap.get_legend_handles_labels()[1]

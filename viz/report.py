@@ -13,11 +13,13 @@ From one run directory (``summary.json``, ``timeseries.npz``, ``run.toml``),
   estimate); only when the true flow is in the span of the basis. Otherwise
   ``fig2b_flow_rmse.png``: the path and domain flow errors of every agent and
   of the centralized filter, with the no-flow line;
-- ``fig3_flow_maps.png`` -- true and estimated flow, and the percent flow
-  error ``100 |fhat - f| / |f|`` of the focus agent at the map times
-  (t = 10 s and the end), with the paths flown so far drawn faintly;
+- ``fig3_flow_maps.png`` -- one column per map time (t = 10 s and the end,
+  the note's Fig. 3a and 3b): the focus agent's estimated flow over the true
+  one, and its percent flow error ``100 |fhat - f| / |f|``, with the paths
+  flown so far drawn faintly;
 - ``fig_methods.png`` -- the run's consensus method: its estimate gap over
-  time and its messages per step.
+  time, its messages per step, and the worst agent's error over the
+  centralized filter's (the ratio itself; the turn of a flow marked).
 
 From several run directories of one scenario and seed that differ in
 ``consensus.method``, :func:`make_comparison` writes ``fig_methods.png``
@@ -207,8 +209,10 @@ def draw_2a(run: RunData):
                 label="start")
         ax.scatter(final.real, final.imag, c=colours, s=22, zorder=3, label="end")
         _quiver(ax, final, velocity, "k", 2.0 if zoom else 1.0, width=0.004, zorder=4)
-    _domain_axes(whole, run, f"{run.name}: trajectories over the true flow (N = {run.agents}; "
-                 f"coloured: first {run.t[settle]:g} s, faint grey: to {run.t[-1]:g} s)")
+    when = f" at t = {run.t[-1]:g} s" if run.flow.changes else ""
+    _domain_axes(whole, run, f"{run.name}: trajectories over the true flow{when}\n"
+                 f"(N = {run.agents}; coloured: first {run.t[settle]:g} s, faint grey: to "
+                 f"{run.t[-1]:g} s)")
     close.set_xlim(centre.real - span, centre.real + span)
     close.set_ylim(centre.imag - span, centre.imag + span)
     close.set_aspect("equal")
@@ -346,11 +350,11 @@ def draw_2b(run: RunData, focus: int):
     observable = run.get("coef_rmse_observable")
     if observable is not None:
         middle.plot(t, _floor(_nanmax(observable)), color="C4", lw=1.0,
-                    label="worst agent, observed subspace")
+                    label="worst agent, subspace observed at the end")
         central = run.get("coef_rmse_observable_centralized")
         if central is not None:
             middle.plot(t, _floor(central), color="C4", ls="--", lw=1.0,
-                        label="centralized, observed subspace")
+                        label="centralized, subspace observed at the end")
     middle.set_yscale("log")
     middle.set_ylabel("coefficient RMSE")
     final = run.summary.get("ratios", {}).get("coef_rmse_worst")
@@ -477,11 +481,14 @@ def _paths(ax, run: RunData, upto: int, colour: str, alpha: float = 0.35) -> Non
 
 
 def draw_3(run: RunData, focus: int, samples: int = 101):
-    """True vs estimated flow, and percent-error maps at the map times with the paths.
+    """True vs estimated flow (top) and percent-error maps (bottom) at each map time.
 
-    The maps are evaluated on a ``samples x samples`` grid from the focus
-    agent's estimates at the map times (the same definition as the run's
-    ``map_percent_error``, on a finer grid).
+    As the note's Fig. 3a and 3b: one column per map time (t = 10 s and the
+    end), the focus agent's estimated arrows over the true ones above, its
+    percent flow error with the paths below. The maps are evaluated on a
+    ``samples x samples`` grid from the focus agent's estimates at the map times
+    (the same definition as the run's ``map_percent_error``, on a finer grid),
+    each against the truth of its own time (a flow may change).
     """
     from matplotlib.colors import LogNorm
 
@@ -489,31 +496,30 @@ def draw_3(run: RunData, focus: int, samples: int = 101):
     if "map_t" not in series:
         raise ConfigError("timeseries.npz has no flow-error maps (map_t)")
     map_t = series["map_t"]
-    figure = new_figure(5.0 * (1 + len(map_t)) + 1.0, 5.8)
-    axes = figure.subplots(1, 1 + len(map_t))
+    columns = len(map_t)
+    figure = new_figure(5.0 * columns + 1.2, 10.8)
+    axes = np.asarray(figure.subplots(2, columns)).reshape(2, columns)
     clip = float(run.spec.estimator.clip)
-    points, psi, truth = run.grid(15, float(map_t[-1]))
-    end = run.index_at(map_t[-1])
-    estimate = _clipped(psi @ series["estimates"][end, focus], clip)
-    ax = axes[0]
-    # the estimate wide beneath, the truth thin on top: where they agree both still show
-    _quiver(ax, points, estimate, "#d99a00", 1.0, width=0.007,
-            label=f"agent {focus}: fhat (|fhat| clipped at {clip:g})")
-    _quiver(ax, points, truth, "0.2", 1.0, width=0.0025, label="true f")
-    _paths(ax, run, end, "C3", alpha=0.25)
-    _domain_axes(ax, run, f"{run.name}: true (dark, thin) and estimated (gold) flow\n"
-                 f"of agent {focus} at t = {map_t[-1]:g} s; red: paths flown")
-    ax.legend(loc="upper right", fontsize=7)
     x = np.linspace(0.0, run.width, samples)
     y = np.linspace(0.0, run.height, samples)
     near = run.summary.get("flow_error_maps", {}).get("median_percent_error") or []
     norm = LogNorm(vmin=1.0, vmax=1000.0)
     image = None
-    for number, (ax, when) in enumerate(zip(axes[1:], map_t, strict=True)):
+    for number, when in enumerate(map_t):
         index = run.index_at(when)
-        # against the truth of the map's own time (a flow may change)
+        estimate_at = series["estimates"][index, focus]
+        arrows, ax = axes[0, number], axes[1, number]
+        points, psi, truth = run.grid(15, float(when))
+        # the estimate wide beneath, the truth thin on top: where they agree both still show
+        _quiver(arrows, points, _clipped(psi @ estimate_at, clip), "#d99a00", 1.0,
+                width=0.007, label=f"agent {focus}: fhat (|fhat| clipped at {clip:g})")
+        _quiver(arrows, points, truth, "0.2", 1.0, width=0.0025, label="true f")
+        _paths(arrows, run, index, "C3", alpha=0.25)
+        _domain_axes(arrows, run, f"{run.name}: true (dark, thin) and estimated (gold) flow\n"
+                     f"of agent {focus} at t = {when:g} s; red: paths flown")
+        arrows.legend(loc="upper right", fontsize=7)
         _, fine_psi, fine_truth = run.grid(samples, float(when))
-        error = np.abs(fine_psi @ series["estimates"][index, focus] - fine_truth)
+        error = np.abs(fine_psi @ estimate_at - fine_truth)
         with np.errstate(divide="ignore", invalid="ignore"):
             percent = (100.0 * error / np.abs(fine_truth)).reshape(samples, samples)
         image = ax.pcolormesh(x, y, np.clip(percent, 1.0, 1000.0), cmap="viridis", norm=norm,
@@ -527,7 +533,7 @@ def draw_3(run: RunData, focus: int, samples: int = 101):
         _domain_axes(ax, run, f"percent flow error of agent {focus} at t = {when:g} s{label}")
         ax.text(0.01, 0.01, f"faint white: paths flown to t = {run.t[index]:g} s; red: positions",
                 transform=ax.transAxes, fontsize=7, color="w", va="bottom")
-    figure.colorbar(image, ax=list(axes[1:]), shrink=0.85, extend="both",
+    figure.colorbar(image, ax=list(axes[1]), shrink=0.85, extend="both",
                     label=r"$100\,|\hat f - f| / |f|$ (%), log scale")
     return figure
 
@@ -552,13 +558,13 @@ def _style(run: RunData) -> str:
     return "--" if run.method == "centralized" else "-"
 
 
-def _excess(run: RunData) -> tuple[np.ndarray, str] | None:
-    """``|worst agent / centralized - 1|`` over time, by coefficients or else on the path."""
+def _over_centralized(run: RunData) -> tuple[np.ndarray, str] | None:
+    """``worst agent / centralized`` over time, by coefficients or else on the path."""
     for name, what in (("coef_rmse", "coefficient RMSE"), ("flow_rmse_path", "path flow error")):
         values, central = run.get(name), run.get(f"{name}_centralized")
         if values is not None and central is not None:
             with np.errstate(divide="ignore", invalid="ignore"):
-                return np.abs(_nanmax(values) / central - 1.0), what
+                return _nanmax(values) / central, what
     return None
 
 
@@ -589,6 +595,7 @@ def draw_methods(runs: Sequence[RunData]):
                      f"{first.spec.graph.name}: how far the "
                      f"agents' estimates are from the centralized filter's\n{gap_label} "
                      "(exact zeros, as at t = 0, not drawn)", fontsize=10)
+    _mark_the_turn((excess_ax, gap_ax), first)  # labelled in the gap's legend
     _legend_outside(gap_ax)
     messages = [run.messages_per_step for run in runs]
     drawn = bars.bar(range(len(runs)), messages, color=colours)
@@ -603,16 +610,16 @@ def draw_methods(runs: Sequence[RunData]):
                    "inputs to a centre and back)", fontsize=9)
     what = None
     for run, label, colour in zip(runs, labels, colours, strict=True):
-        excess = _excess(run)
-        if excess is not None:
-            values, what = excess
-            excess_ax.plot(run.t, _floor(values), color=colour, lw=1.1, ls=_style(run),
-                           label=label)
-    excess_ax.set_yscale("log")
+        ratio = _over_centralized(run)
+        if ratio is not None:
+            values, what = ratio
+            excess_ax.plot(run.t, values, color=colour, lw=1.1, ls=_style(run), label=label)
+    excess_ax.axhline(1.0, color="0.3", lw=0.8, ls=":")
     excess_ax.set_xlabel("t (s)")
-    excess_ax.set_ylabel("|worst / centralized - 1|")
-    excess_ax.set_title(f"worst agent's {what or 'error'} over the centralized\nfilter's, "
-                        "minus 1 (0: as good as the centralized filter)", fontsize=9)
+    excess_ax.set_ylabel("worst / centralized")
+    excess_ax.set_title(f"worst agent's {what or 'error'} over the centralized\nfilter's "
+                        "(1: as good as it; below 1: the agent happens to be nearer the truth)",
+                        fontsize=9)
     return figure
 
 
