@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import re
 
+import pytest
+
 from agent.spec import SECTIONS, schema_markdown
 from flowswarm.cli import main
 from tests.helpers import REPO
@@ -54,6 +56,9 @@ def test_every_docs_page_is_linked_from_the_readme():
         assert f"docs/{page.name}" in readme, f"README does not link docs/{page.name}"
 
 
+NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+
+
 def test_the_readme_shows_what_flowswarm_sim_prints(tmp_path, capsys):
     readme = (REPO / "README.md").read_text()
     shown = re.search(r"```\n(fig2: N=12 .*?)\n```", readme, flags=re.DOTALL)
@@ -61,9 +66,15 @@ def test_the_readme_shows_what_flowswarm_sim_prints(tmp_path, capsys):
     assert main(["sim", "--scenario", "fig2", "--out", str(tmp_path / "fig2")]) == 0
     printed = capsys.readouterr().out.replace(str(tmp_path), "runs").splitlines()
     expected = shown.group(1).splitlines()
-    # every figure as printed; only the wall time differs from machine to machine
-    assert [re.sub(r"wall=\S+", "", line) for line in printed[-len(expected):]] == [
-        re.sub(r"wall=\S+", "", line) for line in expected]
+    # every line's words as printed, and every figure within the last printed digit (a
+    # machine's BLAS may round the last bit otherwise); only the wall time may differ
+    for line, shown_line in zip(printed[-len(expected):], expected, strict=True):
+        line, shown_line = (re.sub(r"wall=\S+", "", text) for text in (line, shown_line))
+        assert NUMBER.sub("#", line) == NUMBER.sub("#", shown_line), (line, shown_line)
+        for value, shown_value in zip(NUMBER.findall(line), NUMBER.findall(shown_line),
+                                      strict=True):
+            assert float(value) == pytest.approx(float(shown_value), rel=2e-3, abs=1e-15), (
+                line, shown_line)
 
 
 def test_flowswarm_keys_names_the_keys_of_a_flow_that_changes(capsys):
