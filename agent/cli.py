@@ -19,7 +19,7 @@ from pathlib import Path
 from agent.join import fetch_run
 from agent.keys import Keys, default_prefix
 from agent.node import run_agent
-from agent.spec import SECTIONS, RunSpec, load_spec, spec_from_dict
+from agent.spec import PRESETS, SECTIONS, RunSpec, load_spec, spec_from_dict
 from agent.transport import add_endpoint_options, endpoints_from_args, for_run, open_session
 
 log = logging.getLogger("flowswarm.agent")
@@ -31,7 +31,7 @@ EXIT_USAGE = 2
 def add_run_options(parser: argparse.ArgumentParser) -> None:
     """``--scenario --agents --duration --seed --set``: which run, with which changes."""
     parser.add_argument("--scenario", default="fig2",
-                        help="preset (fig2, fig3) or a TOML run file (default: fig2)")
+                        help=f"preset ({', '.join(PRESETS)}) or a TOML run file (default: fig2)")
     parser.add_argument("--agents", type=int, help="number of agents N (run.agents)")
     parser.add_argument("--duration", type=float, help="simulated seconds (run.duration)")
     parser.add_argument("--seed", type=int,

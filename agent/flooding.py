@@ -433,7 +433,7 @@ class FloodingConsensus:
         taking = np.ones(len(items), bool) if present is None else np.asarray(present, bool)
         state = evolve(state, step=np.where(taking, items["step"].astype(np.int64),
                                             state.step))
-        return self._hold(state, [items[a:a + 1] if taking[a] else None
+        return self.hold(state, [items[a:a + 1] if taking[a] else None
                                   for a in range(len(items))])
 
     def send(self, state: FloodingState, rnd: int, out_degree: np.ndarray):
@@ -482,7 +482,7 @@ class FloodingConsensus:
                     batches[a].append(packet.items)
         state = evolve(state, heard=heard, heard_beyond=heard_beyond, heard_known=heard_known,
                        heard_stamp=heard_stamp)
-        return self._hold(state, [np.concatenate(b) if b else None for b in batches])
+        return self.hold(state, [np.concatenate(b) if b else None for b in batches])
 
     def average(self, state: FloodingState) -> np.ndarray:
         """The network mean of the filter channels (the exact sum of the items held over
@@ -559,7 +559,7 @@ class FloodingConsensus:
             ok &= np.abs(items["centre"]) <= MAX_POSITION
         return ok
 
-    def _hold(self, state: FloodingState, batches: list[np.ndarray | None]) -> FloodingState:
+    def hold(self, state: FloodingState, batches: list[np.ndarray | None]) -> FloodingState:
         """Agent ``a`` takes in the items of ``batches[a]``: the new ones are added to its
         sums, its account and its outbox."""
         table = state.table

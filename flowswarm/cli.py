@@ -95,7 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_sim(commands) -> None:
     sim = commands.add_parser("sim", help="run the whole swarm in this process")
     add_run_options(sim)
-    sim.add_argument("--out", type=Path, required=True, help="run directory to write")
+    sim.add_argument("--out", type=Path, help="run directory to write (default: "
+                     "runs/<the run's scenario>, e.g. runs/fig2)")
     sim.add_argument("--quiet", action="store_true", help="no progress display")
     _add_rerun_option(sim, "off")
     sim.set_defaults(handler=_cmd_sim)
@@ -218,7 +219,7 @@ def _add_bench(commands) -> None:
 def _cmd_sim(args: argparse.Namespace) -> int:
     spec = spec_from_args(args)
     rerun = parse_mode(args.rerun) if args.rerun else ("off", None)
-    out: Path = args.out
+    out: Path = args.out or Path("runs") / spec.scenario
     build_flow(spec)  # a flow that cannot be flown is refused before OUT is touched
     note = prepare_run_dir(out, spec.runtime.run_id)
     if note:

@@ -153,7 +153,7 @@ def _launch_and_follow(spec: RunSpec, out: Path, run_file: Path, listen: str | N
     if status == 130:
         _let_world_finish(children[0])
     elif viewer is not None and status == 0:  # after a failure, stop everything now
-        _wait_for_viewer(children[-1], viewer, out)
+        wait_for_viewer(children[-1], viewer, out)
     return status, reason
 
 
@@ -200,7 +200,7 @@ def _let_world_finish(world: Child) -> None:
     exits_within(world.process, WORLD_GRACE)
 
 
-def _wait_for_viewer(child: Child, viewer: Viewer, out: Path) -> None:
+def wait_for_viewer(child: Child, viewer: Viewer, out: Path) -> None:
     """Give the viewer peer time to finish after the run, and say so if it did not.
 
     It stops by itself when the world says stop. At the lowest CPU priority on

@@ -253,21 +253,21 @@ def test_the_launcher_says_when_the_viewer_did_not_finish(tmp_path, monkeypatch,
         return Child("viz", subprocess.Popen(argv), tmp_path / "viz.log", argv)
 
     quick = viewer("pass")
-    launcher._wait_for_viewer(quick, saving, tmp_path)
+    launcher.wait_for_viewer(quick, saving, tmp_path)
     assert capsys.readouterr().err == ""
 
     slow_but_in_time = viewer("import time; time.sleep(1.0)")  # needs the save grace
-    launcher._wait_for_viewer(slow_but_in_time, saving, tmp_path)
+    launcher.wait_for_viewer(slow_but_in_time, saving, tmp_path)
     err = capsys.readouterr().err
     assert "still writing" in err and "stopped the viewer" not in err
 
     stuck = viewer("import time; time.sleep(30)")
     try:
-        launcher._wait_for_viewer(stuck, saving, tmp_path)
+        launcher.wait_for_viewer(stuck, saving, tmp_path)
         err = capsys.readouterr().err
         assert "stopped the viewer, which had not finished 5.5 s after the run" in err
         assert "its recording may be incomplete" in err
-        launcher._wait_for_viewer(stuck, serving, tmp_path)  # no file to wait for
+        launcher.wait_for_viewer(stuck, serving, tmp_path)  # no file to wait for
         err = capsys.readouterr().err
         assert "still writing" not in err and "may be incomplete" not in err
     finally:
@@ -276,7 +276,7 @@ def test_the_launcher_says_when_the_viewer_did_not_finish(tmp_path, monkeypatch,
 
     failed = viewer("raise SystemExit(3)")
     (tmp_path / "viz.log").write_text("flowswarm viz: error: no display\n")
-    launcher._wait_for_viewer(failed, serving, tmp_path)
+    launcher.wait_for_viewer(failed, serving, tmp_path)
     assert "the viewer exited with 3: flowswarm viz: error: no display" in capsys.readouterr().err
 
 

@@ -92,3 +92,14 @@ def test_the_configuration_page_holds_the_schemas_table_of_every_key(capsys):
     assert main(["keys", "--markdown"]) == 0
     assert capsys.readouterr().out.strip() == schema_markdown()
     assert "| `engine.kernel` | string | `\"auto\"` |" in schema_markdown()
+
+
+def test_sim_refuses_bad_input_in_one_line_without_being_told_where_to_write(
+        tmp_path, monkeypatch, capsys):
+    """``--out`` defaults to runs/<scenario>: a refused run says why in one line (not
+    argparse's complaint about a missing --out) and writes nothing."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["sim", "--set", "formation.gain=-1"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == ["flowswarm sim: error: preset fig2: formation.gain must be > 0, got -1.0"]
+    assert not (tmp_path / "runs").exists()

@@ -45,7 +45,7 @@ def test_sums_are_exact_and_independent_of_arrival_order():
     for order in (np.arange(len(items)), rng.permutation(len(items))):
         state = method.initial(1, 4, spec.channels, agents=np.array([0]))
         for chunk in np.array_split(items[order], 17):
-            state = method._hold(state, [chunk])
+            state = method.hold(state, [chunk])
         states.append(state)
     first, second = states
     assert np.array_equal(first.high, second.high) and np.array_equal(first.low, second.low)
@@ -61,8 +61,8 @@ def test_an_item_is_counted_once_however_often_it_arrives():
     method = spec.method
     items = _items(method, 24, np.random.default_rng(2))
     state = method.initial(1, 4, spec.channels, agents=np.array([0]))
-    once = method._hold(state, [items])
-    thrice = method._hold(method._hold(once, [items[::-1]]), [np.concatenate([items, items])])
+    once = method.hold(state, [items])
+    thrice = method.hold(method.hold(once, [items[::-1]]), [np.concatenate([items, items])])
     assert np.array_equal(once.high, thrice.high) and np.array_equal(once.low, thrice.low)
 
 
@@ -70,7 +70,7 @@ def test_items_out_of_range_or_contradicting_are_dropped_and_counted():
     spec = load_spec("fig2", ["consensus.method=flooding"], duration=2)
     method = spec.method
     items = _items(method, 12, np.random.default_rng(3))
-    state = method._hold(method.initial(1, 4, spec.channels, agents=np.array([0])), [items])
+    state = method.hold(method.initial(1, 4, spec.channels, agents=np.array([0])), [items])
     bad = items[:4].copy()
     bad["origin"][0] = 12                     # no such agent
     bad["ftilde"][1] = 1e6                    # beyond any measurement of this run
@@ -78,7 +78,7 @@ def test_items_out_of_range_or_contradicting_are_dropped_and_counted():
     bad["step"][3], bad["back"][3] = 5, 9     # a link before step 0
     forged = items[4:6].copy()
     forged["ftilde"] += 0.5                   # another value for an item already known
-    after = method._hold(state, [np.concatenate([bad, forged])])
+    after = method.hold(state, [np.concatenate([bad, forged])])
     assert after.rejected[0] == 6
     assert np.array_equal(after.high, state.high) and np.array_equal(after.low, state.low)
 

@@ -46,7 +46,7 @@ class Swarm:
         self.tmp = tmp_path
         self.processes: list[subprocess.Popen] = []
 
-    def _start(self, argv: list[str], log: str) -> subprocess.Popen:
+    def start(self, argv: list[str], log: str) -> subprocess.Popen:
         handle = open(self.tmp / log, "wb")  # noqa: SIM115 - the child owns it
         process = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=handle,
                                    stderr=subprocess.STDOUT, env=environment())
@@ -55,12 +55,12 @@ class Swarm:
         return process
 
     def world(self, *extra: str) -> subprocess.Popen:
-        return self._start(flowswarm("world", *self.options, "--listen", self.endpoint,
+        return self.start(flowswarm("world", *self.options, "--listen", self.endpoint,
                                      "--out", str(self.tmp / "run"), "--quiet", *extra),
                            "world.log")
 
     def agent(self, k: int, *extra: str, log: str | None = None) -> subprocess.Popen:
-        return self._start(flowswarm("agent", "--id", str(k), *self.options,
+        return self.start(flowswarm("agent", "--id", str(k), *self.options,
                                      "--listen", "tcp/127.0.0.1:0", "--connect", self.endpoint,
                                      *extra), log or f"agent-{k}.log")
 
@@ -105,7 +105,7 @@ def test_an_agent_with_another_run_is_refused_and_the_world_says_the_run_never_s
     world = swarm.world()
     swarm.wait_for("world.log", "listening on")
     agents = [swarm.agent(k) for k in range(AGENTS - 1)]
-    odd = swarm._start(flowswarm("agent", "--id", str(AGENTS - 1), *swarm.options, *override,
+    odd = swarm.start(flowswarm("agent", "--id", str(AGENTS - 1), *swarm.options, *override,
                                  "--listen", "tcp/127.0.0.1:0", "--connect", swarm.endpoint),
                        "odd.log")
     assert odd.wait(60) == 2
@@ -244,7 +244,7 @@ def test_two_worlds_on_one_run_id_both_refuse_the_run_and_say_why(swarm_factory,
     swarm = swarm_factory("--duration", "5")
     first = swarm.world()
     swarm.wait_for("world.log", "listening on")
-    second = swarm._start(flowswarm("world", *swarm.options, "--listen",
+    second = swarm.start(flowswarm("world", *swarm.options, "--listen",
                                     f"tcp/127.0.0.1:{free_port()}", "--connect", swarm.endpoint,
                                     "--out", str(tmp_path / "second"), "--quiet"), "second.log")
     started = time.monotonic()

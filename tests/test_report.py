@@ -334,7 +334,7 @@ def test_a_run_that_stopped_early_says_so_in_every_title(fig2_runs, tmp_path):
 def test_the_turn_is_marked_on_the_tracking_figure(tmp_path):
     """fig2-turn's coefficient and flow errors, and the methods figure, carry a line where
     the flow turned."""
-    from viz.report import RunData, draw_2b, draw_methods
+    from viz.report import RunData, draw_2a, draw_2b, draw_3, draw_methods
 
     run = _sim(tmp_path / "turn", "fig2-turn", 8.0, "flow.turn={at=4.0,degrees=90.0}")
     figure = draw_2b(RunData(run), 5)
@@ -342,6 +342,12 @@ def test_the_turn_is_marked_on_the_tracking_figure(tmp_path):
         assert any(list(line.get_xdata()) == [4.0, 4.0] for line in ax.get_lines())
     labels = figure.axes[-1].get_legend_handles_labels()[1]
     assert "the flow turns 90 deg (t = 4 s)" in labels
+    # the figures of one time after the turn say so
+    after = "after the flow turned 90 deg at t = 4 s"
+    assert after in draw_2a(RunData(run)).axes[0].get_title()
+    arrows = [ax for ax in draw_3(RunData(run), 5, samples=21).axes
+              if "estimated (gold) flow" in ax.get_title()]
+    assert arrows and after in arrows[-1].get_title()
     methods = draw_methods([RunData(run)])
     gap, _, ratio = methods.axes
     for ax in (gap, ratio):

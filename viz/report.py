@@ -209,7 +209,7 @@ def draw_2a(run: RunData):
                 label="start")
         ax.scatter(final.real, final.imag, c=colours, s=22, zorder=3, label="end")
         _quiver(ax, final, velocity, "k", 2.0 if zoom else 1.0, width=0.004, zorder=4)
-    when = f" at t = {run.t[-1]:g} s" if run.flow.changes else ""
+    when = f" at t = {run.t[-1]:g} s{_turn_note(run, run.t[-1])}" if run.flow.changes else ""
     _domain_axes(whole, run, f"{run.name}: trajectories over the true flow{when}\n"
                  f"(N = {run.agents}; coloured: first {run.t[settle]:g} s, faint grey: to "
                  f"{run.t[-1]:g} s)")
@@ -379,6 +379,15 @@ def figure_2b(run: RunData, focus: int, path: Path) -> Path:
     return _save(draw_2b(run, focus), path)
 
 
+def _turn_note(run: RunData, t: float) -> str:
+    """`` (after the flow turned 90 deg at t = 75 s)`` for a time after ``flow.turn``, else
+    nothing: a map or a path over the flow of one time says which side of the turn it is."""
+    turn_at = getattr(run.flow, "turn_at", None)
+    if turn_at is None or t < turn_at:
+        return ""
+    return f" (after the flow turned {float(run.flow.turn_degrees):g} deg at t = {turn_at:g} s)"
+
+
 def _mark_the_turn(axes, run: RunData) -> None:
     """A vertical line where the flow turns (``flow.turn``), labelled on the last axes."""
     turn_at = getattr(run.flow, "turn_at", None)
@@ -516,7 +525,8 @@ def draw_3(run: RunData, focus: int, samples: int = 101):
         _quiver(arrows, points, truth, "0.2", 1.0, width=0.0025, label="true f")
         _paths(arrows, run, index, "C3", alpha=0.25)
         _domain_axes(arrows, run, f"{run.name}: true (dark, thin) and estimated (gold) flow\n"
-                     f"of agent {focus} at t = {when:g} s; red: paths flown")
+                     f"of agent {focus} at t = {when:g} s; red: paths flown"
+                     f"{_turn_note(run, float(when)).replace(' (after', chr(10) + '(after')}")
         arrows.legend(loc="upper right", fontsize=7)
         _, fine_psi, fine_truth = run.grid(samples, float(when))
         error = np.abs(fine_psi @ estimate_at - fine_truth)
@@ -532,7 +542,8 @@ def draw_3(run: RunData, focus: int, samples: int = 101):
             if number < len(near) else ""
         _domain_axes(ax, run, f"percent flow error of agent {focus} at t = {when:g} s{label}")
         ax.text(0.01, 0.01, f"faint white: paths flown to t = {run.t[index]:g} s; red: positions",
-                transform=ax.transAxes, fontsize=7, color="w", va="bottom")
+                transform=ax.transAxes, fontsize=7, color="w", va="bottom",
+                bbox={"facecolor": "0.1", "alpha": 0.5, "linewidth": 0, "pad": 1.5})
     figure.colorbar(image, ax=list(axes[1]), shrink=0.85, extend="both",
                     label=r"$100\,|\hat f - f| / |f|$ (%), log scale")
     return figure
