@@ -31,11 +31,76 @@ from agent.flooding import MAX_ITEMS_PER_MESSAGE, Packet, item_dtype
 #: 3 the flooding edge fields (``items``, ``mark``, ``beyond``).
 VERSION = 3
 KINDS = ("fix", "cmd", "edge", "state", "truth", "control", "run", "snapshot")
-#: Reasons a message is rejected, for the counters.
-REASONS = (
-    "oversize", "msgpack", "version", "kind", "sender", "not_neighbour", "field", "dtype",
-    "shape", "nonfinite", "stale", "future", "key", "not_for_me", "life",
-)
+#: Reasons a message is rejected, in the order a payload is checked, with when (the
+#: table of docs/wire.md is made from this: :func:`rejection_table`).
+REJECTIONS: dict[str, str] = {
+    "key": "the key is not one of the keys above (or not one this process handles)",
+    "oversize": "the payload is larger than 4 MiB",
+    "msgpack": "not msgpack, or not a map (map keys must be strings)",
+    "version": f"`v` is not {VERSION} (the log names both versions)",
+    "kind": "`kind` is not the one the key implies",
+    "sender": "`from` is not the sender the key names (or a bool); a `cmd`/`state` from an "
+              "index `>= N`",
+    "not_neighbour": "an `edge` from an agent that is not an in-neighbour of the receiver",
+    "field": "a field missing or of the wrong type, an integer out of range, a bad `no_fix` or "
+             "`counters`, an unknown control command, `round >= p`, a `run` that is not a map "
+             "of maps",
+    "dtype": "an array of another dtype than the field's",
+    "shape": "an array of another shape, or data of another length",
+    "nonfinite": "NaN, infinity, or a value beyond the field's bound",
+    "not_for_me": "an `edge` or `fix` on a key addressed to another agent",
+    "stale": "a `fix` for a step at or before the agent's current one; a `cmd` for a step at "
+             "or before the last command taken from that agent",
+    "life": "an `edge` from an agent whose message names a life (process) that holds no "
+            "liveliness token: a dead process's message, or a forgery",
+    "future": "an `edge` for a step beyond the run, or more than 10 steps ahead of the "
+              "receiver; a `fix` beyond the last step; a `cmd` or `state` for a step the "
+              "world has not reached",
+}
+REASONS = tuple(REJECTIONS)
+#: The counters a process keeps and sends in its ``state`` messages (``counters``), with
+#: what each counts; ``<...>`` names a family (docs/wire.md is made from this:
+#: :func:`counter_list`, and a test checks that the code counts nothing else).
+COUNTERS: dict[str, str] = {
+    "sent": "messages put, every kind, every copy",
+    "received": "edge messages filed",
+    "dropped": "samples the inbox dropped because it was full",
+    "late": "edge messages after their round went on (lockstep); at the world, commands "
+            "that came after their step",
+    "missing": "in-neighbour round values that did not arrive",
+    "duplicate": "second copies of an edge message of one (step, round)",
+    "rejected": "payloads rejected, every reason",
+    "rejected_<reason>": "payloads rejected for one reason (the table below)",
+    "injected_<fault>": "faults injected on purpose: loss, duplicate, delay, reorder",
+    "bytes_sent_<kind>": "payload bytes put, by kind",
+    "bytes_received_<kind>": "payload bytes received, by kind",
+    "edge_messages_sent": "edge messages put, every copy",
+    "skipped_steps": "fixes an agent that fell behind stepped over",
+    "intervals_folded": "skipped steps whose measurement interval joined the next step's",
+    "rounds_cut": "consensus rounds not run (realtime: out of time; lockstep: left behind)",
+    "estimate_held": "steps an agent kept its previous estimate",
+    "fixes_dropped": "fixes dropped from a full queue of pending fixes",
+    "neighbour_restarted": "in-neighbours heard with a new life",
+    "snapshot_adopted": "snapshots a returning agent took from a neighbour",
+    "snapshot_missing": "snapshots asked for that no neighbour gave",
+    "steps_predicted": "ticks a realtime agent steered ahead of its fix",
+    "inexact_average_steps": "finite-time steps with a value missing (not exact)",
+    "unused_skipped_step": "messages of a step the agent sat out, not used",
+    "unused_before_rebase": "messages sent before a re-basing epoch, not used",
+    "rebased": "times the agent re-based its consensus state",
+    "world_late_ticks": "ticks the world was late on (the world's own counters)",
+}
+
+
+def rejection_table() -> str:
+    """docs/wire.md's table of rejection reasons, from :data:`REJECTIONS`."""
+    rows = [f"| `{reason}` | {when} |" for reason, when in REJECTIONS.items()]
+    return "\n".join(["| reason | when |", "| --- | --- |", *rows])
+
+
+def counter_list() -> str:
+    """docs/wire.md's list of counters, from :data:`COUNTERS`."""
+    return "\n".join(f"- `{name}`: {meaning}" for name, meaning in COUNTERS.items())
 #: Largest payload accepted (a fig3 edge message is about 85 kB).
 MAX_BYTES = 4 * 2**20
 _DTYPES = {"<f8": np.dtype("<f8"), "<c16": np.dtype("<c16")}

@@ -103,3 +103,23 @@ def test_sim_refuses_bad_input_in_one_line_without_being_told_where_to_write(
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines == ["flowswarm sim: error: preset fig2: formation.gain must be > 0, got -1.0"]
     assert not (tmp_path / "runs").exists()
+
+
+def test_the_wire_page_holds_the_codes_rejections_and_counters():
+    """docs/wire.md's rejection table and counter list are made from agent.codec, and the
+    code counts nothing the list does not name."""
+    from agent.codec import COUNTERS, counter_list, rejection_table
+
+    page = (REPO / "docs" / "wire.md").read_text()
+    assert rejection_table() in page, "regenerate docs/wire.md's table from codec.REJECTIONS"
+    assert counter_list() in page, "regenerate docs/wire.md's counters from codec.COUNTERS"
+    families = {name.split("<")[0] for name in COUNTERS if "<" in name}
+    counted = set()
+    for path in [*(REPO / "agent").glob("*.py"), *(REPO / "simworld").glob("*.py")]:
+        text = path.read_text()
+        counted |= set(re.findall(r"counters\[\"([a-z_]+)\"\]", text))
+        counted |= {f"{stem}_" for stem in re.findall(r"counters\[f\"([a-z_]+)_\{", text)}
+    assert counted, "the scan found the counters"
+    unnamed = {name for name in counted
+               if name not in COUNTERS and not any(name.startswith(f) for f in families)}
+    assert not unnamed, f"counted but not in codec.COUNTERS: {sorted(unnamed)}"
