@@ -33,7 +33,7 @@ from agent.keys import Keys, default_prefix
 from agent.peer import Peer
 from agent.snapshot import SnapshotServer
 from agent.spec import RunSpec, differences
-from agent.transport import Endpoints, open_session, publisher_options
+from agent.transport import Endpoints, open_session, publisher_options, undeclare_all
 
 log = logging.getLogger("flowswarm.agent")
 
@@ -137,12 +137,7 @@ class JoinedSession:
         return now - self.world_gone_since >= self.world_timeout
 
     def close(self) -> None:
-        for item in (self.token, self.claim, *self.subscribers):
-            try:
-                if item is not None:
-                    item.undeclare()
-            except Exception:  # closing must finish even if Zenoh is already gone
-                pass
+        undeclare_all([*self.subscribers, self.claim, self.token])
         self.session.close()
 
     def __enter__(self) -> JoinedSession:

@@ -19,17 +19,22 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
+import logging
 import os
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
 from agent.auth import Credentials, apply_credentials
 from agent.errors import ConfigError
+
+log = logging.getLogger("flowswarm.transport")
 
 
 @dataclass(frozen=True)
@@ -208,6 +213,23 @@ def spare_link_threads() -> str:
     unless the user's ``ZENOH_RUNTIME`` already says; read once, when the first session
     opens."""
     return os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+
+
+def undeclare_all(declared: Sequence[Any]) -> None:
+    """Undeclare Zenoh entities (subscribers, publishers, queryables, tokens), newest first.
+
+    One owner closes in order, before its session closes. An entity that Zenoh has
+    already dropped (its session gone, e.g. after a signal) raises ``zenoh.ZError``:
+    that is logged, and the rest are still undeclared; anything else is a bug and
+    propagates.
+    """
+    for item in reversed(list(declared)):
+        if item is None:
+            continue
+        try:
+            item.undeclare()
+        except zenoh.ZError as error:
+            log.debug("undeclaring a %s: %s", type(item).__name__, error)
 
 
 def open_session(endpoints: Endpoints):

@@ -44,6 +44,7 @@ from agent.transport import (
     listening_on,
     open_session,
     publisher_options,
+    undeclare_all,
 )
 from simworld.acknowledged import Acknowledged
 from simworld.progress import ProgressLine
@@ -104,11 +105,8 @@ class WorldPeer:
                              "control")
 
     def close(self) -> None:
-        for item in self.declared:
-            try:
-                item.undeclare()
-            except Exception:  # closing must finish even if Zenoh is already gone
-                pass
+        """Undeclare everything this peer declared (its session closes after it)."""
+        undeclare_all([*self.declared, *self.fixes, self.truth, self.control])
 
 
 def wait_for_agents(peer: WorldPeer, spec: RunSpec, interrupted: threading.Event) -> None:
