@@ -36,7 +36,7 @@ agent process and the engine round identically.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -206,9 +206,19 @@ class ConsensusMethod(Protocol):
     #: mass a gone agent held or was given must go with it); otherwise only an agent that
     #: was away itself does (PI's network mean recovers by itself)
     rebase_all: bool
+    #: why another method asked for runs this one instead (``None``: the one asked for)
+    fallback: str | None
+    #: whether agent processes can run it (the centralized baseline runs in the engine only)
+    in_processes: bool
+    #: whether it reads every agent's input at one centre, so the engine runs it over its
+    #: central exchange (:class:`agent.exchange.CentralExchange`)
+    central: bool
 
     def initial(self, count: int, slots: int, channels: int,
                 agents: np.ndarray | None = None) -> Any: ...
+    def restarted(self, state: Any) -> Any:
+        """The state of a process that restarted mid-run (before its first round)."""
+        ...
     def begin(self, state: Any, target: np.ndarray, fresh: np.ndarray) -> Any: ...
     def send(self, state: Any, rnd: int, out_degree: np.ndarray) -> tuple[Any, dict]: ...
     def stand_in(self, state: Any, rnd: int) -> dict[str, np.ndarray]: ...
@@ -248,6 +258,12 @@ class PIConsensus:
     linear: bool = True
     drain_rounds: int = 0
     rebase_all: bool = False
+    fallback: str | None = None
+    in_processes: bool = True
+    central: bool = False
+
+    def restarted(self, state: Any) -> Any:
+        return state  # nothing of a restart changes this method's state
 
     @property
     def fields(self) -> dict[str, bool]:
@@ -335,6 +351,12 @@ class RatioConsensus:
     linear: bool = True
     drain_rounds: int = 0
     rebase_all: bool = True
+    in_processes: bool = True
+    central: bool = False
+
+    def restarted(self, state: RatioState) -> RatioState:
+        """A restarted process: its neighbours' sums so far are a baseline to it."""
+        return replace(state, new_life=np.ones(len(state.new_life), dtype=bool))
 
     @property
     def fields(self) -> dict[str, bool]:
@@ -428,6 +450,12 @@ class FiniteTimeConsensus:
     linear: bool = True
     drain_rounds: int = 0
     rebase_all: bool = False
+    fallback: str | None = None
+    in_processes: bool = True
+    central: bool = False
+
+    def restarted(self, state: Any) -> Any:
+        return state  # nothing of a restart changes this method's state
 
     @property
     def rounds(self) -> int:
@@ -485,6 +513,12 @@ class CentralizedConsensus:
     linear: bool = True
     drain_rounds: int = 0
     rebase_all: bool = False
+    fallback: str | None = None
+    in_processes: bool = False
+    central: bool = True
+
+    def restarted(self, state: Any) -> Any:
+        return state  # nothing of a restart changes this method's state
 
     @property
     def fields(self) -> dict[str, bool]:

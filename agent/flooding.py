@@ -284,6 +284,12 @@ class FloodingConsensus:
     shares_measurements: bool = True
     linear: bool = False
     rebase_all: bool = False
+    fallback: str | None = None
+    in_processes: bool = True
+    central: bool = False
+
+    def restarted(self, state: FloodingState) -> FloodingState:
+        return state  # a restarted agent rebuilds what it held from its neighbours' replay
 
     @cached_property
     def drain_rounds(self) -> int:

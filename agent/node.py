@@ -365,12 +365,11 @@ class AgentLoop:
         if fix.restarted:
             log.info("agent %d joins the run at step %d as a restarted process",
                      self.agent_id, fix.step)
-            consensus = self.state.consensus
-            # ratio: the neighbours' sums so far are a base, unless the whole swarm
+            # (ratio: the neighbours' sums so far are a base), unless the whole swarm
             # re-bases at this very step (then everyone starts from nothing alike)
-            if hasattr(consensus, "new_life") and fix.epoch != fix.step:
-                self.state = replace(self.state, consensus=replace(
-                    consensus, new_life=np.ones(1, dtype=bool)))
+            if fix.epoch != fix.step:
+                self.state = replace(self.state, consensus=self.spec.method.restarted(
+                    self.state.consensus))
         elif fix.step > 0:
             log.info("agent %d joins the run at step %d (it missed the first fixes)",
                      self.agent_id, fix.step)
@@ -409,7 +408,7 @@ def run_agent(spec: RunSpec, agent_id: int, endpoints: Endpoints) -> int:
     """Run agent ``agent_id`` until the world says stop; returns an exit status."""
     if not 0 <= agent_id < spec.agents:
         raise ConfigError(f"--id must be in [0, {spec.agents - 1}], got {agent_id}")
-    if spec.method.name == "centralized":
+    if not spec.method.in_processes:
         raise ConfigError("consensus.method = centralized is a baseline of the in-process "
                           "engine (flowswarm sim); agent processes run pi, ratio, finite_time or "
                           "flooding")

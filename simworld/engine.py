@@ -92,7 +92,7 @@ def run(spec: RunSpec, progress: Progress | None = None,
     flow = build_flow(spec)
     truth = Truth(spec, flow)
     n, steps, every = spec.agents, spec.steps, int(spec.output.metrics_every)
-    kind = CentralExchange if spec.method.name == "centralized" else InMemoryExchange
+    kind = CentralExchange if spec.method.central else InMemoryExchange
     wire = EdgeWire(Shapes.of(spec))
     exchange = kind(spec.graph, spec.faults, spec.rounds, spec.dt, wire,
                     spec.method.drain_rounds)

@@ -89,7 +89,7 @@ def run_demo(spec: RunSpec, out: Path, listen: str | None = None, progress: bool
     ``log_options`` (``--log-level``, ``--log-format``) go to every process.
     """
     build_flow(spec)  # refuse a flow the vehicles cannot fly in before anything starts
-    if spec.method.name == "centralized":
+    if not spec.method.in_processes:
         raise ValueError("consensus.method = centralized is a baseline of flowswarm sim; "
                          "the processes run pi, ratio, finite_time or flooding")
     if spec.runtime.run_id == "run":

@@ -233,10 +233,10 @@ def build_summary(spec: RunSpec, recorder: Recorder, elapsed: float, **extra) ->
         "final": final,
         "ratios": _ratios(final),
         # what ran: a method that fell back says so in its name too
-        "consensus": spec.consensus.method if method.name == spec.consensus.method else
+        "consensus": spec.consensus.method if method.fallback is None else
         f"{method.name} ({spec.consensus.method} fell back)",
         "consensus_rounds": method.rounds,
-        "consensus_fallback": getattr(method, "fallback", None),
+        "consensus_fallback": method.fallback,
         "messages_per_step": method.messages_per_step(spec.graph),
         "focus_agent": spec.focus_agent,
         "flow_error_maps": recorder.near_formation_error(mean_centre, 2.0 / abs(spec.omega0)),

@@ -325,7 +325,7 @@ def run_world(spec: RunSpec, endpoints: Endpoints, out: Path, progress: bool = T
     interrupted = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: interrupted.set())
-    if getattr(spec.method, "fallback", None):
+    if spec.method.fallback:
         log.warning("%s", spec.method.fallback)
     if spec.faults.crashes:
         log.warning("faults.crashes are carried out by the launcher (flowswarm demo); a world "

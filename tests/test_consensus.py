@@ -458,3 +458,29 @@ def test_a_restarted_agent_takes_all_of_a_restarted_neighbours_sums() -> None:
     assert received.restarted.all() and received.first.all()
     np.testing.assert_array_equal(state.y, 1.0 + 3.0)
     np.testing.assert_array_equal(state.z, 0.25 + 0.5)
+
+
+@pytest.mark.parametrize("name", ["pi", "ratio", "finite_time", "flooding", "centralized"])
+def test_every_method_states_its_capabilities(name: str) -> None:
+    """What the drivers ask of a method is on the method: no caller looks for attributes
+    or compares names (the issue "A house that is easy to extend")."""
+    method = load_spec("fig2", [f"consensus.method={name}"]).method
+    for attribute, kind in (("cumulative", bool), ("needs_every_round", bool),
+                            ("shares_measurements", bool), ("linear", bool),
+                            ("rebase_all", bool), ("in_processes", bool), ("central", bool),
+                            ("drain_rounds", int)):
+        assert isinstance(getattr(method, attribute), kind), attribute
+    assert method.fallback is None
+    assert method.in_processes == (name != "centralized") and method.central == (
+        name == "centralized")
+    state = method.initial(2, 4, 75, agents=np.arange(2))
+    restarted = method.restarted(state)
+    if name == "ratio":  # the neighbours' sums so far are a baseline to a restarted process
+        assert restarted.new_life.all() and not state.new_life.any()
+    else:
+        assert restarted is state
+
+
+def test_a_method_that_fell_back_says_why() -> None:
+    method = load_spec("fig2", ["consensus.method=finite_time", "faults.loss=0.1"]).method
+    assert method.name == "ratio" and "finite_time" in method.fallback

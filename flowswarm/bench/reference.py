@@ -51,7 +51,7 @@ def run_reference(spec: RunSpec, steps: int | None = None) -> dict:
         ``steps`` timed (``steps + 1`` steps ran, step 0 included).
     """
     method = spec.method
-    if method.name == "centralized":
+    if method.central:
         raise ConfigError("the straightforward implementation runs pi, ratio or finite_time")
     if spec.faults.active:
         raise ConfigError("the straightforward implementation runs fault-free runs only")
