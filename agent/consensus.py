@@ -30,7 +30,7 @@ Methods (``docs/method.md``, section 7):
   centre that hears everyone.
 
 The neighbour terms are written as ``sum_j (z_k - z_j) = deg_k z_k - sum_j z_j``
-with the sum added strictly in slot order (:func:`sum_in_slot_order`), so an
+with the sum added strictly in slot order (:func:`agent.slot_order.sum_in_slot_order`), so an
 agent process and the engine round identically.
 """
 
@@ -44,6 +44,7 @@ import numpy as np
 from agent.errors import ConfigError
 from agent.evolve import evolve
 from agent.flooding import build_flooding
+from agent.slot_order import sum_in_slot_order
 from topologies.finite_time import apply_round, finite_time_schedule, outgoing
 from topologies.graph import Digraph
 from topologies.stability import check_stability, round_matrix
@@ -85,20 +86,6 @@ class PIGains:
             raise ConfigError(f"consensus gains must be >= 0, got k_p={self.k_p}, k_i={self.k_i}")
         if self.xi <= 0 or self.h <= 0:
             raise ConfigError(f"consensus xi and h must be > 0, got xi={self.xi}, h={self.h}")
-
-
-def sum_in_slot_order(values: np.ndarray) -> np.ndarray:
-    """Sum over the in-neighbour axis ``-2`` of ``(..., D, c)``, strictly in slot order.
-
-    ``((v_0 + v_1) + v_2) + ...``: the order an agent adds messages as they
-    are stored, whatever the batch shape. Zero slots give zeros.
-    """
-    if values.shape[-2] == 0:
-        return np.zeros(values.shape[:-2] + values.shape[-1:])
-    total = values[..., 0, :].copy()
-    for slot in range(1, values.shape[-2]):
-        total += values[..., slot, :]
-    return total
 
 
 def pi_round(

@@ -26,8 +26,8 @@ from typing import Protocol
 
 import numpy as np
 
-from agent.consensus import sum_in_slot_order
 from agent.faults import EDGE, FaultPlan, LinkSet
+from agent.slot_order import sum_in_slot_order
 from agent.wire import EdgeWire
 from topologies.graph import Digraph
 

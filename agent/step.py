@@ -32,13 +32,14 @@ from typing import Any
 import numpy as np
 
 from agent import information, steering
-from agent.consensus import ConsensusMethod, sum_in_slot_order
+from agent.consensus import ConsensusMethod
 from agent.errors import ShapeError
 from agent.evolve import evolve
 from agent.exchange import Exchange, Outgoing
 from agent.flooding import DIRECT, EMPTY
 from agent.measurement import flow_measurement, heading_integral_factor, measurement_variance
 from agent.prediction import predict_motion
+from agent.slot_order import sum_in_slot_order
 from agent.spec import RunSpec
 
 

@@ -31,11 +31,11 @@ from collections.abc import Callable
 import numpy as np
 
 from agent.codec import FLOOD, EdgeMessage
-from agent.consensus import sum_in_slot_order
 from agent.exchange import CENTRE, NeighbourMemory, Outgoing, Received, stamp_of
 from agent.faults import EDGE, LinkSet
 from agent.flooding import merge_packets
 from agent.peer import Peer
+from agent.slot_order import sum_in_slot_order
 from agent.spec import RunSpec
 
 log = logging.getLogger("flowswarm.agent")

@@ -24,13 +24,13 @@ from collections.abc import Callable
 import numpy as np
 
 from agent.codec import MEASURED_BITS, Shapes
-from agent.consensus import sum_in_slot_order
 from agent.errors import ConfigError
 from agent.evolve import evolve
 from agent.exchange import CentralExchange, InMemoryExchange
 from agent.faults import COMMAND, FIX, LinkSet
 from agent.incidents import Incidents, injected_incidents
 from agent.information import CentralizedFilter
+from agent.slot_order import sum_in_slot_order
 from agent.spec import RunSpec
 from agent.step import (
     AgentState,

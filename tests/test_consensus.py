@@ -20,7 +20,6 @@ from agent.consensus import (
     StepOperator,
     pi_round,
     spectral_radius,
-    sum_in_slot_order,
 )
 from agent.errors import ConfigError, UnstableConsensusError
 from agent.exchange import (
@@ -30,6 +29,7 @@ from agent.exchange import (
     Outgoing,
     stamp_of,
 )
+from agent.slot_order import sum_in_slot_order
 from agent.spec import load_spec
 from topologies.graph import Digraph, from_edges, random_balanced, ring
 from topologies.stability import check_stability, largest_stable_substep, round_matrix

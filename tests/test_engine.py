@@ -7,9 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.consensus import sum_in_slot_order
 from agent.errors import ConfigError, FlowTooStrongError, UnstableConsensusError
 from agent.exchange import Received
+from agent.slot_order import sum_in_slot_order
 from agent.spec import load_spec
 from agent.step import Fix, begin_step, finish_step, initial_state
 from simworld import metrics

@@ -21,9 +21,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from agent.consensus import sum_in_slot_order
 from agent.errors import ConfigError
 from agent.exchange import Received
+from agent.slot_order import sum_in_slot_order
 from agent.spec import RunSpec
 from agent.step import Fix, begin_step, finish_step, initial_state
 from simworld.truth import Truth, build_flow
