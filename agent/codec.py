@@ -135,7 +135,7 @@ class Shapes:
         """The shapes of a :class:`agent.spec.RunSpec`."""
         return cls(spec.channels, spec.basis.size, spec.agents, spec.layout.channels,
                    tuple(spec.method.fields.items()),
-                   spec.values["formation"]["law"] == "consensus")
+                   spec.law.carries_centre)
 
 
 # -- packing ----------------------------------------------------------------------

@@ -636,7 +636,7 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
         return CentralizedConsensus(spec.agents)
     if name == "flooding":
         return build_flooding(spec.graph, rounds, spec.basis, spec.sigma, spec.flow_sigma,
-                              spec.dt, spec.steps, spec.formation.law == "consensus",
+                              spec.dt, spec.steps, spec.law.carries_centre,
                               spec.estimator.measurement == "direct", _resend_steps(spec))
     rounds = 10 if rounds is None else rounds
     if name == "ratio":

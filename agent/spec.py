@@ -38,6 +38,8 @@ from agent.basis import CosineBasis
 from agent.consensus import build_method
 from agent.errors import ConfigError
 from agent.faults import plan_from_section
+from agent.formation import LAWS as FORMATION_LAWS
+from agent.formation import FormationLaw, build_law
 from agent.information import ChannelLayout
 from topologies.graph import build as build_graph
 
@@ -107,7 +109,7 @@ TEXT = (str,)
 SCENARIOS = ("fig2", "fig3", "fig2-turn", "fig2-drift", "custom")
 CONSENSUS_METHODS = ("pi", "ratio", "finite_time", "flooding", "centralized")
 MEASUREMENTS = ("exact", "paper", "direct")
-LAWS = ("laplacian", "all_to_all", "consensus")
+LAWS = tuple(FORMATION_LAWS)
 STARTS = ("gaussian", "disc")
 
 #: Every section and key of a run file, in the order ``run.toml`` is written.
@@ -537,8 +539,13 @@ class RunSpec:
     @cached_property
     def channels(self) -> int:
         """Length of a consensus vector: the filter's ``d``, plus the centre (consensus law)."""
-        extra = 2 if self.values["formation"]["law"] == "consensus" else 0
+        extra = 2 if self.law.carries_centre else 0
         return self.layout.channels + extra
+
+    @cached_property
+    def law(self) -> FormationLaw:
+        """The formation law (:mod:`agent.formation`)."""
+        return build_law(self.values["formation"]["law"])
 
     @cached_property
     def graph(self):
@@ -639,18 +646,7 @@ class RunSpec:
             )
 
     def _check_graph_and_law(self) -> None:
-        graph, law = self.graph, self.values["formation"]["law"]
-        if law == "all_to_all" and any(len(n) != graph.n - 1 for n in graph.in_neighbours):
-            raise ConfigError(
-                "formation.law = all_to_all needs every centre at every agent: use "
-                "topology.kind = complete, or law = laplacian / consensus"
-            )
-        if law == "laplacian" and not graph.is_symmetric():
-            raise ConfigError(
-                f"formation.law = laplacian needs a symmetric graph (its Lyapunov argument "
-                f"does), and {graph.name} is directed: use law = consensus, or a symmetric "
-                "topology such as ring offsets [-2, -1, 1, 2]"
-            )
+        self.law.check(self.graph)
 
     def _check_kernel(self, where: str) -> None:
         faults = self.faults

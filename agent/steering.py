@@ -31,10 +31,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.errors import ConfigError
-
-LAWS = ("laplacian", "all_to_all", "consensus")
-
 
 def inner(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``<a, b> = Re(conj(a) b)``: the real inner product of complex numbers as vectors."""
@@ -93,14 +89,3 @@ def turn_rate(
     return numerator / (speed - inner(course_unit, flow))
 
 
-def laplacian_offset(
-    centre: np.ndarray, neighbour_centre_sum: np.ndarray, in_degree: np.ndarray
-) -> np.ndarray:
-    """``(L c)_k = deg_k c_k - sum_{j in N_k} c_j``."""
-    return np.asarray(in_degree, dtype=float) * centre - neighbour_centre_sum
-
-
-def check_law(law: str) -> str:
-    if law not in LAWS:
-        raise ConfigError(f"unknown formation law {law!r}; expected one of {LAWS}")
-    return law

@@ -302,7 +302,7 @@ def begin_step(
     members = state.members
     if not method.shares_measurements:
         def with_centre(target: np.ndarray) -> np.ndarray:
-            if spec.formation.law != "consensus":
+            if not spec.law.carries_centre:
                 return target
             return np.concatenate([target, centre.real[:, None], centre.imag[:, None]], axis=1)
 
@@ -534,15 +534,10 @@ def _law(spec: RunSpec, heading: np.ndarray, centre: np.ndarray,
     flow, flow_x, flow_y = flows
     speed, course_unit = steering.course(heading, flow)
     degree = np.asarray(in_degree, dtype=float)
-    law = spec.formation.law
-    if law == "laplacian":
-        offset = steering.laplacian_offset(centre, neighbour_centre_sum, degree)
-    elif law == "all_to_all":
-        # on the complete graph (L c)_k = N (c_k - mean c)
-        offset = steering.laplacian_offset(centre, neighbour_centre_sum, degree) / (
-            degree + 1.0)
-    else:
-        offset = centre - (average[:, -2] + 1j * average[:, -1])
+    law = spec.law
+    # the consensus law's mean centre rides as the consensus vector's last two channels
+    mean_centre = average[:, -2] + 1j * average[:, -1] if law.carries_centre else None
+    offset = law.offset(centre, neighbour_centre_sum, degree, mean_centre)
     nu = steering.course_rate(speed, course_unit, offset, spec.omega0,
                               float(spec.formation.gain))
     return steering.turn_rate(speed, course_unit, nu, flow, flow_x, flow_y)

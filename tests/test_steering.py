@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from agent import formation, steering
 from agent import spec as spec_module
-from agent import steering
 from agent.basis import CosineBasis
 from agent.errors import ConfigError
 from agent.measurement import heading_integral_factor
@@ -87,7 +87,7 @@ def test_laplacian_offset_matches_laplacian_matrix() -> None:
     rng = np.random.default_rng(3)
     c = rng.standard_normal(12) + 1j * rng.standard_normal(12)
     sums = np.array([c[list(n)].sum() for n in graph.in_neighbours])
-    got = steering.laplacian_offset(c, sums, graph.in_degree)
+    got = formation.laplacian_offset(c, sums, graph.in_degree)
     np.testing.assert_allclose(got, graph.laplacian() @ c, rtol=1e-13, atol=1e-14)
 
 
@@ -141,11 +141,12 @@ def test_clip_flow() -> None:
         np.testing.assert_array_equal(got[[0, 1, 3]], original[[0, 1, 3]])
 
 
-def test_check_law() -> None:
-    for law in ("laplacian", "all_to_all", "consensus"):
-        assert steering.check_law(law) == law
-    with pytest.raises(ConfigError):
-        steering.check_law("ring")
+def test_build_law() -> None:
+    for name in ("laplacian", "all_to_all", "consensus"):
+        assert formation.build_law(name).name == name
+    with pytest.raises(ConfigError, match="unknown formation law 'ring'"):
+        formation.build_law("ring")
+    assert [law.carries_centre for law in formation.LAWS.values()] == [False, False, True]
 
 
 # ------------------------------------------------------------------ formation
@@ -157,7 +158,7 @@ def formation_step(r, theta, flow, graph, omega0, gain):
     speed, unit = steering.course(theta, f)
     centre = steering.circle_centre(r, unit, omega0)
     sums = np.array([centre[list(n)].sum() for n in graph.in_neighbours])
-    offset = steering.laplacian_offset(centre, sums, graph.in_degree)
+    offset = formation.laplacian_offset(centre, sums, graph.in_degree)
     nu = steering.course_rate(speed, unit, offset, omega0, gain)
     u = steering.turn_rate(speed, unit, nu, f, fx, fy)
     lyapunov = 0.5 * np.sum(steering.inner(centre, offset))
@@ -198,8 +199,8 @@ def test_formation_converges_in_known_flow() -> None:
 
 
 def test_the_run_description_knows_the_same_laws() -> None:
-    assert spec_module.LAWS == steering.LAWS
-    for law in steering.LAWS:
+    assert spec_module.LAWS == tuple(formation.LAWS)
+    for law in formation.LAWS:
         topology = ["topology.kind=complete"] if law == "all_to_all" else []
         assert load_spec("fig2", [f"formation.law={law}", *topology]).formation.law == law
     with pytest.raises(ConfigError, match=r"formation\.law must be one of"):
@@ -211,7 +212,7 @@ def _law_at(r, theta, flow, sums, graph, omega0, gain):
     fx, fy = flow.jacobian(r)
     speed, unit = steering.course(theta, f)
     centre = steering.circle_centre(r, unit, omega0)
-    offset = steering.laplacian_offset(centre, sums, graph.in_degree)
+    offset = formation.laplacian_offset(centre, sums, graph.in_degree)
     nu = steering.course_rate(speed, unit, offset, omega0, gain)
     return steering.turn_rate(speed, unit, nu, f, fx, fy)
 

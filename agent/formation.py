@@ -1,0 +1,109 @@
+"""Formation laws: which centre offset ``P c`` each agent steers on (docs/method.md, section 3).
+
+The steering law (:mod:`agent.steering`) turns an offset into a turn rate,
+``nu = omega0 (s + K <P c, e^{i gamma}>)``; a formation law says what ``P c`` is and
+what it needs of the graph. Each is an object with the same small interface, as
+the consensus methods are (:mod:`agent.consensus`); :data:`LAWS` registers them by
+their ``formation.law`` name.
+
+- ``laplacian``: ``(L c)_k = deg_k c_k - sum_{j in N_k} c_j`` over the in-neighbours'
+  centres; its Lyapunov argument needs a symmetric graph.
+- ``all_to_all``: ``c_k - mean(c)``, the note's law, from every centre (the
+  complete graph: ``(L c)_k / N``).
+- ``consensus``: ``c_k - cbar_k``, with ``cbar_k`` this agent's consensus estimate
+  of the mean centre, which rides in the consensus as two more channels (any
+  strongly connected graph).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, Protocol
+
+import numpy as np
+
+from agent.errors import ConfigError
+from topologies.graph import Digraph
+
+__all__ = ["LAWS", "FormationLaw", "build_law"]
+
+
+class FormationLaw(Protocol):
+    """What the step driver needs of a formation law."""
+
+    #: the name in ``formation.law``
+    name: str
+    #: whether the mean centre rides in the consensus (two more channels, ``x, y``)
+    carries_centre: bool
+
+    def offset(self, centre: np.ndarray, neighbour_centre_sum: np.ndarray,
+               in_degree: np.ndarray, mean_centre: np.ndarray) -> np.ndarray:
+        """``P c`` of every agent (A,), complex."""
+        ...
+
+    def check(self, graph: Digraph) -> None:
+        """Refuse a graph the law cannot steer on (``ConfigError`` naming what to use)."""
+        ...
+
+
+def laplacian_offset(centre: np.ndarray, neighbour_centre_sum: np.ndarray,
+                     in_degree: np.ndarray) -> np.ndarray:
+    """``(L c)_k = deg_k c_k - sum_{j in N_k} c_j``."""
+    return np.asarray(in_degree, dtype=float) * centre - neighbour_centre_sum
+
+
+@dataclass(frozen=True)
+class LaplacianLaw:
+    name: ClassVar[str] = "laplacian"
+    carries_centre: ClassVar[bool] = False
+
+    def offset(self, centre, neighbour_centre_sum, in_degree, mean_centre):
+        return laplacian_offset(centre, neighbour_centre_sum, in_degree)
+
+    def check(self, graph: Digraph) -> None:
+        if not graph.is_symmetric():
+            raise ConfigError(
+                f"formation.law = laplacian needs a symmetric graph (its Lyapunov argument "
+                f"does), and {graph.name} is directed: use law = consensus, or a symmetric "
+                "topology such as ring offsets [-2, -1, 1, 2]")
+
+
+@dataclass(frozen=True)
+class AllToAllLaw:
+    name: ClassVar[str] = "all_to_all"
+    carries_centre: ClassVar[bool] = False
+
+    def offset(self, centre, neighbour_centre_sum, in_degree, mean_centre):
+        # on the complete graph (L c)_k = N (c_k - mean c)
+        degree = np.asarray(in_degree, dtype=float)
+        return laplacian_offset(centre, neighbour_centre_sum, degree) / (degree + 1.0)
+
+    def check(self, graph: Digraph) -> None:
+        if any(len(n) != graph.n - 1 for n in graph.in_neighbours):
+            raise ConfigError(
+                "formation.law = all_to_all needs every centre at every agent: use "
+                "topology.kind = complete, or law = laplacian / consensus")
+
+
+@dataclass(frozen=True)
+class ConsensusLaw:
+    name: ClassVar[str] = "consensus"
+    carries_centre: ClassVar[bool] = True
+
+    def offset(self, centre, neighbour_centre_sum, in_degree, mean_centre):
+        return centre - mean_centre
+
+    def check(self, graph: Digraph) -> None:
+        return None  # any strongly connected graph (the graph builder checks that)
+
+
+#: every formation law by its ``formation.law`` name
+LAWS: dict[str, FormationLaw] = {law.name: law
+                                 for law in (LaplacianLaw(), AllToAllLaw(), ConsensusLaw())}
+
+
+def build_law(name: str) -> FormationLaw:
+    """The law named ``name``, or ``ConfigError`` naming the laws there are."""
+    if name not in LAWS:
+        raise ConfigError(f"unknown formation law {name!r}; expected one of {tuple(LAWS)}")
+    return LAWS[name]
