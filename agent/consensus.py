@@ -36,6 +36,7 @@ agent process and the engine round identically.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -43,6 +44,7 @@ import numpy as np
 
 from agent.errors import ConfigError
 from agent.evolve import evolve
+from agent.faults import FaultPlan
 from agent.flooding import build_flooding
 from agent.slot_order import sum_in_slot_order
 from topologies.finite_time import apply_round, finite_time_schedule, outgoing
@@ -50,9 +52,8 @@ from topologies.graph import Digraph
 from topologies.stability import check_stability, round_matrix
 from topologies.stability import spectral_radius as pi_spectral_radius
 
-if TYPE_CHECKING:  # annotations only: both modules import this one
+if TYPE_CHECKING:  # annotations only: the exchange module imports this one
     from agent.exchange import Received
-    from agent.spec import RunSpec
 
 
 # -- the note's PI consensus: pure functions ------------------------------------------
@@ -598,8 +599,35 @@ class StepOperator:
         return evolve(state, x=self.phi @ state.x)
 
 
-def build_method(spec: RunSpec) -> ConsensusMethod:
-    """The consensus method of a run, checked for its graph.
+@dataclass(frozen=True)
+class FloodingInputs:
+    """What the flooding method needs of a run besides its graph (:func:`build_method`):
+    every agent forms each item's information itself, from the basis and the noise."""
+
+    basis: Any
+    sigma: np.ndarray
+    flow_sigma: np.ndarray
+    steps: int
+    with_centre: bool
+    direct: bool
+    resend_steps: int = 0
+
+
+def build_method(section: Mapping[str, Any], graph: Digraph, dt: float, faults: FaultPlan,
+                 flooding: FloodingInputs | None = None) -> ConsensusMethod:
+    """The consensus method of a run's ``[consensus]`` section, checked for its graph.
+
+    Parameters
+    ----------
+    section : mapping
+        ``method``, ``rounds``, ``k_p``, ``k_i``, ``xi`` (``[consensus]``).
+    graph : Digraph
+    dt : float
+        The step (s); PI takes ``h = dt / p`` per round.
+    faults : FaultPlan
+        A plan that loses consensus messages makes finite_time fall back.
+    flooding : FloodingInputs, optional
+        Needed with ``method = "flooding"``.
 
     Raises
     ------
@@ -612,8 +640,7 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
     TopologyError
         A graph the finite-time schedule cannot handle.
     """
-    section = spec.consensus
-    name, rounds = section.method, section.rounds
+    name, rounds = section["method"], section.get("rounds")
     if name == "finite_time":
         if rounds is not None:
             raise ConfigError(
@@ -621,7 +648,6 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
                 "rounds per step are the distinct nonzero Laplacian eigenvalues of the "
                 "graph, which every agent computes; remove consensus.rounds"
             )
-        faults = spec.faults
         if faults.loses_consensus_messages:
             # exact only when every message arrives: one lost value spoils that step's
             # average (measured on fig2, 10-50 % loss: gap 0.02-0.05 against 0.01-0.02 for
@@ -631,38 +657,38 @@ def build_method(spec: RunSpec) -> ConsensusMethod:
                 "finite_time falls back to ratio consensus (10 rounds per step): the fault "
                 "plan loses consensus messages (or fixes), and a finite-time average is exact "
                 "only when every message arrives"))
-        return FiniteTimeConsensus(finite_time_schedule(spec.graph))
+        return FiniteTimeConsensus(finite_time_schedule(graph))
     if name == "centralized":
-        return CentralizedConsensus(spec.agents)
+        return CentralizedConsensus(graph.n)
     if name == "flooding":
-        return build_flooding(spec.graph, rounds, spec.basis, spec.sigma, spec.flow_sigma,
-                              spec.dt, spec.steps, spec.law.carries_centre,
-                              spec.estimator.measurement == "direct", _resend_steps(spec))
+        if flooding is None:
+            raise ConfigError("consensus.method = flooding needs the run's sensors and length")
+        return build_flooding(graph, rounds, flooding.basis, flooding.sigma,
+                              flooding.flow_sigma, dt, flooding.steps, flooding.with_centre,
+                              flooding.direct, flooding.resend_steps)
     rounds = 10 if rounds is None else rounds
     if name == "ratio":
         # column-stochastic: converges on every strongly connected digraph, any rounds
         return RatioConsensus(rounds)
-    gains = PIGains(k_p=float(section.k_p), k_i=float(section.k_i), xi=float(section.xi),
-                    h=spec.dt / rounds)
-    check_stability(spec.graph, gains.k_p, gains.k_i, gains.xi, gains.h, dt=spec.dt)
+    gains = PIGains(k_p=float(section["k_p"]), k_i=float(section["k_i"]),
+                    xi=float(section["xi"]), h=dt / rounds)
+    check_stability(graph, gains.k_p, gains.k_i, gains.xi, gains.h, dt=dt)
     return PIConsensus(gains, rounds)
 
 
-def _resend_steps(spec: RunSpec) -> int:
+def resend_steps(clock: str, faults: FaultPlan, tick: float) -> int:
     """Realtime flooding: steps an account takes to come back (two ticks, plus the injected
     delay and jitter), so an item in flight is not sent again meanwhile; lockstep: none."""
-    if spec.runtime.clock == "lockstep":
+    if clock == "lockstep":
         return 0
-    faults = spec.faults
     delay = max([link.delay + link.jitter
                  for link in (faults.edges, *faults.per_edge.values())] + [0.0])
-    return 2 + int(np.ceil(delay / spec.tick))
+    return 2 + int(np.ceil(delay / tick))
 
 
-def spectral_radius(spec: RunSpec) -> float | None:
+def spectral_radius(method: ConsensusMethod, graph: Digraph) -> float | None:
     """The PI iteration's spectral radius (neutral mode left out), ``None`` for other methods."""
-    method = spec.method
     if not isinstance(method, PIConsensus):
         return None
     gains = method.gains
-    return float(pi_spectral_radius(spec.graph, gains.k_p, gains.k_i, gains.xi, gains.h))
+    return float(pi_spectral_radius(graph, gains.k_p, gains.k_i, gains.xi, gains.h))

@@ -35,7 +35,7 @@ import numpy as np
 
 from agent.auth import credentials_from_section
 from agent.basis import CosineBasis
-from agent.consensus import build_method
+from agent.consensus import FloodingInputs, build_method, resend_steps
 from agent.errors import ConfigError
 from agent.faults import plan_from_section
 from agent.formation import LAWS as FORMATION_LAWS
@@ -555,7 +555,14 @@ class RunSpec:
     @cached_property
     def method(self):
         """The consensus method (:mod:`agent.consensus`), built and checked for this graph."""
-        return build_method(self)
+        section = self.values["consensus"]
+        flooding = None
+        if section["method"] == "flooding":
+            flooding = FloodingInputs(
+                self.basis, self.sigma, self.flow_sigma, self.steps, self.law.carries_centre,
+                self.estimator.measurement == "direct",
+                resend_steps(self.runtime.clock, self.faults, self.tick))
+        return build_method(section, self.graph, self.dt, self.faults, flooding)
 
     @property
     def kernel(self) -> str:

@@ -241,7 +241,7 @@ def build_summary(spec: RunSpec, recorder: Recorder, elapsed: float, **extra) ->
         "focus_agent": spec.focus_agent,
         "flow_error_maps": recorder.near_formation_error(mean_centre, 2.0 / abs(spec.omega0)),
         "topology": spec.graph.name,
-        "consensus_spectral_radius": spectral_radius(spec),
+        "consensus_spectral_radius": spectral_radius(spec.method, spec.graph),
         "solve_failures": 0,
         "information_projected": 0,
         "wall_time_s": elapsed,

@@ -279,12 +279,12 @@ def test_build_method_per_name() -> None:
     assert pi.gains.h == pytest.approx(0.01) == spec.substep
     assert not pi.cumulative and not pi.needs_every_round
     assert pi.fields == {"tau": True, "eta": True}
-    assert spectral_radius(spec) == pytest.approx(
+    assert spectral_radius(spec.method, spec.graph) == pytest.approx(
         check_stability(spec.graph, 5.0, 5.0, 1.0, 0.01))
     spec, ratio, _ = method_of("consensus.method=ratio", "consensus.rounds=4")
     assert isinstance(ratio, RatioConsensus) and ratio.rounds == 4 and ratio.cumulative
     assert ratio.fields == {"sigma": True, "omega": False}
-    assert spectral_radius(spec) is None
+    assert spectral_radius(spec.method, spec.graph) is None
     spec, finite, _ = method_of("consensus.method=finite_time")
     assert isinstance(finite, FiniteTimeConsensus) and finite.rounds == 4
     assert finite.cumulative and finite.needs_every_round and finite.fields == {"x": True}

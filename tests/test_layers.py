@@ -150,9 +150,10 @@ def test_no_cycle_between_packages() -> None:
 def test_the_walk_sees_nested_and_type_checking_imports() -> None:
     imports = all_imports()
     targets = {(i.module, i.target) for i in imports}
-    # under `if TYPE_CHECKING:` in agent.consensus
-    assert ("agent.consensus", "agent.spec") in targets
+    # under `if TYPE_CHECKING:` in agent.consensus (it no longer imports agent.spec at all:
+    # build_method takes what it uses)
     assert ("agent.consensus", "agent.exchange") in targets
+    assert ("agent.consensus", "agent.spec") not in targets
     # and the ordinary downward ones (the synthetic cases below show every form of
     # import on its own, inside functions too)
     assert ("agent.spec", "topologies.graph") in targets
