@@ -36,7 +36,7 @@ agent process and the engine round identically.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -613,6 +613,77 @@ class FloodingInputs:
     resend_steps: int = 0
 
 
+def _build_finite_time(section: Mapping[str, Any], graph: Digraph, dt: float, faults: FaultPlan,
+                 flooding: FloodingInputs | None) -> ConsensusMethod:
+    if section.get("rounds") is not None:
+        raise ConfigError(
+            "consensus.rounds cannot be set with consensus.method = finite_time: its "
+            "rounds per step are the distinct nonzero Laplacian eigenvalues of the "
+            "graph, which every agent computes; remove consensus.rounds"
+        )
+    if faults.loses_consensus_messages:
+        # exact only when every message arrives: one lost value spoils that step's
+        # average (measured on fig2, 10-50 % loss: gap 0.02-0.05 against 0.01-0.02 for
+        # ratio consensus, running sums or not), so a plan that loses messages runs the
+        # loss-robust method, and the run says so
+        return RatioConsensus(10, fallback=(
+            "finite_time falls back to ratio consensus (10 rounds per step): the fault "
+            "plan loses consensus messages (or fixes), and a finite-time average is exact "
+            "only when every message arrives"))
+    return FiniteTimeConsensus(finite_time_schedule(graph))
+
+
+def _build_flooding(section: Mapping[str, Any], graph: Digraph, dt: float, faults: FaultPlan,
+              flooding: FloodingInputs | None) -> ConsensusMethod:
+    if flooding is None:
+        raise ConfigError("consensus.method = flooding needs the run's sensors and length")
+    return build_flooding(graph, section.get("rounds"), flooding.basis, flooding.sigma,
+                          flooding.flow_sigma, dt, flooding.steps, flooding.with_centre,
+                          flooding.direct, flooding.resend_steps)
+
+
+def _build_ratio(section: Mapping[str, Any], graph: Digraph, dt: float, faults: FaultPlan,
+           flooding: FloodingInputs | None) -> ConsensusMethod:
+    # column-stochastic: converges on every strongly connected digraph, any rounds
+    rounds = section.get("rounds")
+    return RatioConsensus(10 if rounds is None else rounds)
+
+
+def _build_pi(section: Mapping[str, Any], graph: Digraph, dt: float, faults: FaultPlan,
+        flooding: FloodingInputs | None) -> ConsensusMethod:
+    rounds = section.get("rounds")
+    rounds = 10 if rounds is None else rounds
+    gains = PIGains(k_p=float(section["k_p"]), k_i=float(section["k_i"]),
+                    xi=float(section["xi"]), h=dt / rounds)
+    check_stability(graph, gains.k_p, gains.k_i, gains.xi, gains.h, dt=dt)
+    return PIConsensus(gains, rounds)
+
+
+def _build_centralized(section: Mapping[str, Any], graph: Digraph, dt: float, faults: FaultPlan,
+                 flooding: FloodingInputs | None) -> ConsensusMethod:
+    return CentralizedConsensus(graph.n)
+
+
+@dataclass(frozen=True)
+class Registered:
+    """A consensus method as ``consensus.method`` names it: how it is built, what it is."""
+
+    build: Callable[[Mapping[str, Any], Digraph, float, FaultPlan, FloodingInputs | None],
+                    ConsensusMethod]
+    meaning: str
+
+
+#: Every consensus method by its ``consensus.method`` name (the schema's choices and the
+#: docs come from here): a new method is its module and one entry (docs/extending.md).
+METHODS: dict[str, Registered] = {
+    "pi": Registered(_build_pi, "the note's"),
+    "ratio": Registered(_build_ratio, "loss-robust running sums"),
+    "finite_time": Registered(_build_finite_time, "exact average in q rounds"),
+    "flooding": Registered(_build_flooding, "measurements, not matrices: exact"),
+    "centralized": Registered(_build_centralized, "engine baseline"),
+}
+
+
 def build_method(section: Mapping[str, Any], graph: Digraph, dt: float, faults: FaultPlan,
                  flooding: FloodingInputs | None = None) -> ConsensusMethod:
     """The consensus method of a run's ``[consensus]`` section, checked for its graph.
@@ -632,48 +703,18 @@ def build_method(section: Mapping[str, Any], graph: Digraph, dt: float, faults: 
     Raises
     ------
     ConfigError
-        ``consensus.rounds`` given with the finite-time method (its rounds come
-        from the graph).
+        An unknown method; ``consensus.rounds`` given with the finite-time method (its
+        rounds come from the graph).
     UnstableConsensusError
         PI gains, graph and sub-step whose iteration diverges (the message says
         what to change).
     TopologyError
         A graph the finite-time schedule cannot handle.
     """
-    name, rounds = section["method"], section.get("rounds")
-    if name == "finite_time":
-        if rounds is not None:
-            raise ConfigError(
-                "consensus.rounds cannot be set with consensus.method = finite_time: its "
-                "rounds per step are the distinct nonzero Laplacian eigenvalues of the "
-                "graph, which every agent computes; remove consensus.rounds"
-            )
-        if faults.loses_consensus_messages:
-            # exact only when every message arrives: one lost value spoils that step's
-            # average (measured on fig2, 10-50 % loss: gap 0.02-0.05 against 0.01-0.02 for
-            # ratio consensus, running sums or not), so a plan that loses messages runs the
-            # loss-robust method, and the run says so
-            return RatioConsensus(10, fallback=(
-                "finite_time falls back to ratio consensus (10 rounds per step): the fault "
-                "plan loses consensus messages (or fixes), and a finite-time average is exact "
-                "only when every message arrives"))
-        return FiniteTimeConsensus(finite_time_schedule(graph))
-    if name == "centralized":
-        return CentralizedConsensus(graph.n)
-    if name == "flooding":
-        if flooding is None:
-            raise ConfigError("consensus.method = flooding needs the run's sensors and length")
-        return build_flooding(graph, rounds, flooding.basis, flooding.sigma,
-                              flooding.flow_sigma, dt, flooding.steps, flooding.with_centre,
-                              flooding.direct, flooding.resend_steps)
-    rounds = 10 if rounds is None else rounds
-    if name == "ratio":
-        # column-stochastic: converges on every strongly connected digraph, any rounds
-        return RatioConsensus(rounds)
-    gains = PIGains(k_p=float(section["k_p"]), k_i=float(section["k_i"]),
-                    xi=float(section["xi"]), h=dt / rounds)
-    check_stability(graph, gains.k_p, gains.k_i, gains.xi, gains.h, dt=dt)
-    return PIConsensus(gains, rounds)
+    name = section["method"]
+    if name not in METHODS:
+        raise ConfigError(f"unknown consensus.method {name!r}; expected one of {tuple(METHODS)}")
+    return METHODS[name].build(section, graph, dt, faults, flooding)
 
 
 def resend_steps(clock: str, faults: FaultPlan, tick: float) -> int:

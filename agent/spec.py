@@ -35,7 +35,7 @@ import numpy as np
 
 from agent.auth import credentials_from_section
 from agent.basis import CosineBasis
-from agent.consensus import FloodingInputs, build_method, resend_steps
+from agent.consensus import METHODS, FloodingInputs, build_method, resend_steps
 from agent.errors import ConfigError
 from agent.faults import plan_from_section
 from agent.formation import LAWS as FORMATION_LAWS
@@ -107,7 +107,7 @@ TEXT = (str,)
 
 #: Preset names a run may start from (``run.scenario``); ``custom`` starts from the defaults.
 SCENARIOS = ("fig2", "fig3", "fig2-turn", "fig2-drift", "custom")
-CONSENSUS_METHODS = ("pi", "ratio", "finite_time", "flooding", "centralized")
+CONSENSUS_METHODS = tuple(METHODS)
 MEASUREMENTS = ("exact", "paper", "direct")
 LAWS = tuple(FORMATION_LAWS)
 STARTS = ("gaussian", "disc")
@@ -141,9 +141,8 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
             "random_balanced, file, with their own keys (docs/configuration.md)"),
     ),
     "consensus": (
-        Key("method", TEXT, "pi", "pi (the note's), ratio (loss-robust running sums), "
-            "finite_time (exact average in q rounds), flooding (measurements, not matrices: "
-            "exact), centralized (engine baseline)",
+        Key("method", TEXT, "pi", ", ".join(f"{name} ({method.meaning})"
+                                            for name, method in METHODS.items()),
             choices=CONSENSUS_METHODS),
         Key("k_p", NUMBER, 5.0, "PI proportional gain K_P", low=0),
         Key("k_i", NUMBER, 5.0, "PI integral gain K_I", low=0),
