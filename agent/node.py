@@ -40,7 +40,14 @@ from agent.join import JoinedSession, join, rival_lives, started_before
 from agent.prediction import in_flight_turn_rates
 from agent.snapshot import ask_neighbours
 from agent.spec import RunSpec
-from agent.step import AgentState, Fix, initial_state, interval_information, run_step
+from agent.step import (
+    AgentState,
+    Fix,
+    initial_state,
+    interval_information,
+    run_realtime_step,
+    run_step,
+)
 from agent.transport import Endpoints
 from agent.zenoh_exchange import ZenohExchange
 
@@ -155,7 +162,7 @@ class AgentLoop:
         self.interrupted = threading.Event()
         self.sent: deque[tuple[float, float]] = deque(maxlen=SENT_KEPT)
         self.step_begun, self.steer_time = 0.0, 0.0
-        # realtime: the command goes out as soon as the fix is in (run_step's steer_first)
+        # realtime: the command goes out as soon as the fix is in (run_realtime_step)
         self.realtime = spec.runtime.clock == "realtime"
         self.metrics_every = int(spec.output.metrics_every)
         #: flooding: steps whose item this agent made, until the world confirms a command
@@ -235,12 +242,15 @@ class AgentLoop:
             peer.counters["steps_predicted"] += lead
         if self.earlier_life_until is not None:  # before the command goes out (realtime)
             self.name_earlier_life()
-        result = run_step(self.spec, self.state, fix.step,
-                          as_fix(fix, self.spec.agents, rebase), self.exchange, extra,
-                          steer_first=(lambda u: self.send_command(fix.step, u)) if realtime
-                          else None, lead=lead,
-                          held=in_flight_turn_rates(self.sent, started, self.spec.tick, lead)
-                          if lead else None)
+        step_fix = as_fix(fix, self.spec.agents, rebase)
+        if realtime:
+            result = run_realtime_step(
+                self.spec, self.state, fix.step, step_fix, self.exchange,
+                lambda u: self.send_command(fix.step, u), extra, lead=lead,
+                held=in_flight_turn_rates(self.sent, started, self.spec.tick, lead)
+                if lead else None)
+        else:
+            result = run_step(self.spec, self.state, fix.step, step_fix, self.exchange, extra)
         self.state = result.state
         method = self.spec.method
         if not method.cumulative and self.joined.snapshots is not None:

@@ -352,35 +352,65 @@ def run_step(
     fix: Fix,
     exchange: Exchange,
     extra: np.ndarray | None = None,
-    steer_first: Callable[[np.ndarray], None] | None = None,
-    lead: int = 0,
-    held: np.ndarray | None = None,
 ) -> StepResult:
     """The whole of Table 1 for the agents of ``state``: measure, ``p`` rounds, steer.
 
-    The exchange may end the rounds early (:meth:`Exchange.round_allowed`: a
-    realtime agent out of time); a method that needs every round (finite time)
-    then keeps its previous estimate for this step.
+    The lockstep and engine order: the command comes after the rounds, from the
+    estimate they give and the neighbours' centres of round 0. The exchange may
+    end the rounds early (:meth:`Exchange.round_allowed`); a method that needs
+    every round (finite time) then keeps its previous estimate for this step.
+    A realtime agent steers first: :func:`run_realtime_step`.
+    """
+    state = begin_step(spec, state, step, fix, extra)
+    consensus, centre_sum, done, missing = _rounds(spec, state, step, exchange, True)
+    state, command = finish_step(spec, evolve(state, consensus=consensus), centre_sum,
+                                 exchange.in_degree, _complete(spec, done))
+    return StepResult(state, command, done, missing)
 
-    ``steer_first``: a realtime agent's order. The command is computed as soon as
-    the fix is in, from the estimate it has and its neighbours' newest centres
+
+def run_realtime_step(
+    spec: RunSpec,
+    state: AgentState,
+    step: int,
+    fix: Fix,
+    exchange: Exchange,
+    steer: Callable[[np.ndarray], None],
+    extra: np.ndarray | None = None,
+    lead: int = 0,
+    held: np.ndarray | None = None,
+) -> StepResult:
+    """A realtime agent's step: steer first, then the rounds, over the same functions.
+
+    The command is computed as soon as the fix is in, from the estimate it has and
+    its neighbours' newest centres
     (:meth:`agent.zenoh_exchange.ZenohExchange.newest_centre_sum`), and handed to
-    ``steer_first`` before the rounds begin; the rounds then update the estimate
-    for the next step. The command is never held up by a slow round, and an
-    agent that falls behind still steers on its last good estimate. ``lead`` > 0
-    (an agent ``lead`` ticks behind the world) steers from where the vehicle will be
-    when the command takes effect; ``held`` are the turn rates the world applies
-    until then, ``(lead, A)`` (the commands in flight, oldest first) or ``(A,)`` (one
-    held) (:mod:`agent.prediction`).
+    ``steer`` before the rounds begin; the rounds then update the estimate for the
+    next step. The command is never held up by a slow round, and an agent that
+    falls behind still steers on its last good estimate. ``lead`` > 0 (an agent
+    ``lead`` ticks behind the world) steers from where the vehicle will be when the
+    command takes effect; ``held`` are the turn rates the world applies until then,
+    ``(lead, A)`` (the commands in flight, oldest first) or ``(A,)`` (one held)
+    (:mod:`agent.prediction`).
+    """
+    method = spec.method
+    state = begin_step(spec, state, step, fix, extra)
+    command = _command(spec, _ahead(spec, state, lead, held), method.average(state.consensus),
+                       exchange.newest_centre_sum(state.centre), exchange.in_degree)
+    steer(command)
+    consensus, _, done, missing = _rounds(spec, state, step, exchange, False)
+    state, _ = finish_step(spec, evolve(state, consensus=consensus), None,
+                           exchange.in_degree, _complete(spec, done), steer=False)
+    return StepResult(state, command, done, missing)
+
+
+def _rounds(spec: RunSpec, state: AgentState, step: int, exchange: Exchange,
+            centres: bool) -> tuple[Any, np.ndarray | None, int, int]:
+    """The step's rounds (and, after the last step, a draining method's drain).
+
+    Returns the consensus state, the in-neighbours' centre sum of round 0 (when
+    ``centres``; zeros if no round ran), and the rounds done and values missing.
     """
     method: ConsensusMethod = spec.method
-    state = begin_step(spec, state, step, fix, extra)
-    early = None
-    if steer_first is not None:
-        ahead = _ahead(spec, state, lead, held)
-        early = _command(spec, ahead, method.average(state.consensus),
-                         exchange.newest_centre_sum(state.centre), exchange.in_degree)
-        steer_first(early)
     consensus, centre_sum, done, missing = state.consensus, None, 0, 0
     # after the last step a method that relays what it holds drains what is in flight
     rounds = method.rounds + (exchange.drain_rounds if step >= spec.steps else 0)
@@ -392,16 +422,19 @@ def run_step(
         consensus, values = method.send(consensus, rnd, exchange.out_degree)
         received = exchange.exchange(step, rnd, Outgoing(
             values, method.stand_in(consensus, rnd), state.centre, method.memory_key(rnd)))
-        if rnd == 0 and early is None:  # steering first used the newest centres already
+        if rnd == 0 and centres:
             centre_sum = sum_in_slot_order(received.values["centre"][..., None])[..., 0]
         consensus = method.take(consensus, rnd, received)
         done, missing = done + 1, missing + received.missing
-    if centre_sum is None and early is None:
+    if centres and centre_sum is None:
         centre_sum = np.zeros(state.count, dtype=complex)
-    complete = done >= method.rounds or not method.needs_every_round
-    state, command = finish_step(spec, evolve(state, consensus=consensus), centre_sum,
-                                 exchange.in_degree, complete, steer=early is None)
-    return StepResult(state, command if early is None else early, done, missing)
+    return consensus, centre_sum, done, missing
+
+
+def _complete(spec: RunSpec, done: int) -> bool:
+    """Whether the rounds done leave a usable average."""
+    method = spec.method
+    return done >= method.rounds or not method.needs_every_round
 
 
 def finish_step(
@@ -454,7 +487,7 @@ def finish_step(
                         projected=state.projected + projected)
     else:
         state = evolve(state, held=state.held + 1)
-    if not steer:  # the command went out before the rounds (``run_step``'s steer_first)
+    if not steer:  # the command went out before the rounds (:func:`run_realtime_step`)
         return state, None
     return state, _command(spec, state, average, neighbour_centre_sum, in_degree)
 

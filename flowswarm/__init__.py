@@ -18,7 +18,8 @@ both sit above the four layers (``topologies`` < ``agent`` < ``simworld`` <
   ``series`` as in ``timeseries.npz``);
 - :func:`run_step`, :func:`initial_state`, :class:`Fix` -- one agent's step
   (the note's Table 1) over any :class:`~agent.exchange.Exchange`, for a vehicle
-  of your own.
+  of your own; :func:`run_realtime_step` is the same step for a vehicle on a
+  clock (it steers first, then runs the rounds).
 """
 
 from __future__ import annotations
@@ -34,12 +35,12 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 from agent import __version__  # noqa: E402
 from agent.exchange import Exchange, InMemoryExchange, Outgoing, Received  # noqa: E402
 from agent.spec import RunSpec, dump, load_spec, spec_from_dict  # noqa: E402
-from agent.step import AgentState, Fix, initial_state, run_step  # noqa: E402
+from agent.step import AgentState, Fix, initial_state, run_realtime_step, run_step  # noqa: E402
 from simworld.engine import run as run_sim  # noqa: E402
 from simworld.recorder import RunResult  # noqa: E402
 
 __all__ = [
     "AgentState", "Exchange", "Fix", "InMemoryExchange", "Outgoing", "Received", "RunResult",
-    "RunSpec", "__version__", "dump", "initial_state", "load_spec", "run_sim", "run_step",
-    "spec_from_dict",
+    "RunSpec", "__version__", "dump", "initial_state", "load_spec", "run_realtime_step",
+    "run_sim", "run_step", "spec_from_dict",
 ]

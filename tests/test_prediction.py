@@ -66,7 +66,7 @@ def _delayed_swarm_spread(lead: int, predict: str) -> float:
 
     from agent.exchange import InMemoryExchange
     from agent.spec import load_spec
-    from agent.step import initial_state, run_step
+    from agent.step import initial_state, run_realtime_step
     from simworld.metrics import formation_metrics
     from simworld.truth import Truth, build_flow
 
@@ -81,9 +81,8 @@ def _delayed_swarm_spread(lead: int, predict: str) -> float:
     for step in range(spec.steps + 1):
         sent: list = []
         held = np.array(queue) if predict == "in_flight" else queue[-1]
-        result = run_step(spec, agents, step, truth.fixes(), exchange,
-                          steer_first=sent.append, lead=0 if predict == "none" else lead,
-                          held=held)
+        result = run_realtime_step(spec, agents, step, truth.fixes(), exchange, sent.append,
+                                   lead=0 if predict == "none" else lead, held=held)
         agents = result.state
         queue.append(sent[0])
         applied = queue.popleft()
