@@ -7,15 +7,14 @@ import time
 from typing import TextIO
 
 
-class ProgressLine:
-    """Shows ``step/steps``, rate, time left and a few live figures.
+class LiveLine:
+    """One status line: on a terminal redrawn in place at most ``refresh`` times a
+    second, otherwise (a log file, CI) written once every 10 % (and at the end).
 
-    On a terminal the line is redrawn in place at most ``refresh`` times a
-    second; otherwise (a log file, CI) one line is written every 10 %.
+    The sim's, the demo's and the sweep's progress all draw through it.
     """
 
-    def __init__(self, label: str, stream: TextIO | None = None, refresh: float = 4.0) -> None:
-        self.label = label
+    def __init__(self, stream: TextIO | None = None, refresh: float = 4.0) -> None:
         self.stream = stream if stream is not None else sys.stderr
         self.interactive = self.stream.isatty()
         self.interval = 1.0 / refresh
@@ -23,33 +22,56 @@ class ProgressLine:
         self.last_draw = 0.0
         self.last_decile = -1
 
-    def __call__(self, step: int, steps: int, figures: dict[str, float | None]) -> None:
-        now = time.perf_counter()
-        fraction = step / steps if steps else 1.0
-        decile = int(fraction * 10)
-        done = step >= steps
+    def due(self, fraction: float, finished: bool) -> bool:
+        """Whether a line is due now at ``fraction`` done (and note that it is drawn)."""
+        now, decile = time.perf_counter(), int(fraction * 10)
         if self.interactive:
-            if now - self.last_draw < self.interval and not done:
-                return
-        elif decile == self.last_decile and not done:
-            return
+            if now - self.last_draw < self.interval and not finished:
+                return False
+        elif decile == self.last_decile and not finished:
+            return False
         self.last_draw, self.last_decile = now, decile
-        elapsed = now - self.started
+        return True
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.started
+
+    def show(self, text: str, finished: bool) -> None:
+        if self.interactive:
+            self.stream.write("\r\x1b[2K" + text + ("\n" if finished else ""))
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+
+def bar(fraction: float) -> str:
+    """``[####      ]``: 20 characters of progress."""
+    return f"[{'#' * int(20 * fraction):<20}]"
+
+
+class ProgressLine:
+    """Shows ``step/steps``, rate, time left and a few live figures (:class:`LiveLine`)."""
+
+    def __init__(self, label: str, stream: TextIO | None = None, refresh: float = 4.0) -> None:
+        self.label = label
+        self.line = LiveLine(stream, refresh)
+
+    def __call__(self, step: int, steps: int, figures: dict[str, float | None]) -> None:
+        fraction = step / steps if steps else 1.0
+        done = step >= steps
+        if not self.line.due(fraction, done):
+            return
+        elapsed = self.line.elapsed()
         rate = step / elapsed if elapsed > 0 else 0.0
         eta = f"{(steps - step) / rate:5.1f}s" if rate > 0 else "   --"
         shown = "  ".join(
             f"{name} {value:.3g}" for name, value in figures.items() if value is not None
         )
-        bar = "#" * int(20 * fraction)
         text = (
-            f"{self.label} [{bar:<20}] {step}/{steps} {rate:6.0f} steps/s "
+            f"{self.label} {bar(fraction)} {step}/{steps} {rate:6.0f} steps/s "
             f"eta {eta}  {shown}"
         )
-        if self.interactive:
-            self.stream.write("\r\x1b[2K" + text + ("\n" if done else ""))
-        else:
-            self.stream.write(text + "\n")
-        self.stream.flush()
+        self.line.show(text, done)
 
 
 class CaseProgress:

@@ -26,11 +26,11 @@ from agent import __version__
 from flowswarm.cli import main
 from flowswarm.sweep import (
     EXECUTOR_FAILURE,
-    _split_values,
     figures_of,
     parse_grid,
     parse_seeds,
     result_columns,
+    split_values,
 )
 from tests.helpers import environment, finish, flowswarm, free_port, kill_tree
 
@@ -97,9 +97,9 @@ def test_bad_seeds_are_refused(text, reason):
 
 
 def test_grid_values_split_outside_brackets_and_quotes():
-    assert _split_values("pi, ratio") == ["pi", "ratio"]
-    assert _split_values("[0.01, 0.02],0.5") == ["[0.01, 0.02]", "0.5"]
-    assert _split_values('"a,b",c') == ['"a,b"', "c"]
+    assert split_values("pi, ratio") == ["pi", "ratio"]
+    assert split_values("[0.01, 0.02],0.5") == ["[0.01, 0.02]", "0.5"]
+    assert split_values('"a,b",c') == ['"a,b"', "c"]
     assert parse_grid(["consensus.k_p=1,5", "world.sigma=0.01,[0.01,0.02,0.01,0.02]"]) == [
         ("consensus.k_p", ["1", "5"]), ("world.sigma", ["0.01", "[0.01,0.02,0.01,0.02]"])]
     for bad, reason in (("consensus.k_p", "expects"), ("k_p=1,2", "expects"),
@@ -451,3 +451,19 @@ def test_the_sweep_report_refuses_a_directory_without_results(tmp_path):
 
     with pytest.raises(ValueError, match="not a sweep directory"):
         make_sweep_report(tmp_path)
+
+
+def test_the_code_hash_covers_the_code_that_computes_a_run():
+    """It hashes every Python file of topologies, agent and simworld (the package moved
+    one level down once, and a hash of nothing would let a stale result resume)."""
+    import hashlib
+
+    from flowswarm.sweep import code_hash
+    from tests.helpers import REPO
+
+    digest = hashlib.sha256()
+    for package in ("topologies", "agent", "simworld"):
+        for path in sorted((REPO / package).glob("*.py")):
+            digest.update(path.name.encode())
+            digest.update(path.read_bytes())
+    assert code_hash() == digest.hexdigest()[:16]
