@@ -301,80 +301,19 @@ class _PathWindow:
         return path_flow_error(psi, truth, coefficients)
 
 
-class SwarmLogger:
-    """Logs swarm frames of one scenario into a Rerun recording.
+class _Canvas:
+    """What every view draws with: the recording, screen coordinates, the agents'
+    colours, and the rows buffered until they are sent as columns."""
 
-    Parameters
-    ----------
-    recording : rerun.RecordingStream
-        Where to log (its sink is set up by :func:`viz.sinks.open_recording`).
-    spec : RunSpec
-        The run; gives the domain, the basis, the graph and the arrow clip.
-    flow : Flowfield
-        The run's true flow.
-    focus_agent : int
-        The agent whose estimate and error map are shown.
-    trail_seconds : float
-        Simulated seconds of trajectory drawn behind each agent.
-    trail_points : int
-        Points per trail, evenly spaced in time (see :meth:`_trail`).
-    map_every : float
-        Simulated seconds between refreshes of the estimated flow and the error map.
-    batch : int
-        Frames buffered before they are sent (1 for live viewing).
-    arrow_grid : int
-        Arrows per side of the flow-arrow grids.
-    map_grid : int
-        Pixels per side of the error map (at least the run's ``output.grid``).
-    """
-
-    def __init__(
-        self,
-        recording: rr.RecordingStream,
-        spec: RunSpec,
-        flow: Flowfield,
-        focus_agent: int,
-        *,
-        trail_seconds: float = 10.0,
-        trail_points: int = 50,
-        map_every: float = 0.5,
-        batch: int = 256,
-        arrow_grid: int = 11,
-        map_grid: int = 51,
-    ) -> None:
-        if not 0 <= focus_agent < spec.agents:
-            raise ValueError(f"focus agent must be in [0, {spec.agents - 1}], got {focus_agent}")
-        self.recording = recording
-        self.spec, self.flow = spec, flow
-        self.focus = focus_agent
+    def __init__(self, recording: rr.RecordingStream, spec: RunSpec, flow: Flowfield,
+                 focus: int) -> None:
+        self.recording, self.spec, self.flow, self.focus = recording, spec, flow, focus
         self.agents = spec.agents
         self.height = float(spec.domain.height)
         self.width = float(spec.domain.width)
-        self.radius = 1.0 / abs(spec.omega0)
-        #: Longest estimated-flow arrow drawn (longer ones are shortened to it).
-        self.arrow_clip = float(spec.estimator.clip)
-        #: ``(t, positions, inertial velocities)`` of the frames of the last trail_seconds
-        self.trail: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
-        self.trail_seconds = float(trail_seconds)
-        self.trail_points = max(2, int(trail_points))
-        self.map_every = float(map_every)
-        self.batch = max(1, int(batch))
-        self.arrows = FlowGrid.build(spec.basis, flow, arrow_grid)
-        self.grid = FlowGrid.build(spec.basis, flow, max(int(map_grid), int(spec.output.grid)))
-        self.edges = _undirected_edges(spec.graph.in_neighbours)
         self.colours = agent_colours(self.agents)
-        self.in_span = bool(flow.in_span)
-        self.path = _PathWindow(spec, flow)
         self._columns: dict[str, _Columns] = {}
-        self._pending = 0
-        self._last_map = -np.inf
-        self._network_styled = False
-        #: ``(step, summed bytes_sent_edge)`` at the last frame with counters
-        self._wire_mark: tuple[int, float] | None = None
-        self.frames = 0
-        self._log_static()
 
-    # -- coordinates ---------------------------------------------------------------
     def xy(self, z: np.ndarray) -> np.ndarray:
         """Complex positions -> ``(..., 2)`` float32 screen points (y flipped)."""
         z = np.asarray(z)
@@ -386,46 +325,72 @@ class SwarmLogger:
         w = np.asarray(w)
         return np.stack([w.real, -w.imag], axis=-1).astype(np.float32)
 
-    # -- static styling --------------------------------------------------------------
-    def _log_static(self) -> None:
-        rec, n = self.recording, self.agents
-        w, h = self.width, self.height
+    def row(self, entity: str, archetype: type, t: float, step: int, **fields) -> None:
+        columns = self._columns.get(entity)
+        if columns is None:
+            columns = self._columns[entity] = _Columns(archetype)
+        columns.add(t, step, **fields)
+
+    def send(self) -> int:
+        return sum(columns.send(self.recording, entity)
+                   for entity, columns in self._columns.items())
+
+
+class _SwarmView:
+    """The true state on the domain: agents, headings, velocities, trails, centres, the
+    target circle, the graph, the camera that follows them, and the true flow."""
+
+    def __init__(self, canvas: _Canvas, arrows: FlowGrid, trail_seconds: float,
+                 trail_points: int) -> None:
+        self.canvas, self.arrows = canvas, arrows
+        self.radius = 1.0 / abs(canvas.spec.omega0)
+        #: ``(t, positions, inertial velocities)`` of the frames of the last trail_seconds
+        self.trail: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
+        self.trail_seconds = float(trail_seconds)
+        self.trail_points = max(2, int(trail_points))
+        self.edges = _undirected_edges(canvas.spec.graph.in_neighbours)
+        self.path = _PathWindow(canvas.spec, canvas.flow)
+
+    def log_static(self) -> None:
+        canvas = self.canvas
+        rec, n, focus, colours = canvas.recording, canvas.agents, canvas.focus, canvas.colours
+        w, h = canvas.width, canvas.height
         rec.log(
             DOMAIN,
             rr.LineStrips2D([[[0, 0], [w, 0], [w, h], [0, h], [0, 0]]], colors=GREY, radii=0.02),
             static=True,
         )
-        if self.flow.changes:  # the arrows follow the truth on the timeline (_log_swarm)
+        if canvas.flow.changes:  # the arrows follow the truth on the timeline (log)
             rec.log(TRUE_FLOW, rr.Arrows2D.from_fields(colors=GREY, radii=0.03,
                                                         draw_order=1.0), static=True)
         else:
             rec.log(
                 TRUE_FLOW,
                 rr.Arrows2D(
-                    origins=self.xy(self.arrows.points), vectors=self.uv(self.arrows.truth),
+                    origins=canvas.xy(self.arrows.points), vectors=canvas.uv(self.arrows.truth),
                     colors=GREY, radii=0.03, draw_order=1.0,
                 ),
                 static=True,
             )
         radii = np.full(n, 0.09, dtype=np.float32)
-        radii[self.focus] = 0.16
+        radii[focus] = 0.16
         # every agent labelled up to LABELLED agents; beyond, only the focus agent (the
         # others are told apart by colour, and named when hovered)
         labels = [f"{k}" if n <= LABELLED else "" for k in range(n)]
-        labels[self.focus] = f"{self.focus} (focus)"
+        labels[focus] = f"{focus} (focus)"
         rec.log(
             AGENTS,
-            rr.Points2D.from_fields(colors=self.colours, radii=radii, labels=labels,
+            rr.Points2D.from_fields(colors=colours, radii=radii, labels=labels,
                                     draw_order=10.0),
             static=True,
         )
-        rec.log(HEADINGS, rr.Arrows2D.from_fields(colors=self.colours, radii=0.02,
+        rec.log(HEADINGS, rr.Arrows2D.from_fields(colors=colours, radii=0.02,
                                                    draw_order=9.0), static=True)
         rec.log(VELOCITY, rr.Arrows2D.from_fields(colors=BLACK, radii=0.015, draw_order=8.0),
                 static=True)
-        rec.log(TRAILS, rr.LineStrips2D.from_fields(colors=self.colours, radii=0.012,
+        rec.log(TRAILS, rr.LineStrips2D.from_fields(colors=colours, radii=0.012,
                                                      draw_order=5.0), static=True)
-        rec.log(CENTRES, rr.Points2D.from_fields(colors=self.colours, radii=0.04,
+        rec.log(CENTRES, rr.Points2D.from_fields(colors=colours, radii=0.04,
                                                   draw_order=7.0), static=True)
         rec.log(CENTRE_ESTIMATES, rr.Points2D.from_fields(colors=GOLD, radii=0.03,
                                                            draw_order=6.5), static=True)
@@ -433,151 +398,42 @@ class SwarmLogger:
                                                      draw_order=4.0), static=True)
         rec.log(GRAPH, rr.LineStrips2D.from_fields(colors=(190, 190, 220), radii=0.008,
                                                     draw_order=3.0), static=True)
-        origins = self.xy(self.arrows.points)
-        rec.log(ESTIMATE_FOCUS, rr.Arrows2D.from_fields(origins=origins, colors=GOLD,
-                                                         radii=0.014, draw_order=2.0), static=True)
-        rec.log(ESTIMATE_MEAN, rr.Arrows2D.from_fields(origins=origins, colors=DARK_GOLD,
-                                                        radii=0.012, draw_order=2.5), static=True)
-        self._log_error_scale()
-        self._style_series()
 
-    def _log_error_scale(self) -> None:
-        """The error map's placement on the domain, its colour scale and the colour bar."""
-        rec, w, h = self.recording, self.width, self.height
-        rows, cols = self.grid.shape
-        sx, sy = w / (cols - 1), h / (rows - 1)
-        # pixel centres on the grid points: pixel (i, r) covers [i - 1/2, i + 1/2] * sx
-        rec.log(ERROR_MAP, rr.Transform3D(translation=[-0.5 * sx, -0.5 * sy, 0.0],
-                                          scale=[sx, sy, 1.0]), static=True)
-        low, high = ERROR_LOG10_RANGE
-        width = 256
-        strip = np.linspace(low, high, width, dtype=np.float32)[None, :].repeat(2, axis=0)
-        top, thick = h + 0.3, 0.35
-        rec.log(ERROR_SCALE_BAR, rr.Transform3D(translation=[0.0, top, 0.0],
-                                                scale=[w / width, thick / 2, 1.0]), static=True)
-        rec.log(ERROR_SCALE_BAR, rr.DepthImage(
-            strip, meter=1.0, colormap=ERROR_COLORMAP, depth_range=ERROR_LOG10_RANGE,
-            magnification_filter="Linear", draw_order=-5.0), static=True)
-        ticks = np.log10(ERROR_TICKS)
-        x = w * (ticks - low) / (high - low)
-        labels = [f"{p:g} %" for p in ERROR_TICKS]
-        labels[0] = f"<= {labels[0]}"
-        labels[-1] = f">= {labels[-1]}"
-        rec.log(ERROR_SCALE_LABELS, rr.Points2D(
-            np.stack([x, np.full_like(x, top + thick + 0.05)], axis=-1).astype(np.float32),
-            radii=0.06, colors=BLACK, labels=labels, show_labels=True, draw_order=20.0),
-            static=True)
-
-    def _style_series(self) -> None:
-        rec, n, focus = self.recording, self.agents, self.focus
-        names = [f"agent {k}" for k in range(n)] + ["centralized"]
-        colours = np.vstack([self.colours, np.array([BLACK], np.uint8)])
-        widths = np.full(n + 1, 1.0, dtype=np.float32)
-        widths[focus] = 2.5
-        widths[-1] = 3.0
-        for entity in (COEF_RMSE, FLOW_RMSE, FLOW_RMSE_PATH):
-            rec.log(entity, rr.SeriesLines(names=names, colors=colours, widths=widths),
-                    static=True)
-        agents_only = dict(names=names[:-1], colors=self.colours, widths=widths[:-1])
-        for entity in (PER_AGENT_LOG_COEF_RMSE, PER_AGENT_LOG_FLOW_RMSE_PATH):
-            rec.log(entity, rr.SeriesLines(**agents_only), static=True)
-        summary = [*SUMMARY_SERIES, f"agent {focus} (focus)", "centralized"]
-        summary_colours = [WORST, MEDIAN, GOLD, BLACK]
-        summary_widths = [1.5, 1.5, 2.0, 2.5]
-        for entity in (LOG_COEF_RMSE, LOG_FLOW_RMSE_PATH):
-            rec.log(entity, rr.SeriesLines(names=summary, colors=summary_colours,
-                                           widths=summary_widths), static=True)
-        rec.log(LOG_FLOW_RMSE, rr.SeriesLines(
-            names=[*SUMMARY_SERIES, "centralized", "no-flow estimate (RMS of |f|)"],
-            colors=[WORST, MEDIAN, BLACK, GREY], widths=[1.5, 1.5, 2.5, 2.0]), static=True)
-        rec.log(LOG_ESTIMATE_GAP, rr.SeriesLines(names="estimate gap", colors=WORST,
-                                                 widths=2.0), static=True)
-        for name in SCALAR_METRICS:
-            rec.log(f"metrics/{name}", rr.SeriesLines(names=name, widths=2.0), static=True)
-
-    def _style_network(self) -> None:
-        names = [f"agent {k}" for k in range(self.agents)]
-        for counter in COUNTERS:
-            self.recording.log(
-                f"network/{counter}", rr.SeriesLines(names=names, colors=self.colours),
-                static=True,
-            )
-        self.recording.log(NETWORK_TOTAL, rr.SeriesLines(
-            names=list(TOTAL_COUNTERS), colors=[MEDIAN, (255, 127, 14), WORST, (148, 103, 189)],
-            widths=2.0), static=True)
-        rate = float(self.spec.runtime.rate)
-        self.recording.log(NETWORK_WIRE, rr.SeriesLines(
-            names=f"edge bytes per agent-step (x {rate:g} steps/s = bytes/s per agent)",
-            colors=MEDIAN, widths=2.0), static=True)
-        self._network_styled = True
-
-    # -- frames ----------------------------------------------------------------------
-    def _row(self, entity: str, archetype: type, t: float, step: int, **fields) -> None:
-        columns = self._columns.get(entity)
-        if columns is None:
-            columns = self._columns[entity] = _Columns(archetype)
-        columns.add(t, step, **fields)
-
-    def log(self, frame: Frame) -> None:
-        """Log one frame (buffered: sent every ``batch`` frames and by :meth:`flush`)."""
-        t, step = float(frame.t), int(frame.step)
-        if frame.positions is not None:
-            self._log_swarm(frame, t, step)
-        et = t if frame.estimate_t is None else float(frame.estimate_t)
-        es = step if frame.estimate_step is None else int(frame.estimate_step)
-        if frame.agent_centres is not None:
-            self._row(CENTRE_ESTIMATES, rr.Points2D, et, es,
-                      positions=self.xy(np.asarray(frame.agent_centres, dtype=complex)))
-        if frame.metrics is not None:
-            metrics = frame.metrics
-            if "flow_rmse_path" not in metrics and frame.estimates is not None:
-                metrics = {**metrics, **self._path_metrics(frame)}
-            self._log_metrics(metrics, t, step, et, es)
-        if frame.counters:
-            self._log_counters(frame.counters, et, es)
-        if frame.estimates is not None and (frame.final or et - self._last_map >= self.map_every
-                                            - 1e-9):
-            self._log_maps(np.asarray(frame.estimates), et, es)
-        self.frames += 1
-        self._pending += 1
-        if self._pending >= self.batch:
-            self.send()
-
-    def _log_swarm(self, frame: Frame, t: float, step: int) -> None:
-        """The true state: agents, headings, velocities, trails, centres, graph, follow."""
-        flow = self.flow.at(t)
+    def log(self, frame: Frame, t: float, step: int) -> None:
+        canvas = self.canvas
+        flow = canvas.flow.at(t)
         positions = np.asarray(frame.positions, dtype=complex).copy()
         headings = np.asarray(frame.headings, dtype=float)
         local_flow = flow.velocity(positions)
         centres = frame.centres
         if centres is None:
             _, unit = course(headings, local_flow)
-            centres = circle_centre(positions, unit, self.spec.omega0)
-        points = self.xy(positions)
-        if self.flow.changes:
-            self._row(TRUE_FLOW, rr.Arrows2D, t, step, origins=self.xy(self.arrows.points),
-                      vectors=self.uv(flow.velocity(self.arrows.points)))
-        self._row(AGENTS, rr.Points2D, t, step, positions=points)
-        self._row(HEADINGS, rr.Arrows2D, t, step, origins=points,
-                  vectors=self.uv(0.35 * np.exp(1j * headings)))
-        self._row(VELOCITY, rr.Arrows2D, t, step, origins=points,
-                  vectors=self.uv(0.35 * (np.exp(1j * headings) + local_flow)))
+            centres = circle_centre(positions, unit, canvas.spec.omega0)
+        points = canvas.xy(positions)
+        if canvas.flow.changes:
+            canvas.row(TRUE_FLOW, rr.Arrows2D, t, step, origins=canvas.xy(self.arrows.points),
+                       vectors=canvas.uv(flow.velocity(self.arrows.points)))
+        canvas.row(AGENTS, rr.Points2D, t, step, positions=points)
+        canvas.row(HEADINGS, rr.Arrows2D, t, step, origins=points,
+                   vectors=canvas.uv(0.35 * np.exp(1j * headings)))
+        canvas.row(VELOCITY, rr.Arrows2D, t, step, origins=points,
+                   vectors=canvas.uv(0.35 * (np.exp(1j * headings) + local_flow)))
         inertial = np.exp(1j * headings) + local_flow
-        self._row(TRAILS, rr.LineStrips2D, t, step,
-                  strips=self._trail(t, positions, inertial))
+        canvas.row(TRAILS, rr.LineStrips2D, t, step,
+                   strips=self.trail_strips(t, positions, inertial))
         centres = np.asarray(centres, dtype=complex)
-        self._row(CENTRES, rr.Points2D, t, step, positions=self.xy(centres))
+        canvas.row(CENTRES, rr.Points2D, t, step, positions=canvas.xy(centres))
         middle = centres.mean()
         circle = middle + self.radius * np.exp(1j * np.linspace(0, 2 * np.pi, 65))
-        self._row(TARGET, rr.LineStrips2D, t, step, strips=self.xy(circle)[None])
+        canvas.row(TARGET, rr.LineStrips2D, t, step, strips=canvas.xy(circle)[None])
         if len(self.edges):
-            self._row(GRAPH, rr.LineStrips2D, t, step, strips=points[self.edges])
+            canvas.row(GRAPH, rr.LineStrips2D, t, step, strips=points[self.edges])
         follow = np.zeros((1, 3), dtype=np.float32)
-        follow[0, :2] = self.xy(middle)
-        self._row(FOLLOW, rr.Transform3D, t, step, translation=follow)
+        follow[0, :2] = canvas.xy(middle)
+        canvas.row(FOLLOW, rr.Transform3D, t, step, translation=follow)
         self.path.add(t, positions)
 
-    def _trail(self, t: float, positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+    def trail_strips(self, t: float, positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         """``(N, trail_points + 1, 2)`` strips: each agent's path over the last
         ``trail_seconds``, at evenly spaced times up to now.
 
@@ -608,9 +464,112 @@ class SwarmLogger:
             u2, u3 = u * u, u * u * u
             curve = ((2 * u3 - 3 * u2 + 1) * where[i] + (u3 - 2 * u2 + u) * h * speed[i]
                      + (-2 * u3 + 3 * u2) * where[i + 1] + (u3 - u2) * h * speed[i + 1])
-        return np.ascontiguousarray(self.xy(curve.T))
+        return np.ascontiguousarray(self.canvas.xy(curve.T))
 
-    def _path_metrics(self, frame: Frame) -> dict:
+
+class _MapView:
+    """The estimated flow (focus agent, swarm mean) and the focus agent's error map, with
+    its colour scale, refreshed every ``map_every`` simulated seconds."""
+
+    def __init__(self, canvas: _Canvas, arrows: FlowGrid, grid: FlowGrid,
+                 map_every: float) -> None:
+        self.canvas, self.arrows, self.grid = canvas, arrows, grid
+        self.map_every = float(map_every)
+        #: Longest estimated-flow arrow drawn (longer ones are shortened to it).
+        self.arrow_clip = float(canvas.spec.estimator.clip)
+        self.last_map = -np.inf
+
+    def log_static(self) -> None:
+        canvas = self.canvas
+        rec, w, h = canvas.recording, canvas.width, canvas.height
+        origins = canvas.xy(self.arrows.points)
+        rec.log(ESTIMATE_FOCUS, rr.Arrows2D.from_fields(origins=origins, colors=GOLD,
+                                                         radii=0.014, draw_order=2.0), static=True)
+        rec.log(ESTIMATE_MEAN, rr.Arrows2D.from_fields(origins=origins, colors=DARK_GOLD,
+                                                        radii=0.012, draw_order=2.5), static=True)
+        rows, cols = self.grid.shape
+        sx, sy = w / (cols - 1), h / (rows - 1)
+        # pixel centres on the grid points: pixel (i, r) covers [i - 1/2, i + 1/2] * sx
+        rec.log(ERROR_MAP, rr.Transform3D(translation=[-0.5 * sx, -0.5 * sy, 0.0],
+                                          scale=[sx, sy, 1.0]), static=True)
+        low, high = ERROR_LOG10_RANGE
+        width = 256
+        strip = np.linspace(low, high, width, dtype=np.float32)[None, :].repeat(2, axis=0)
+        top, thick = h + 0.3, 0.35
+        rec.log(ERROR_SCALE_BAR, rr.Transform3D(translation=[0.0, top, 0.0],
+                                                scale=[w / width, thick / 2, 1.0]), static=True)
+        rec.log(ERROR_SCALE_BAR, rr.DepthImage(
+            strip, meter=1.0, colormap=ERROR_COLORMAP, depth_range=ERROR_LOG10_RANGE,
+            magnification_filter="Linear", draw_order=-5.0), static=True)
+        ticks = np.log10(ERROR_TICKS)
+        x = w * (ticks - low) / (high - low)
+        labels = [f"{p:g} %" for p in ERROR_TICKS]
+        labels[0] = f"<= {labels[0]}"
+        labels[-1] = f">= {labels[-1]}"
+        rec.log(ERROR_SCALE_LABELS, rr.Points2D(
+            np.stack([x, np.full_like(x, top + thick + 0.05)], axis=-1).astype(np.float32),
+            radii=0.06, colors=BLACK, labels=labels, show_labels=True, draw_order=20.0),
+            static=True)
+
+    def due(self, t: float, final: bool) -> bool:
+        return final or t - self.last_map >= self.map_every - 1e-9
+
+    def log(self, estimates: np.ndarray, t: float, step: int) -> None:
+        canvas = self.canvas
+        self.last_map = t
+        rec = canvas.recording
+        rec.set_time("sim_time", duration=t)
+        rec.set_time("step", sequence=step)
+        focus = estimates[canvas.focus]
+        if np.all(np.isfinite(focus)):
+            rec.log(ESTIMATE_FOCUS, rr.Arrows2D.from_fields(
+                vectors=canvas.uv(clip_speed(on_grid(self.arrows, focus), self.arrow_clip))))
+            rec.log(ERROR_MAP, rr.DepthImage(
+                error_image(self.grid, focus), meter=1.0, colormap=ERROR_COLORMAP,
+                depth_range=ERROR_LOG10_RANGE, magnification_filter="Linear",
+                draw_order=-5.0))
+        heard = np.all(np.isfinite(estimates), axis=1)
+        if heard.any():
+            mean = estimates[heard].mean(axis=0)
+            rec.log(ESTIMATE_MEAN, rr.Arrows2D.from_fields(
+                vectors=canvas.uv(clip_speed(on_grid(self.arrows, mean), self.arrow_clip))))
+
+
+class _SeriesView:
+    """The error and formation figures over time: per agent and as short summaries."""
+
+    def __init__(self, canvas: _Canvas, path: _PathWindow) -> None:
+        self.canvas, self.path = canvas, path
+
+    def log_static(self) -> None:
+        canvas = self.canvas
+        rec, n, focus = canvas.recording, canvas.agents, canvas.focus
+        names = [f"agent {k}" for k in range(n)] + ["centralized"]
+        colours = np.vstack([canvas.colours, np.array([BLACK], np.uint8)])
+        widths = np.full(n + 1, 1.0, dtype=np.float32)
+        widths[focus] = 2.5
+        widths[-1] = 3.0
+        for entity in (COEF_RMSE, FLOW_RMSE, FLOW_RMSE_PATH):
+            rec.log(entity, rr.SeriesLines(names=names, colors=colours, widths=widths),
+                    static=True)
+        agents_only = dict(names=names[:-1], colors=canvas.colours, widths=widths[:-1])
+        for entity in (PER_AGENT_LOG_COEF_RMSE, PER_AGENT_LOG_FLOW_RMSE_PATH):
+            rec.log(entity, rr.SeriesLines(**agents_only), static=True)
+        summary = [*SUMMARY_SERIES, f"agent {focus} (focus)", "centralized"]
+        summary_colours = [WORST, MEDIAN, GOLD, BLACK]
+        summary_widths = [1.5, 1.5, 2.0, 2.5]
+        for entity in (LOG_COEF_RMSE, LOG_FLOW_RMSE_PATH):
+            rec.log(entity, rr.SeriesLines(names=summary, colors=summary_colours,
+                                           widths=summary_widths), static=True)
+        rec.log(LOG_FLOW_RMSE, rr.SeriesLines(
+            names=[*SUMMARY_SERIES, "centralized", "no-flow estimate (RMS of |f|)"],
+            colors=[WORST, MEDIAN, BLACK, GREY], widths=[1.5, 1.5, 2.5, 2.0]), static=True)
+        rec.log(LOG_ESTIMATE_GAP, rr.SeriesLines(names="estimate gap", colors=WORST,
+                                                 widths=2.0), static=True)
+        for name in SCALAR_METRICS:
+            rec.log(f"metrics/{name}", rr.SeriesLines(names=name, widths=2.0), static=True)
+
+    def path_metrics(self, frame: Frame) -> dict:
         """Path flow errors from the positions of the last orbit (the live viewer)."""
         estimates = np.asarray(frame.estimates)
         out: dict = {}
@@ -622,8 +581,9 @@ class SwarmLogger:
                     self.path.error(np.asarray(frame.centralized)[None])[0])
         return out
 
-    def _log_metrics(self, metrics: Mapping[str, Any], t: float, step: int, et: float,
-                     es: int) -> None:
+    def log(self, metrics: Mapping[str, Any], t: float, step: int, et: float,
+            es: int) -> None:
+        row = self.canvas.row
         for entity, name in ((COEF_RMSE, "coef_rmse"), (FLOW_RMSE, "flow_rmse"),
                              (FLOW_RMSE_PATH, "flow_rmse_path")):
             per_agent = metrics.get(name)
@@ -632,18 +592,18 @@ class SwarmLogger:
             central = metrics.get(f"{name}_centralized")
             values = np.append(np.asarray(per_agent, dtype=float),
                                np.nan if central is None else float(central))
-            self._row(entity, rr.Scalars, et, es, scalars=values)
-        self._log_log10(metrics, et, es)
+            row(entity, rr.Scalars, et, es, scalars=values)
+        self._log10(metrics, et, es)
         for name in SCALAR_METRICS:
             value = metrics.get(name)
             if value is None or not np.isfinite(value):
                 continue
             when = (t, step) if name in ("center_spread", "radius_error") else (et, es)
-            self._row(f"metrics/{name}", rr.Scalars, *when,
-                      scalars=np.array([float(value)]))
+            row(f"metrics/{name}", rr.Scalars, *when, scalars=np.array([float(value)]))
 
-    def _log_log10(self, metrics: Mapping[str, Any], t: float, step: int) -> None:
+    def _log10(self, metrics: Mapping[str, Any], t: float, step: int) -> None:
         """The error series as log10: summaries (short legends) and per agent."""
+        row, focus = self.canvas.row, self.canvas.focus
         for name, summary, per_agent in (
             ("coef_rmse", LOG_COEF_RMSE, PER_AGENT_LOG_COEF_RMSE),
             ("flow_rmse_path", LOG_FLOW_RMSE_PATH, PER_AGENT_LOG_FLOW_RMSE_PATH),
@@ -651,70 +611,169 @@ class SwarmLogger:
             values = metrics.get(name)
             if values is None:
                 continue
-            row = summary_row(values, self.focus, metrics.get(f"{name}_centralized"))
-            if row is not None:
-                self._row(summary, rr.Scalars, t, step, scalars=log10(row))
-                self._row(per_agent, rr.Scalars, t, step, scalars=log10(values))
+            summed = summary_row(values, focus, metrics.get(f"{name}_centralized"))
+            if summed is not None:
+                row(summary, rr.Scalars, t, step, scalars=log10(summed))
+                row(per_agent, rr.Scalars, t, step, scalars=log10(values))
         values = metrics.get("flow_rmse")
         if values is not None:
-            row = summary_row(values, None, metrics.get("flow_rmse_centralized"),
-                              metrics.get("flow_rmse_zero"))
-            if row is not None:
-                self._row(LOG_FLOW_RMSE, rr.Scalars, t, step, scalars=log10(row))
+            summed = summary_row(values, None, metrics.get("flow_rmse_centralized"),
+                                 metrics.get("flow_rmse_zero"))
+            if summed is not None:
+                row(LOG_FLOW_RMSE, rr.Scalars, t, step, scalars=log10(summed))
         gap = metrics.get("estimate_gap")
         if gap is not None and np.isfinite(gap):
-            self._row(LOG_ESTIMATE_GAP, rr.Scalars, t, step, scalars=log10([gap]))
+            row(LOG_ESTIMATE_GAP, rr.Scalars, t, step, scalars=log10([gap]))
 
-    def _log_counters(self, counters: Mapping[int, Mapping[str, int]], t: float,
-                      step: int) -> None:
-        if not self._network_styled:
-            self._style_network()
-        table = np.full((len(COUNTERS), self.agents), np.nan)
+
+class _NetworkView:
+    """The processes' counters per agent, the swarm's totals and the wire's bytes per
+    agent-step (styled when the first counters come: the engine has none)."""
+
+    def __init__(self, canvas: _Canvas) -> None:
+        self.canvas = canvas
+        self.styled = False
+        #: ``(step, summed bytes_sent_edge)`` at the last frame with counters
+        self.wire_mark: tuple[int, float] | None = None
+
+    def _style(self) -> None:
+        canvas = self.canvas
+        names = [f"agent {k}" for k in range(canvas.agents)]
+        for counter in COUNTERS:
+            canvas.recording.log(
+                f"network/{counter}", rr.SeriesLines(names=names, colors=canvas.colours),
+                static=True,
+            )
+        canvas.recording.log(NETWORK_TOTAL, rr.SeriesLines(
+            names=list(TOTAL_COUNTERS), colors=[MEDIAN, (255, 127, 14), WORST, (148, 103, 189)],
+            widths=2.0), static=True)
+        rate = float(canvas.spec.runtime.rate)
+        canvas.recording.log(NETWORK_WIRE, rr.SeriesLines(
+            names=f"edge bytes per agent-step (x {rate:g} steps/s = bytes/s per agent)",
+            colors=MEDIAN, widths=2.0), static=True)
+        self.styled = True
+
+    def log(self, counters: Mapping[int, Mapping[str, int]], t: float, step: int) -> None:
+        canvas = self.canvas
+        if not self.styled:
+            self._style()
+        table = np.full((len(COUNTERS), canvas.agents), np.nan)
         for agent, values in counters.items():
-            if 0 <= agent < self.agents:
+            if 0 <= agent < canvas.agents:
                 table[:, agent] = [float(values.get(name, 0)) for name in COUNTERS]
         for row, counter in zip(table, COUNTERS, strict=True):
-            self._row(f"network/{counter}", rr.Scalars, t, step, scalars=row)
+            canvas.row(f"network/{counter}", rr.Scalars, t, step, scalars=row)
         totals = [
             float(sum(values.get(name, 0) for values in counters.values()))
             for name in TOTAL_COUNTERS
         ]
-        self._row(NETWORK_TOTAL, rr.Scalars, t, step, scalars=np.array(totals))
-        self._log_wire(counters, t, step)
+        canvas.row(NETWORK_TOTAL, rr.Scalars, t, step, scalars=np.array(totals))
+        self._wire(counters, t, step)
 
-    def _log_wire(self, counters: Mapping[int, Mapping[str, int]], t: float,
-                  step: int) -> None:
+    def _wire(self, counters: Mapping[int, Mapping[str, int]], t: float, step: int) -> None:
         """Edge bytes per agent-step since the last frame: the change of the swarm's
         ``bytes_sent_edge`` over the steps between, divided by N."""
         sent = float(sum(values.get("bytes_sent_edge", 0) for values in counters.values()))
-        mark = self._wire_mark
+        mark = self.wire_mark
         if mark is not None and sent == mark[1]:
             return  # no agent's state came since: nothing new to say
-        self._wire_mark = (step, sent)
+        self.wire_mark = (step, sent)
         if mark is None or step <= mark[0] or sent < mark[1]:
             return  # the first frame, or a restarted agent's counters began again
-        per_agent_step = (sent - mark[1]) / ((step - mark[0]) * self.agents)
-        self._row(NETWORK_WIRE, rr.Scalars, t, step, scalars=np.array([per_agent_step]))
+        per_agent_step = (sent - mark[1]) / ((step - mark[0]) * self.canvas.agents)
+        self.canvas.row(NETWORK_WIRE, rr.Scalars, t, step, scalars=np.array([per_agent_step]))
 
-    def _log_maps(self, estimates: np.ndarray, t: float, step: int) -> None:
-        """Estimated-flow arrows (focus agent, swarm mean) and the focus agent's error map."""
-        self._last_map = t
-        rec = self.recording
-        rec.set_time("sim_time", duration=t)
-        rec.set_time("step", sequence=step)
-        focus = estimates[self.focus]
-        if np.all(np.isfinite(focus)):
-            rec.log(ESTIMATE_FOCUS, rr.Arrows2D.from_fields(
-                vectors=self.uv(clip_speed(on_grid(self.arrows, focus), self.arrow_clip))))
-            rec.log(ERROR_MAP, rr.DepthImage(
-                error_image(self.grid, focus), meter=1.0, colormap=ERROR_COLORMAP,
-                depth_range=ERROR_LOG10_RANGE, magnification_filter="Linear",
-                draw_order=-5.0))
-        heard = np.all(np.isfinite(estimates), axis=1)
-        if heard.any():
-            mean = estimates[heard].mean(axis=0)
-            rec.log(ESTIMATE_MEAN, rr.Arrows2D.from_fields(
-                vectors=self.uv(clip_speed(on_grid(self.arrows, mean), self.arrow_clip))))
+
+class SwarmLogger:
+    """Logs swarm frames of one scenario into a Rerun recording, one view at a time:
+    the swarm on the domain, the estimated flow and error map, the figures over
+    time, and the network.
+
+    Parameters
+    ----------
+    recording : rerun.RecordingStream
+        Where to log (its sink is set up by :func:`viz.sinks.open_recording`).
+    spec : RunSpec
+        The run; gives the domain, the basis, the graph and the arrow clip.
+    flow : Flowfield
+        The run's true flow.
+    focus_agent : int
+        The agent whose estimate and error map are shown.
+    trail_seconds : float
+        Simulated seconds of trajectory drawn behind each agent.
+    trail_points : int
+        Points per trail, evenly spaced in time.
+    map_every : float
+        Simulated seconds between refreshes of the estimated flow and the error map.
+    batch : int
+        Frames buffered before they are sent (1 for live viewing).
+    arrow_grid : int
+        Arrows per side of the flow-arrow grids.
+    map_grid : int
+        Pixels per side of the error map (at least the run's ``output.grid``).
+    """
+
+    def __init__(
+        self,
+        recording: rr.RecordingStream,
+        spec: RunSpec,
+        flow: Flowfield,
+        focus_agent: int,
+        *,
+        trail_seconds: float = 10.0,
+        trail_points: int = 50,
+        map_every: float = 0.5,
+        batch: int = 256,
+        arrow_grid: int = 11,
+        map_grid: int = 51,
+    ) -> None:
+        if not 0 <= focus_agent < spec.agents:
+            raise ValueError(f"focus agent must be in [0, {spec.agents - 1}], got {focus_agent}")
+        self.recording, self.spec, self.flow = recording, spec, flow
+        self.canvas = _Canvas(recording, spec, flow, focus_agent)
+        arrows = FlowGrid.build(spec.basis, flow, arrow_grid)
+        grid = FlowGrid.build(spec.basis, flow, max(int(map_grid), int(spec.output.grid)))
+        self.swarm = _SwarmView(self.canvas, arrows, trail_seconds, trail_points)
+        self.maps = _MapView(self.canvas, arrows, grid, map_every)
+        self.series = _SeriesView(self.canvas, self.swarm.path)
+        self.network = _NetworkView(self.canvas)
+        self.batch = max(1, int(batch))
+        self._pending = 0
+        self.frames = 0
+        for view in (self.swarm, self.maps, self.series):
+            view.log_static()
+
+    @property
+    def trail_seconds(self) -> float:
+        return self.swarm.trail_seconds
+
+    @property
+    def trail_points(self) -> int:
+        return self.swarm.trail_points
+
+    def log(self, frame: Frame) -> None:
+        """Log one frame (buffered: sent every ``batch`` frames and by :meth:`flush`)."""
+        t, step = float(frame.t), int(frame.step)
+        if frame.positions is not None:
+            self.swarm.log(frame, t, step)
+        et = t if frame.estimate_t is None else float(frame.estimate_t)
+        es = step if frame.estimate_step is None else int(frame.estimate_step)
+        if frame.agent_centres is not None:
+            self.canvas.row(CENTRE_ESTIMATES, rr.Points2D, et, es, positions=self.canvas.xy(
+                np.asarray(frame.agent_centres, dtype=complex)))
+        if frame.metrics is not None:
+            metrics = frame.metrics
+            if "flow_rmse_path" not in metrics and frame.estimates is not None:
+                metrics = {**metrics, **self.series.path_metrics(frame)}
+            self.series.log(metrics, t, step, et, es)
+        if frame.counters:
+            self.network.log(frame.counters, et, es)
+        if frame.estimates is not None and self.maps.due(et, frame.final):
+            self.maps.log(np.asarray(frame.estimates), et, es)
+        self.frames += 1
+        self._pending += 1
+        if self._pending >= self.batch:
+            self.send()
 
     def note(self, text: str, t: float | None = None) -> None:
         """A line in the ``log/events`` text log (at ``t``, or the last frame's time)."""
@@ -724,8 +783,7 @@ class SwarmLogger:
 
     def send(self) -> int:
         """Send the buffered rows as columns; returns the number of rows sent."""
-        rows = sum(columns.send(self.recording, entity)
-                   for entity, columns in self._columns.items())
+        rows = self.canvas.send()
         self._pending = 0
         return rows
 
