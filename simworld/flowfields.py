@@ -29,6 +29,7 @@ import numpy as np
 
 from agent.basis import CosineBasis, flow_from_coefficients
 from agent.errors import ConfigError, FlowTooStrongError
+from topologies.sections import check_kind
 
 __all__ = [
     "BasisFlow",
@@ -754,16 +755,12 @@ def build_flow(
     """
     if not isinstance(spec, Mapping):
         raise ConfigError(f"flow section must be a mapping, got {type(spec).__name__}")
-    kind = spec.get("kind")
-    if kind not in _SCHEMA:
-        raise ConfigError(f"unknown flow kind {kind!r}; accepted kinds and keys: {_accepted()}")
+    given = spec.get("kind")
+    keys = None if given not in _SCHEMA else ", ".join(
+        f"{k} ({d})" for k, (_, d, _) in _SCHEMA[given].items())
+    kind = check_kind(spec, _SCHEMA, "flow", ConfigError, kinds_text=f"(with their keys) "
+                      f"{_accepted()}", keys_text=keys)
     schema = _SCHEMA[kind]
-    unknown = sorted(set(spec) - set(schema) - {"kind"})
-    if unknown:
-        raise ConfigError(
-            f"unknown key(s) {unknown} for flow kind {kind!r}; accepted: "
-            + ", ".join(f"{k} ({d})" for k, (_, d, _) in schema.items())
-        )
     p: dict[str, Any] = {}
     for key, (check, desc, default) in schema.items():
         if key in spec:

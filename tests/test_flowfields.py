@@ -225,7 +225,7 @@ def test_build_flow_kinds() -> None:
     [
         ({"kind": "vortex"}, "unknown flow kind 'vortex'; accepted kinds.*rankine"),
         ({"max_speed": 0.5}, "unknown flow kind None"),
-        ({"kind": "basis", "maxspeed": 0.5}, r"unknown key\(s\) \['maxspeed'\].*max_speed"),
+        ({"kind": "basis", "maxspeed": 0.5}, r"does not take key\(s\) \['maxspeed'\].*max_speed"),
         ({"kind": "fourier", "modes": 2.5}, "fourier.modes must be a positive integer"),
         ({"kind": "uniform"}, "needs key 'value'"),
         ({"kind": "uniform", "value": [0.3]}, r"uniform.value must be a \[u, v\]"),

@@ -290,11 +290,11 @@ def test_build_kinds_and_shorthands(tmp_path):
 
 
 def test_build_refuses_unknown_kinds_keys_and_bad_graphs(tmp_path):
-    with pytest.raises(TopologyError, match=r"kind 'star' is unknown; accepted kinds are \["):
+    with pytest.raises(TopologyError, match=r"unknown topology kind 'star'; accepted kinds are \["):
         build({"kind": "star"}, 5)
     with pytest.raises(TopologyError, match="accepted shorthands are"):
         build("random_balanced", 5)
-    with pytest.raises(TopologyError, match=r"\['hop'\]; accepted keys are \['kind', 'hops'\]"):
+    with pytest.raises(TopologyError, match=r"\['hop'\]; accepted: \['kind', 'hops'\]"):
         build({"kind": "directed_ring", "hop": 1}, 5)
     with pytest.raises(TopologyError, match=r"needs key\(s\) \['degree'\]"):
         build({"kind": "random_balanced"}, 5)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from topologies.errors import TopologyError
+from topologies.sections import check_kind
 
 FILE_FORMAT = "flowswarm-topology"
 FILE_VERSION = 1
@@ -586,16 +587,8 @@ def build(spec: Mapping[str, Any] | str, n: int, base_dir: str | Path | None = N
         raise TopologyError(
             f"topology must be a string or a table with a 'kind' key, got {type(spec).__name__}"
         )
-    kind = spec.get("kind")
-    if kind not in _KINDS:
-        raise TopologyError(f"topology kind {kind!r} is unknown; accepted kinds are {list(_KINDS)}")
+    kind = check_kind(spec, _KINDS, "topology", TopologyError)
     accepted = _KINDS[kind]
-    unknown = sorted(set(spec) - set(accepted) - {"kind"})
-    if unknown:
-        raise TopologyError(
-            f"topology kind {kind!r} does not take key(s) {unknown}; accepted keys are "
-            f"{['kind', *accepted]}"
-        )
     missing = [key for key, required in accepted.items() if required and key not in spec]
     if missing:
         raise TopologyError(f"topology kind {kind!r} needs key(s) {missing}")
