@@ -144,9 +144,9 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
         Key("method", TEXT, "pi", ", ".join(f"{name} ({method.meaning})"
                                             for name, method in METHODS.items()),
             choices=CONSENSUS_METHODS),
-        Key("k_p", NUMBER, 5.0, "PI proportional gain K_P", low=0),
-        Key("k_i", NUMBER, 5.0, "PI integral gain K_I", low=0),
-        Key("xi", NUMBER, 1.0, "PI input gain xi", low=0, low_open=True),
+        Key("k_p", NUMBER, 5.0, "PI proportional gain K_P", low=0, high=1e6),
+        Key("k_i", NUMBER, 5.0, "PI integral gain K_I", low=0, high=1e6),
+        Key("xi", NUMBER, 1.0, "PI input gain xi", low=0, low_open=True, high=1e6),
         Key("rounds", (int, type(None)), None,
             "rounds of messages per step p (pi, ratio: default 10; finite_time: from the graph; "
             "flooding: default the graph's diameter)",
@@ -165,8 +165,9 @@ SECTIONS: dict[str, tuple[Key, ...]] = {
             low=0, high=1e9),
     ),
     "formation": (
-        Key("omega0", NUMBER, 1.0, "turn rate of the circle; radius 1/|omega0|"),
-        Key("gain", NUMBER, 0.5, "formation gain K", low=0, low_open=True),
+        Key("omega0", NUMBER, 1.0, "turn rate of the circle; radius 1/|omega0|",
+            low=-1e3, high=1e3),
+        Key("gain", NUMBER, 0.5, "formation gain K", low=0, low_open=True, high=1e3),
         Key("law", TEXT, "laplacian", "laplacian (symmetric graphs), all_to_all (complete "
             "graph), consensus (mean centre by consensus)", choices=LAWS),
     ),
@@ -617,8 +618,10 @@ class RunSpec:
         run = self.values["run"]
         if run["duration"] / run["dt"] > 10_000_000:
             raise ConfigError(f"{where}: run.duration / run.dt is over 10 million steps")
-        if self.values["formation"]["omega0"] == 0:
-            raise ConfigError(f"{where}: formation.omega0 must be non-zero")
+        if abs(self.values["formation"]["omega0"]) < 1e-3:
+            raise ConfigError(f"{where}: formation.omega0 must be at least 1e-3 in size (a "
+                              f"circle of radius 1/|omega0| <= 1000), got "
+                              f"{self.values['formation']['omega0']!r}")
         self._check_sigma(where)
         for name in ("listen", "connect"):
             if not all(isinstance(e, str) for e in self.values["zenoh"][name]):

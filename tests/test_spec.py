@@ -169,7 +169,11 @@ def test_topology_file_is_found_next_to_the_run_file(tmp_path) -> None:
         ("estimator.clip=1.0", r"estimator\.clip must be <= 0\.999"),
         ("estimator.prior_sd=0", r"estimator\.prior_sd must be >= 1e-100"),
         ("consensus.k_i=nan", r"consensus\.k_i must be finite"),
-        ("formation.omega0=0", r"formation\.omega0 must be non-zero"),
+        ("formation.omega0=0", r"formation\.omega0 must be at least 1e-3 in size"),
+        ("formation.omega0=1e-320", r"formation\.omega0 must be at least 1e-3 in size"),
+        # overflow in what the key feeds is refused by the key's own bound
+        ("formation.gain=1e308", r"formation\.gain must be <= 1000"),
+        ("consensus.k_p=1e308", r"consensus\.k_p must be <= 1e\+06"),
         ("world.sigma=0", r"world\.sigma must be > 0"),
         ('world.sigma="big"', r"world\.sigma must be a number or list"),
         ("zenoh.listen=[1]", r"zenoh\.listen must be a list of endpoint strings"),
