@@ -1,4 +1,5 @@
-"""The code base stays ruff clean (the house rule), checked with the project's settings."""
+"""The code base stays ruff clean (the house rule), checked with the project's settings, and
+the packages checked by a type checker stay clean under it."""
 
 from __future__ import annotations
 
@@ -25,3 +26,15 @@ def test_ruff_is_clean():
         if "No module named ruff" in result.stderr:
             pytest.skip("ruff is not installed (pip install -e '.[dev]')")
     assert result.returncode == 0, result.stdout[-4000:]
+
+
+#: Packages ``mypy --strict`` passes on (the rest are not clean yet: see docs/extending.md).
+STRICT = ("topologies",)
+
+
+def test_mypy_strict_passes_on_the_typed_packages():
+    result = subprocess.run(
+        [sys.executable, "-m", "mypy", "--strict", "--no-incremental", *STRICT], cwd=REPO,
+        capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-2000:]

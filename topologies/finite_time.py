@@ -379,15 +379,17 @@ def _spectrum(L: np.ndarray, tolerance: float) -> _Spectrum:
     # a normal L (symmetric graphs, circulants) is diagonalizable: every index is 1.
     # L has small integer entries, so this test is exact in float64
     normal = bool(np.array_equal(L @ L.T, L.T @ L))
+    fine: tuple[tuple[complex, int, int | None], ...]
     if normal:
         fine = tuple((_snap_real(complex(eig[g].mean()), threshold), len(g), 1)
                      for g in _components(eig, threshold))
         return _Spectrum(fine, fine)
-    fine = []
+    groups: list[tuple[complex, int, int | None]] = []
     for group in _components(eig, threshold):
         mu = _snap_real(complex(eig[group].mean()), threshold)
         m = len(group)
-        fine.append((mu, m, 1 if m == 1 else _jordan_index(L, mu, m, threshold)))
+        groups.append((mu, m, 1 if m == 1 else _jordan_index(L, mu, m, threshold)))
+    fine = tuple(groups)
     merged = []
     centres = np.array([mu for mu, _, _ in fine])
     for group in _components(centres, _DEFECTIVE_RADIUS * rho):

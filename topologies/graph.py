@@ -81,7 +81,7 @@ class Digraph:
                     f"topology {self.name!r}: in_neighbours[{k}] must be a list of agent "
                     f"ids, got {row!r}"
                 )
-            row = list(row)
+            row = tuple(row)
             for j in row:
                 if not _is_int(j):
                     raise TopologyError(
@@ -272,7 +272,7 @@ class Digraph:
 
 
 def _check_n(n: object, what: str, minimum: int = 1) -> int:
-    if not _is_int(n) or n < minimum:
+    if not isinstance(n, int | np.integer) or not _is_int(n) or int(n) < minimum:
         raise TopologyError(f"{what}: number of agents n must be an int >= {minimum}, got {n!r}")
     return int(n)
 

@@ -34,7 +34,7 @@ def check_kind(section: Mapping[str, Any], kinds: Mapping[str, Iterable[str]], w
         take key(s) [...]; accepted: ...``.
     """
     kind = section.get("kind")
-    if kind not in kinds:
+    if not isinstance(kind, str) or kind not in kinds:
         listing = kinds_text if kinds_text is not None else str(list(kinds))
         raise error(f"unknown {what} kind {kind!r}; accepted kinds are {listing}")
     accepted = list(kinds[kind])

@@ -111,7 +111,8 @@ def round_matrix(graph: Digraph, k_p: float, k_i: float, xi: float, h: float) ->
     """
     h = _check_value("sub-step h", h, positive=True)
     A = continuous_matrix(graph, k_p, k_i, xi)
-    return np.eye(A.shape[0]) + h * A
+    matrix: np.ndarray = np.eye(A.shape[0]) + h * A
+    return matrix
 
 
 def _reduced_continuous(graph: Digraph, k_p: float, k_i: float, xi: float) -> np.ndarray:
@@ -132,7 +133,8 @@ def _reduced_continuous(graph: Digraph, k_p: float, k_i: float, xi: float) -> np
     # complete w to an orthonormal basis; the remaining columns span {w^T z = 0}
     basis, _ = np.linalg.qr(np.column_stack([w, np.eye(2 * n)]))
     Q = basis[:, 1:]
-    return Q.T @ A @ Q
+    reduced: np.ndarray = Q.T @ A @ Q
+    return reduced
 
 
 def _reduced_eigenvalues(graph: Digraph, k_p: float, k_i: float, xi: float) -> np.ndarray:
