@@ -555,14 +555,13 @@ class RunSpec:
     @cached_property
     def method(self):
         """The consensus method (:mod:`agent.consensus`), built and checked for this graph."""
-        section = self.values["consensus"]
-        flooding = None
-        if section["method"] == "flooding":
-            flooding = FloodingInputs(
-                self.basis, self.sigma, self.flow_sigma, self.steps, self.law.carries_centre,
-                self.estimator.measurement == "direct",
-                resend_steps(self.runtime.clock, self.faults, self.tick))
-        return build_method(section, self.graph, self.dt, self.faults, flooding)
+        # what a method that forms each measurement's information itself needs (flooding);
+        # the others take no notice of it
+        sensors = FloodingInputs(
+            self.basis, self.sigma, self.flow_sigma, self.steps, self.law.carries_centre,
+            self.estimator.measurement == "direct",
+            resend_steps(self.runtime.clock, self.faults, self.tick))
+        return build_method(self.values["consensus"], self.graph, self.dt, self.faults, sensors)
 
     @property
     def kernel(self) -> str:
