@@ -31,13 +31,18 @@ __all__ = ["LAWS", "FormationLaw", "build_law"]
 class FormationLaw(Protocol):
     """What the step driver needs of a formation law."""
 
-    #: the name in ``formation.law``
-    name: str
-    #: whether the mean centre rides in the consensus (two more channels, ``x, y``)
-    carries_centre: bool
+    @property
+    def name(self) -> str:
+        """The name in ``formation.law``."""
+        ...
+
+    @property
+    def carries_centre(self) -> bool:
+        """Whether the mean centre rides in the consensus (two more channels, ``x, y``)."""
+        ...
 
     def offset(self, centre: np.ndarray, neighbour_centre_sum: np.ndarray,
-               in_degree: np.ndarray, mean_centre: np.ndarray) -> np.ndarray:
+               in_degree: np.ndarray, mean_centre: np.ndarray | None) -> np.ndarray:
         """``P c`` of every agent (A,), complex."""
         ...
 
@@ -49,7 +54,8 @@ class FormationLaw(Protocol):
 def laplacian_offset(centre: np.ndarray, neighbour_centre_sum: np.ndarray,
                      in_degree: np.ndarray) -> np.ndarray:
     """``(L c)_k = deg_k c_k - sum_{j in N_k} c_j``."""
-    return np.asarray(in_degree, dtype=float) * centre - neighbour_centre_sum
+    offset: np.ndarray = np.asarray(in_degree, dtype=float) * centre - neighbour_centre_sum
+    return offset
 
 
 @dataclass(frozen=True)
@@ -57,7 +63,8 @@ class LaplacianLaw:
     name: ClassVar[str] = "laplacian"
     carries_centre: ClassVar[bool] = False
 
-    def offset(self, centre, neighbour_centre_sum, in_degree, mean_centre):
+    def offset(self, centre: np.ndarray, neighbour_centre_sum: np.ndarray,
+               in_degree: np.ndarray, mean_centre: np.ndarray | None) -> np.ndarray:
         return laplacian_offset(centre, neighbour_centre_sum, in_degree)
 
     def check(self, graph: Digraph) -> None:
@@ -73,10 +80,12 @@ class AllToAllLaw:
     name: ClassVar[str] = "all_to_all"
     carries_centre: ClassVar[bool] = False
 
-    def offset(self, centre, neighbour_centre_sum, in_degree, mean_centre):
+    def offset(self, centre: np.ndarray, neighbour_centre_sum: np.ndarray,
+               in_degree: np.ndarray, mean_centre: np.ndarray | None) -> np.ndarray:
         # on the complete graph (L c)_k = N (c_k - mean c)
         degree = np.asarray(in_degree, dtype=float)
-        return laplacian_offset(centre, neighbour_centre_sum, degree) / (degree + 1.0)
+        scaled: np.ndarray = laplacian_offset(centre, neighbour_centre_sum, degree) / (degree + 1.0)
+        return scaled
 
     def check(self, graph: Digraph) -> None:
         if any(len(n) != graph.n - 1 for n in graph.in_neighbours):
@@ -90,16 +99,20 @@ class ConsensusLaw:
     name: ClassVar[str] = "consensus"
     carries_centre: ClassVar[bool] = True
 
-    def offset(self, centre, neighbour_centre_sum, in_degree, mean_centre):
-        return centre - mean_centre
+    def offset(self, centre: np.ndarray, neighbour_centre_sum: np.ndarray,
+               in_degree: np.ndarray, mean_centre: np.ndarray | None) -> np.ndarray:
+        if mean_centre is None:
+            raise ValueError("the consensus law steers on the consensus' mean centre")
+        offset: np.ndarray = centre - mean_centre
+        return offset
 
     def check(self, graph: Digraph) -> None:
         return None  # any strongly connected graph (the graph builder checks that)
 
 
 #: every formation law by its ``formation.law`` name
-LAWS: dict[str, FormationLaw] = {law.name: law
-                                 for law in (LaplacianLaw(), AllToAllLaw(), ConsensusLaw())}
+_ALL: tuple[FormationLaw, ...] = (LaplacianLaw(), AllToAllLaw(), ConsensusLaw())
+LAWS: dict[str, FormationLaw] = {law.name: law for law in _ALL}
 
 
 def build_law(name: str) -> FormationLaw:

@@ -41,6 +41,20 @@ from agent.faults import plan_from_section
 from agent.formation import LAWS as FORMATION_LAWS
 from agent.formation import FormationLaw, build_law
 from agent.information import ChannelLayout
+from agent.spec_sections import (
+    ConsensusSection,
+    DomainSection,
+    EngineSection,
+    EstimatorSection,
+    FormationSection,
+    OutputSection,
+    RunSection,
+    RuntimeSection,
+    S,
+    Section,
+    WorldSection,
+    ZenohSection,
+)
 from topologies.graph import build as build_graph
 
 # -- the schema ----------------------------------------------------------------------
@@ -465,12 +479,78 @@ class RunSpec:
         # the description alone: the cached derived objects are rebuilt where it lands
         return (type(self), (self.values, self.base_dir))
 
-    def __getattr__(self, name: str) -> Section:
-        if name in SECTIONS:
-            # read in every step: made once (the instance is frozen, its dict is not)
-            section = self.__dict__[name] = Section(name, self.values[name])
-            return section
-        raise AttributeError(name)
+    def _section(self, name: str, kind: type[S]) -> S:
+        # read in every step: made once (the instance is frozen, its dict is not)
+        section = self.__dict__.get(f"_section_{name}")
+        if section is None:
+            section = self.__dict__[f"_section_{name}"] = kind(name, self.values[name])
+        return section
+
+    @property
+    def run(self) -> RunSection:
+        """``[run]`` (:class:`agent.spec_sections.RunSection`)."""
+        return self._section("run", RunSection)
+
+    @property
+    def domain(self) -> DomainSection:
+        """``[domain]`` (:class:`agent.spec_sections.DomainSection`)."""
+        return self._section("domain", DomainSection)
+
+    @property
+    def flow(self) -> Section:
+        """``[flow]``: keys by its own kind or table (a plain :class:`Section`)."""
+        return self._section("flow", Section)
+
+    @property
+    def topology(self) -> Section:
+        """``[topology]``: keys by its own kind or table (a plain :class:`Section`)."""
+        return self._section("topology", Section)
+
+    @property
+    def consensus(self) -> ConsensusSection:
+        """``[consensus]`` (:class:`agent.spec_sections.ConsensusSection`)."""
+        return self._section("consensus", ConsensusSection)
+
+    @property
+    def estimator(self) -> EstimatorSection:
+        """``[estimator]`` (:class:`agent.spec_sections.EstimatorSection`)."""
+        return self._section("estimator", EstimatorSection)
+
+    @property
+    def formation(self) -> FormationSection:
+        """``[formation]`` (:class:`agent.spec_sections.FormationSection`)."""
+        return self._section("formation", FormationSection)
+
+    @property
+    def world(self) -> WorldSection:
+        """``[world]`` (:class:`agent.spec_sections.WorldSection`)."""
+        return self._section("world", WorldSection)
+
+    @property
+    def output(self) -> OutputSection:
+        """``[output]`` (:class:`agent.spec_sections.OutputSection`)."""
+        return self._section("output", OutputSection)
+
+    @property
+    def engine(self) -> EngineSection:
+        """``[engine]`` (:class:`agent.spec_sections.EngineSection`)."""
+        return self._section("engine", EngineSection)
+
+    @property
+    def runtime(self) -> RuntimeSection:
+        """``[runtime]`` (:class:`agent.spec_sections.RuntimeSection`)."""
+        return self._section("runtime", RuntimeSection)
+
+    @property
+    def zenoh(self) -> ZenohSection:
+        """``[zenoh]`` (:class:`agent.spec_sections.ZenohSection`)."""
+        return self._section("zenoh", ZenohSection)
+
+    @property
+    def auth(self) -> Section:
+        """``[auth]``: keys by its own kind or table (a plain :class:`Section`)."""
+        return self._section("auth", Section)
+
 
     # -- derived values (cached: read in every round of every step) ------------------
     @cached_property
@@ -699,31 +779,6 @@ class RunSpec:
             if value is not None:
                 values["run"][key] = value
         return RunSpec.from_dict(values, base_dir=self.base_dir)
-
-
-@dataclass(frozen=True)
-class Section(Mapping):
-    """One section of a :class:`RunSpec`: ``spec.consensus.k_p`` or ``spec.consensus["k_p"]``."""
-
-    name: str
-    data: Mapping[str, Any]
-
-    def __getattr__(self, key: str) -> Any:
-        if key.startswith("__") or key in ("name", "data"):  # copy and pickle probe these
-            raise AttributeError(key)
-        try:
-            return self.data[key]
-        except KeyError:
-            raise AttributeError(f"[{self.name}] has no key {key!r}") from None
-
-    def __getitem__(self, key: str) -> Any:
-        return self.data[key]
-
-    def __iter__(self):
-        return iter(self.data)
-
-    def __len__(self) -> int:
-        return len(self.data)
 
 
 def differences(ours: Mapping, theirs: Mapping, limit: int = 3) -> list[str]:

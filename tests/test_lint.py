@@ -28,13 +28,15 @@ def test_ruff_is_clean():
     assert result.returncode == 0, result.stdout[-4000:]
 
 
-#: Packages ``mypy --strict`` passes on (the rest are not clean yet: see docs/extending.md).
-STRICT = ("topologies",)
+#: Packages and modules ``mypy --strict`` passes on (the rest are not clean yet: see
+#: docs/extending.md).
+STRICT = ("topologies", "agent/spec_sections.py", "agent/slot_order.py", "agent/formation.py")
 
 
 def test_mypy_strict_passes_on_the_typed_packages():
     result = subprocess.run(
-        [sys.executable, "-m", "mypy", "--strict", "--no-incremental", *STRICT], cwd=REPO,
+        [sys.executable, "-m", "mypy", "--strict", "--no-incremental", "--follow-imports=silent",
+         *STRICT], cwd=REPO,
         capture_output=True, text=True, timeout=300,
     )
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-2000:]

@@ -479,3 +479,26 @@ def test_a_prior_whose_information_is_no_normal_float_is_refused_naming_the_key(
     """1 / prior_sd^2 once overflowed into "(34, 'Numerical result out of range')"."""
     with pytest.raises(ConfigError, match="estimator.prior_sd must be"):
         load_spec("fig2", [f"estimator.prior_sd={value}"])
+
+
+def test_the_typed_sections_declare_exactly_the_schemas_keys() -> None:
+    """What a type checker is told a section holds is what the schema holds, with the
+    type the schema names (agent/spec_sections.py)."""
+    import typing
+
+    from agent.spec import KIND_SECTIONS, SECTIONS, TABLE_SECTIONS
+    from agent.spec_sections import TYPED
+
+    types = {"string": "str", "integer": "int", "number": "float",
+             "integer or nothing": "int | None", "number or nothing": "float | None",
+             "number or list": "float | list[float]", "list": "list[str]"}
+    assert set(TYPED) == set(SECTIONS) - set(KIND_SECTIONS) - set(TABLE_SECTIONS) - {"basis"}
+    for name, kind in TYPED.items():
+        declared = {key: value for key, value in typing.get_type_hints(kind).items()
+                    if key not in ("name", "data")}
+        schema = {key.name: types[key.type_name()] for key in SECTIONS[name]}
+        assert {key: str(value) for key, value in kind.__annotations__.items()} == schema, name
+        assert set(declared) == set(schema), name
+    spec = load_spec("fig2")
+    assert isinstance(spec.consensus.k_p, float) and spec.consensus.method == "pi"
+    assert type(spec.consensus).__name__ == "ConsensusSection"
