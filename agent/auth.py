@@ -29,17 +29,20 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from agent.errors import ConfigError
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import zenoh
 
-#: The keys of a run file's authentication section.
-ACCEPTED_KEYS: tuple[str, ...] = ("user", "password", "dictionary_file")
+#: The user/password keys of a run file's authentication section.
+PASSWORD_KEYS: tuple[str, ...] = ("user", "password", "dictionary_file")
+#: Every key of the section: ``roles = true`` is a certificate per process (:mod:`agent.roles`).
+ACCEPTED_KEYS: tuple[str, ...] = (*PASSWORD_KEYS, "roles")
 
 #: The Zenoh configuration keys :func:`apply_credentials` sets.
 ZENOH_KEYS: dict[str, str] = {
@@ -176,7 +179,7 @@ def write_dictionary(path: Path | str, users: dict[str, str]) -> Path:
 
 
 def credentials_from_section(
-    section: dict | None, base_dir: Path | str | None = None
+    section: Mapping[str, Any] | None, base_dir: Path | str | None = None
 ) -> Credentials | None:
     """Validate a run file's authentication section.
 
@@ -214,10 +217,14 @@ def credentials_from_section(
             f"unknown authentication key(s) {', '.join(map(str, unknown))}; "
             f"accepted: {', '.join(ACCEPTED_KEYS)}"
         )
-    missing = [key for key in ACCEPTED_KEYS if key not in section]
+    roles_on(section)
+    if not set(section) & set(PASSWORD_KEYS):
+        return None  # roles alone: certificates, no user/password
+    missing = [key for key in PASSWORD_KEYS if key not in section]
     if missing:
         raise ConfigError(
-            f"authentication needs {', '.join(ACCEPTED_KEYS)}; missing: {', '.join(missing)}"
+            f"user/password authentication needs {', '.join(PASSWORD_KEYS)}; missing: "
+            f"{', '.join(missing)}"
         )
     user = _check_user(section["user"], "authentication user")
     password = _check_password(section["password"], "authentication password")
@@ -238,6 +245,20 @@ def credentials_from_section(
             "would refuse this one"
         )
     return Credentials(user=user, password=password, dictionary_file=path)
+
+
+def roles_on(section: Mapping[str, object] | None) -> bool:
+    """``[auth] roles``: a certificate per process and Zenoh access control (off by default).
+
+    Raises
+    ------
+    ConfigError
+        ``roles`` is not a boolean.
+    """
+    value = (section or {}).get("roles", False)
+    if not isinstance(value, bool):
+        raise ConfigError(f"auth.roles must be true or false, got {value!r}")
+    return value
 
 
 def apply_credentials(config: zenoh.Config, credentials: Credentials | None) -> None:

@@ -16,6 +16,7 @@ from functools import cached_property
 
 import numpy as np
 
+from agent.arrays import ComplexArray, FloatArray
 from agent.errors import ConfigError
 
 
@@ -62,12 +63,12 @@ class CosineBasis:
         return self.mbar * self.nbar
 
     @cached_property
-    def _wavenumbers(self) -> tuple[np.ndarray, np.ndarray]:
+    def _wavenumbers(self) -> tuple[FloatArray, FloatArray]:
         m = np.arange(self.first_index, self.first_index + self.mbar, dtype=float)
         n = np.arange(self.first_index, self.first_index + self.nbar, dtype=float)
         return np.pi * m / self.height, np.pi * n / self.width
 
-    def evaluate(self, r: np.ndarray | complex) -> np.ndarray:
+    def evaluate(self, r: ComplexArray | complex) -> FloatArray:
         """Basis values ``psi(r)``.
 
         Parameters
@@ -83,9 +84,10 @@ class CosineBasis:
         ky, kx = self._wavenumbers
         cy = np.cos(r.imag[..., None] * ky)
         cx = np.cos(r.real[..., None] * kx)
-        return (cy[..., :, None] * cx[..., None, :]).reshape(*r.shape, self.size)
+        psi: FloatArray = (cy[..., :, None] * cx[..., None, :]).reshape(*r.shape, self.size)
+        return psi
 
-    def gradient(self, r: np.ndarray | complex) -> tuple[np.ndarray, np.ndarray]:
+    def gradient(self, r: ComplexArray | complex) -> tuple[FloatArray, FloatArray]:
         """Partial derivatives of the basis, ``(d psi / dx, d psi / dy)``.
 
         ``d psi/dx = -(pi n / X) cos(pi m y / Y) sin(pi n x / X)`` and
@@ -99,8 +101,8 @@ class CosineBasis:
         return dpsi_dx, dpsi_dy
 
     def evaluate_with_gradient(
-        self, r: np.ndarray | complex
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self, r: ComplexArray | complex
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``psi``, ``d psi/dx`` and ``d psi/dy`` in one pass (shared sines and cosines)."""
         r = np.asarray(r)
         ky, kx = self._wavenumbers
@@ -115,8 +117,9 @@ class CosineBasis:
         return psi, dx, dy
 
 
-def flow_from_coefficients(psi: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
+def flow_from_coefficients(psi: FloatArray, coefficients: ComplexArray) -> ComplexArray:
     """Flow ``f = psi^T a`` for basis values ``psi`` (..., l) and complex ``a`` (..., l)."""
     # multiply-and-sum (not einsum/matmul) so a batch of agents and a single
     # agent round identically
-    return (psi * coefficients).sum(axis=-1)
+    flow: ComplexArray = (psi * coefficients).sum(axis=-1)
+    return flow

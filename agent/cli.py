@@ -19,6 +19,7 @@ from pathlib import Path
 from agent.join import fetch_run
 from agent.keys import Keys, default_prefix
 from agent.node import run_agent
+from agent.roles import agent_role
 from agent.spec import PRESETS, SECTIONS, RunSpec, load_spec, spec_from_dict
 from agent.transport import add_endpoint_options, endpoints_from_args, for_run, open_session
 
@@ -103,7 +104,7 @@ def add_agent_arguments(parser: argparse.ArgumentParser) -> None:
 def world_spec(args: argparse.Namespace) -> RunSpec:
     """``--run-from-world``: the world's run description, with this host's own [zenoh]."""
     local = spec_from_args(args)
-    endpoints = for_run(endpoints_from_args(args), local)
+    endpoints = for_run(endpoints_from_args(args), local, agent_role(args.agent_id))
     keys = Keys(default_prefix(local.runtime.run_id))
     deadline = time.monotonic() + float(local.runtime.join_timeout)
     with open_session(endpoints) as session:
@@ -122,7 +123,8 @@ def run_agent_command(args: argparse.Namespace) -> int:
     if args.run_id is not None:
         args.overrides = [*args.overrides, f"runtime.run_id={json.dumps(args.run_id)}"]
     spec = world_spec(args) if args.run_from_world else spec_from_args(args)
-    return run_agent(spec, args.agent_id, for_run(endpoints_from_args(args), spec))
+    return run_agent(spec, args.agent_id,
+                     for_run(endpoints_from_args(args), spec, agent_role(args.agent_id)))
 
 
 def main(argv: list[str] | None = None) -> int:

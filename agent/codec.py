@@ -19,12 +19,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, cast, overload
 
 import msgpack
 import numpy as np
 
+from agent.arrays import AnyArray, ComplexArray, FloatArray
 from agent.flooding import MAX_ITEMS_PER_MESSAGE, Packet, item_dtype
+
+if TYPE_CHECKING:  # annotations only: the run description imports what the codec does
+    from agent.spec import RunSpec
+
+#: A msgpack map as :func:`unpack` gives it (keys are strings)
+MessageMap = dict[str, Any]
 
 #: Protocol version: 2 added the run query, the fix's direct flow reading, the truth's
 #: centralized estimate, the method-named edge fields and liveliness tokens per life;
@@ -56,6 +63,8 @@ REJECTIONS: dict[str, str] = {
     "future": "an `edge` for a step beyond the run, or more than 10 steps ahead of the "
               "receiver; a `fix` beyond the last step; a `cmd` or `state` for a step the "
               "world has not reached",
+    "signature": "roles on: a flooding item whose signature is not its origin's (the "
+                 "message's other items are kept)",
 }
 REASONS = tuple(REJECTIONS)
 #: The counters a process keeps and sends in its ``state`` messages (``counters``), with
@@ -129,19 +138,22 @@ class Shapes:
     fields: tuple[tuple[str, bool], ...] = (("tau", True), ("eta", True))
     #: flooding items carry the origin's circle centre (the consensus formation law)
     item_centre: bool = False
+    #: flooding items end with their origin's signature (roles on, between processes)
+    item_signed: bool = False
 
     @classmethod
-    def of(cls, spec: Any) -> Shapes:
-        """The shapes of a :class:`agent.spec.RunSpec`."""
+    def of(cls, spec: RunSpec, signed: bool = False) -> Shapes:
+        """The shapes of a :class:`agent.spec.RunSpec`; ``signed``: an agent process of a
+        run with roles on (the engine signs nothing)."""
         return cls(spec.channels, spec.basis.size, spec.agents, spec.layout.channels,
                    tuple(spec.method.fields.items()),
-                   spec.law.carries_centre)
+                   spec.law.carries_centre, signed)
 
 
 # -- packing ----------------------------------------------------------------------
 
 
-def pack_array(values: np.ndarray) -> dict:
+def pack_array(values: AnyArray) -> MessageMap:
     values = np.asarray(values)
     dtype = "<c16" if np.iscomplexobj(values) else "<f8"
     data = np.ascontiguousarray(values, dtype=_DTYPES[dtype])
@@ -167,13 +179,14 @@ def _pack(kind: str, sender: int | str, step: int, fields: dict[str, Any]) -> by
             message[name] = sorted(value)
         else:
             message[name] = value
-    return msgpack.packb(message, use_bin_type=True)
+    packed: bytes = msgpack.packb(message, use_bin_type=True)
+    return packed
 
 
 # -- checking fields ----------------------------------------------------------------
 
 
-def _int(message: dict, name: str, low: int = 0, high: int = 2**62) -> int:
+def _int(message: MessageMap, name: str, low: int = 0, high: int = 2**62) -> int:
     value = message.get(name)
     if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
         raise WireError("field", f"{name} must be an integer in [{low}, {high}], got {value!r}"
@@ -181,7 +194,7 @@ def _int(message: dict, name: str, low: int = 0, high: int = 2**62) -> int:
     return value
 
 
-def _float(message: dict, name: str, bound: float = 1e12) -> float:
+def _float(message: MessageMap, name: str, bound: float = 1e12) -> float:
     value = message.get(name)
     if not isinstance(value, int | float) or isinstance(value, bool):
         raise WireError("field", f"{name} must be a number, got {type(value).__name__}")
@@ -191,7 +204,7 @@ def _float(message: dict, name: str, bound: float = 1e12) -> float:
     return value
 
 
-def _complex(message: dict, name: str, bound: float = 1e12) -> complex:
+def _complex(message: MessageMap, name: str, bound: float = 1e12) -> complex:
     value = message.get(name)
     # exact types: msgpack yields int or float, and bool must not pass as a number
     if type(value) is not list or len(value) != 2 or not (
@@ -204,13 +217,21 @@ def _complex(message: dict, name: str, bound: float = 1e12) -> complex:
     return point
 
 
-def _optional_complex(message: dict, name: str, bound: float) -> complex | None:
+def _optional_complex(message: MessageMap, name: str, bound: float) -> complex | None:
     return None if message.get(name) is None else _complex(message, name, bound)
 
 
+# an array field: float64 for "<f8", complex128 for "<c16"
+@overload
+def _array(message: MessageMap, name: str, dtype: Literal["<f8"], shape: tuple[int, ...],
+           bound: float = 1e15) -> FloatArray: ...
+@overload
+def _array(message: MessageMap, name: str, dtype: Literal["<c16"], shape: tuple[int, ...],
+           bound: float = 1e15) -> ComplexArray: ...
 def _array(
-    message: dict, name: str, dtype: str, shape: tuple[int, ...], bound: float = 1e15
-) -> np.ndarray:
+    message: MessageMap, name: str, dtype: Literal["<f8", "<c16"], shape: tuple[int, ...],
+    bound: float = 1e15
+) -> AnyArray:
     value = message.get(name)
     if not isinstance(value, dict) or value.keys() != _ARRAY_KEYS:
         raise WireError("field", f"{name} must be an array map {{dtype, shape, data}}")
@@ -232,28 +253,35 @@ def _array(
     return array
 
 
-def _largest_magnitude(array: np.ndarray) -> float:
-    return np.maximum.reduce(np.abs(array), axis=None)
+def _largest_magnitude(array: AnyArray) -> float:
+    largest: float = np.maximum.reduce(np.abs(array), axis=None)
+    return largest
 
 
-def _optional_array(message: dict, name: str, dtype: str, shape: tuple[int, ...],
-                    bound: float = 1e15) -> np.ndarray | None:
+@overload
+def _optional_array(message: MessageMap, name: str, dtype: Literal["<f8"],
+                    shape: tuple[int, ...], bound: float = 1e15) -> FloatArray | None: ...
+@overload
+def _optional_array(message: MessageMap, name: str, dtype: Literal["<c16"],
+                    shape: tuple[int, ...], bound: float = 1e15) -> ComplexArray | None: ...
+def _optional_array(message: MessageMap, name: str, dtype: Literal["<f8", "<c16"],
+                    shape: tuple[int, ...], bound: float = 1e15) -> AnyArray | None:
     return None if message.get(name) is None else _array(message, name, dtype, shape, bound)
 
 
-def _bool(message: dict, name: str, default: bool = False) -> bool:
+def _bool(message: MessageMap, name: str, default: bool = False) -> bool:
     value = message.get(name, default)
     if type(value) is not bool:
         raise WireError("field", f"{name} must be a bool, got {type(value).__name__}")
     return value
 
 
-def _text(message: dict, name: str, limit: int = 500) -> str:
+def _text(message: MessageMap, name: str, limit: int = 500) -> str:
     value = message.get(name, "")
     return value[:limit] if isinstance(value, str) else ""
 
 
-def _counters(message: dict, name: str) -> dict[str, int]:
+def _counters(message: MessageMap, name: str) -> dict[str, int]:
     value = message.get(name, {})
     if not isinstance(value, dict) or len(value) > 256 or not all(
         isinstance(k, str) and len(k) < 64 and isinstance(v, int) and not isinstance(v, bool)
@@ -264,7 +292,7 @@ def _counters(message: dict, name: str) -> dict[str, int]:
     return dict(value)
 
 
-def _agent_ids(message: dict, name: str, agents: int) -> list[int]:
+def _agent_ids(message: MessageMap, name: str, agents: int) -> list[int]:
     value = message.get(name) or []
     if (not isinstance(value, list) or len(value) > agents
             or any(type(k) is not int or not 0 <= k < agents for k in value)):
@@ -319,7 +347,7 @@ class FixMessage:
         })
 
     @classmethod
-    def parse(cls, message: dict, shapes: Shapes) -> FixMessage:
+    def parse(cls, message: MessageMap, shapes: Shapes) -> FixMessage:
         previous = _optional_complex(message, "previous_position", 1e6)
         no_fix = _agent_ids(message, "no_fix", shapes.agents)
         gone = _agent_ids(message, "gone", shapes.agents)
@@ -360,13 +388,13 @@ class CommandMessage:
             "earlier": list(self.earlier) if self.earlier else None})
 
     @classmethod
-    def parse(cls, message: dict, shapes: Shapes) -> CommandMessage:
+    def parse(cls, message: MessageMap, shapes: Shapes) -> CommandMessage:
         measured, earlier = _measured(message)
         return cls(message["from"], _int(message, "step"), _float(message, "u", 1e6), measured,
                    earlier)
 
 
-def _measured(message: dict) -> tuple[int | None, tuple[int, ...]]:
+def _measured(message: MessageMap) -> tuple[int | None, tuple[int, ...]]:
     """The ``measured`` bits and ``earlier`` steps of a command or a final state."""
     measured = None if message.get("measured") is None else _int(
         message, "measured", high=2**MEASURED_BITS - 1)
@@ -410,7 +438,7 @@ class EdgeMessage:
             **values})
 
     @classmethod
-    def parse(cls, message: dict, shapes: Shapes) -> EdgeMessage:
+    def parse(cls, message: MessageMap, shapes: Shapes) -> EdgeMessage:
         values: dict[str, Any] = {}
         for name, vector in shapes.fields:
             if name == FLOOD:
@@ -432,7 +460,7 @@ _BEYOND = np.dtype([("origin", "<u2"), ("step", "<u4")])
 MAX_BEYOND = 65536
 
 
-def _packet_fields(packet: Packet) -> dict[str, bytes]:
+def _packet_fields(packet: Packet) -> dict[str, bytes | int]:
     beyond = np.array(sorted(packet.beyond, key=lambda key: (key[1], key[0])), dtype=np.int64)
     packed = np.zeros(len(beyond), dtype=_BEYOND)
     if len(beyond):
@@ -442,7 +470,7 @@ def _packet_fields(packet: Packet) -> dict[str, bytes]:
             "beyond": packed.tobytes(), "stamp": int(packet.stamp)}
 
 
-def _bytes(message: dict, name: str, unit: int, most: int) -> bytes:
+def _bytes(message: MessageMap, name: str, unit: int, most: int) -> bytes:
     value = message.get(name)
     if not isinstance(value, bytes) or len(value) % unit or len(value) > unit * most:
         raise WireError("shape", f"{name} must be bytes of whole {unit}-byte records, at most "
@@ -450,9 +478,9 @@ def _bytes(message: dict, name: str, unit: int, most: int) -> bytes:
     return value
 
 
-def _parse_packet(message: dict, shapes: Shapes) -> Packet:
+def _parse_packet(message: MessageMap, shapes: Shapes) -> Packet:
     """A flooding packet: structure and finiteness here; ranges in :mod:`agent.flooding`."""
-    dtype = item_dtype(shapes.item_centre)
+    dtype = item_dtype(shapes.item_centre, shapes.item_signed)
     items = np.frombuffer(_bytes(message, "items", dtype.itemsize, MAX_ITEMS_PER_MESSAGE),
                           dtype=dtype)
     for name in ("point", "ftilde") + (("centre",) if shapes.item_centre else ()):
@@ -481,7 +509,7 @@ def _width(value: int) -> int:
     return sum(value >= bound for bound in _MSGPACK_WIDTHS)
 
 
-_template_sizes: dict[tuple, int] = {}
+_template_sizes: dict[tuple[int, int, int, int, tuple[tuple[str, bool], ...]], int] = {}
 
 
 def edge_message_size(sender: int, step: int, rnd: int, values: dict[str, Any],
@@ -511,9 +539,9 @@ class StateMessage:
     kind: ClassVar[str] = "state"
     sender: int
     step: int
-    estimate: np.ndarray
+    estimate: ComplexArray
     centre: complex
-    average: np.ndarray | None
+    average: FloatArray | None
     counters: dict[str, int] = field(default_factory=dict)
     final: bool = False
     #: the final state names what the agent measured since its last confirmed command, as a
@@ -528,7 +556,7 @@ class StateMessage:
             "measured": self.measured, "earlier": list(self.earlier) or None})
 
     @classmethod
-    def parse(cls, message: dict, shapes: Shapes) -> StateMessage:
+    def parse(cls, message: MessageMap, shapes: Shapes) -> StateMessage:
         measured, earlier = _measured(message)
         return cls(
             message["from"], _int(message, "step"),
@@ -553,11 +581,11 @@ class SnapshotMessage:
     kind: ClassVar[str] = "snapshot"
     sender: int
     step: int
-    information: np.ndarray
-    vector: np.ndarray
+    information: FloatArray
+    vector: ComplexArray
     #: its PI ``tau`` (channels,): where a restarted agent's tracker starts, at the
     #: network mean rather than at its own first measurement (nil: start there)
-    tau: np.ndarray | None = None
+    tau: FloatArray | None = None
 
     def encode(self) -> bytes:
         fields = {"information": np.asarray(self.information, dtype=float),
@@ -567,7 +595,7 @@ class SnapshotMessage:
         return _pack(self.kind, self.sender, self.step, fields)
 
     @classmethod
-    def parse(cls, message: dict, shapes: Shapes) -> SnapshotMessage:
+    def parse(cls, message: MessageMap, shapes: Shapes) -> SnapshotMessage:
         size = shapes.basis
         information = _array(message, "information", "<f8", (size, size), 1e18)
         scale = max(float(np.max(np.abs(information), initial=0.0)), 1e-300)
@@ -589,11 +617,11 @@ class TruthMessage:
     kind: ClassVar[str] = "truth"
     step: int
     t: float
-    positions: np.ndarray
-    headings: np.ndarray
-    centres: np.ndarray
-    centralized: np.ndarray | None = None
-    input_sum: np.ndarray | None = None
+    positions: ComplexArray
+    headings: FloatArray
+    centres: ComplexArray
+    centralized: ComplexArray | None = None
+    input_sum: FloatArray | None = None
 
     def encode(self) -> bytes:
         return _pack(self.kind, "world", self.step, {
@@ -605,7 +633,7 @@ class TruthMessage:
             "input_sum": self.input_sum})
 
     @classmethod
-    def parse(cls, message: dict, shapes: Shapes) -> TruthMessage:
+    def parse(cls, message: MessageMap, shapes: Shapes) -> TruthMessage:
         n = (shapes.agents,)
         return cls(
             _int(message, "step"), _float(message, "t"),
@@ -635,7 +663,7 @@ class ControlMessage:
                                                      "reason": self.reason})
 
     @classmethod
-    def parse(cls, message: dict, shapes: Shapes) -> ControlMessage:
+    def parse(cls, message: MessageMap, shapes: Shapes) -> ControlMessage:
         command = message.get("command")
         if command not in ("stop",):
             raise WireError("field", f"unknown control command {command!r}"[:200])
@@ -649,7 +677,7 @@ class RunMessage:
 
     kind: ClassVar[str] = "run"
     flowswarm: str
-    run: dict
+    run: dict[str, dict[str, Any]]
     step: int = 0
 
     def encode(self) -> bytes:
@@ -657,21 +685,21 @@ class RunMessage:
                                                      "run": self.run})
 
     @classmethod
-    def parse(cls, message: dict, shapes: Shapes | None) -> RunMessage:
+    def parse(cls, message: MessageMap, shapes: Shapes | None) -> RunMessage:
         run = message.get("run")
         if not isinstance(run, dict) or not all(isinstance(v, dict) for v in run.values()):
             raise WireError("field", "run must be a map of sections")
         return cls(_text(message, "flowswarm", 64), run, _int(message, "step"))
 
 
-MESSAGES: dict[str, type] = {cls.kind: cls for cls in (
+MESSAGES: dict[str, type[Message]] = {cls.kind: cls for cls in (
     FixMessage, CommandMessage, EdgeMessage, StateMessage, TruthMessage, ControlMessage,
     RunMessage, SnapshotMessage)}
 Message = (FixMessage | CommandMessage | EdgeMessage | StateMessage | TruthMessage
            | ControlMessage | RunMessage | SnapshotMessage)
 
 
-def unpack(payload: bytes) -> dict:
+def unpack(payload: bytes) -> MessageMap:
     """The msgpack map of a payload, bounded in size; :class:`WireError` otherwise."""
     if not isinstance(payload, bytes | bytearray | memoryview):
         raise WireError("field", "payload is not bytes")
@@ -728,4 +756,5 @@ def decode(
         raise WireError("not_neighbour", f"{sender!r} is not an in-neighbour")
     if kind not in MESSAGES:
         raise WireError("kind", f"unknown kind {kind!r}")
-    return MESSAGES[kind].parse(message, shapes)
+    # ``shapes`` is None only for a run query's reply, and RunMessage.parse takes that
+    return MESSAGES[kind].parse(message, cast(Shapes, shapes))

@@ -42,12 +42,19 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from agent.arrays import AnyArray, BoolArray, FloatArray, IntArray
+from agent.basis import CosineBasis
 from agent.errors import ConfigError
 from agent.evolve import evolve
 from agent.faults import FaultPlan
 from agent.flooding import build_flooding
 from agent.slot_order import sum_in_slot_order
-from topologies.finite_time import apply_round, finite_time_schedule, outgoing
+from topologies.finite_time import (
+    FiniteTimeSchedule,
+    apply_round,
+    finite_time_schedule,
+    outgoing,
+)
 from topologies.graph import Digraph
 from topologies.stability import check_stability, round_matrix
 from topologies.stability import spectral_radius as pi_spectral_radius
@@ -90,14 +97,14 @@ class PIGains:
 
 
 def pi_round(
-    tau: np.ndarray,
-    eta: np.ndarray,
-    tau0: np.ndarray,
-    neighbour_tau_sum: np.ndarray,
-    neighbour_eta_sum: np.ndarray,
-    in_degree: np.ndarray,
+    tau: FloatArray,
+    eta: FloatArray,
+    tau0: FloatArray,
+    neighbour_tau_sum: FloatArray,
+    neighbour_eta_sum: FloatArray,
+    in_degree: FloatArray,
     gains: PIGains,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[FloatArray, FloatArray]:
     """One Euler round of the PI consensus (the note's eq. 9).
 
     ``tau' = tau + h (xi (tau0 - tau) - K_P (deg tau - S_tau) + K_I (deg eta - S_eta))``,
@@ -137,19 +144,19 @@ def pi_round(
 
 
 def ratio_give(
-    y: np.ndarray, z: np.ndarray, sent: np.ndarray, sent_weight: np.ndarray,
-    out_degree: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
+    y: FloatArray, z: FloatArray, sent: FloatArray, sent_weight: FloatArray,
+    out_degree: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
     """New running sums ``sigma += y / (D + 1)``, ``omega += z / (D + 1)`` (to send)."""
     share = 1.0 / (np.asarray(out_degree, dtype=float) + 1.0)
     return sent + share[..., None] * y, sent_weight + share * z
 
 
 def ratio_take(
-    y: np.ndarray, z: np.ndarray, out_degree: np.ndarray,
-    incoming: np.ndarray, incoming_weight: np.ndarray,
-    received: np.ndarray, received_weight: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
+    y: FloatArray, z: FloatArray, out_degree: FloatArray,
+    incoming: FloatArray, incoming_weight: FloatArray,
+    received: FloatArray, received_weight: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
     """``y' = y / (D + 1) + sum_j (sigma_j - rho_j)`` (likewise ``z``), in slot order.
 
     Parameters
@@ -171,47 +178,89 @@ def ratio_take(
 
 
 class ConsensusMethod(Protocol):
-    """What the step driver (:func:`agent.step.run_step`) needs of a consensus method."""
+    """What the step driver (:func:`agent.step.run_step`) needs of a consensus method.
 
-    #: the name in ``consensus.method``
-    name: str
-    #: rounds of messages per step
-    rounds: int
-    #: whether :meth:`average` is of the running totals of the filter inputs
-    cumulative: bool
-    #: whether a step whose rounds were cut short leaves no usable average
-    needs_every_round: bool
-    #: message fields: name -> True for a vector of ``channels`` values, False for a number
-    fields: dict[str, bool]
-    #: whether agents share their raw measurements (flooding: :meth:`measure` takes each
-    #: step's items) instead of averaging filter channels (:meth:`begin`)
-    shares_measurements: bool
-    #: whether all fault-free rounds of a step are one linear map (:meth:`operator`)
-    linear: bool
-    #: extra rounds after the last step, so that what is in flight reaches everyone
-    drain_rounds: int
-    #: whether every agent restarts its consensus state at a new membership (ratio: the
-    #: mass a gone agent held or was given must go with it); otherwise only an agent that
-    #: was away itself does (PI's network mean recovers by itself)
-    rebase_all: bool
-    #: why another method asked for runs this one instead (``None``: the one asked for)
-    fallback: str | None
-    #: whether agent processes can run it (the centralized baseline runs in the engine only)
-    in_processes: bool
-    #: whether it reads every agent's input at one centre, so the engine runs it over its
-    #: central exchange (:class:`agent.exchange.CentralExchange`)
-    central: bool
+    The attributes are read-only (a frozen dataclass's fields, or properties).
+    """
+
+    @property
+    def name(self) -> str:
+        """The name in ``consensus.method``."""
+        ...
+
+    @property
+    def rounds(self) -> int:
+        """Rounds of messages per step."""
+        ...
+
+    @property
+    def cumulative(self) -> bool:
+        """Whether :meth:`average` is of the running totals of the filter inputs."""
+        ...
+
+    @property
+    def needs_every_round(self) -> bool:
+        """Whether a step whose rounds were cut short leaves no usable average."""
+        ...
+
+    @property
+    def fields(self) -> dict[str, bool]:
+        """Message fields: name -> True for a vector of ``channels`` values, False for a
+        number."""
+        ...
+
+    @property
+    def shares_measurements(self) -> bool:
+        """Whether agents share their raw measurements (flooding: :meth:`measure` takes
+        each step's items) instead of averaging filter channels (:meth:`begin`)."""
+        ...
+
+    @property
+    def linear(self) -> bool:
+        """Whether all fault-free rounds of a step are one linear map (:meth:`operator`)."""
+        ...
+
+    @property
+    def drain_rounds(self) -> int:
+        """Extra rounds after the last step, so that what is in flight reaches everyone."""
+        ...
+
+    @property
+    def rebase_all(self) -> bool:
+        """Whether every agent restarts its consensus state at a new membership (ratio: the
+        mass a gone agent held or was given must go with it); otherwise only an agent that
+        was away itself does (PI's network mean recovers by itself)."""
+        ...
+
+    @property
+    def fallback(self) -> str | None:
+        """Why another method asked for runs this one instead (``None``: the one asked
+        for)."""
+        ...
+
+    @property
+    def in_processes(self) -> bool:
+        """Whether agent processes can run it (the centralized baseline runs in the engine
+        only)."""
+        ...
+
+    @property
+    def central(self) -> bool:
+        """Whether it reads every agent's input at one centre, so the engine runs it over
+        its central exchange (:class:`agent.exchange.CentralExchange`)."""
+        ...
 
     def initial(self, count: int, slots: int, channels: int,
-                agents: np.ndarray | None = None) -> Any: ...
+                agents: IntArray | None = None) -> Any: ...
     def restarted(self, state: Any) -> Any:
         """The state of a process that restarted mid-run (before its first round)."""
         ...
-    def begin(self, state: Any, target: np.ndarray, fresh: np.ndarray) -> Any: ...
-    def send(self, state: Any, rnd: int, out_degree: np.ndarray) -> tuple[Any, dict]: ...
-    def stand_in(self, state: Any, rnd: int) -> dict[str, np.ndarray]: ...
+    def begin(self, state: Any, target: FloatArray, fresh: BoolArray) -> Any: ...
+    def send(self, state: Any, rnd: int,
+             out_degree: FloatArray) -> tuple[Any, dict[str, AnyArray]]: ...
+    def stand_in(self, state: Any, rnd: int) -> dict[str, AnyArray]: ...
     def take(self, state: Any, rnd: int, received: Received) -> Any: ...
-    def average(self, state: Any) -> np.ndarray: ...
+    def average(self, state: Any) -> FloatArray: ...
     def memory_key(self, rnd: int) -> int: ...
     def messages_per_step(self, graph: Digraph) -> int: ...
 
@@ -223,9 +272,9 @@ class ConsensusMethod(Protocol):
 class PIState:
     """``tau``, ``eta`` (A, c) and the input ``tau0`` held over the step (A, c)."""
 
-    tau: np.ndarray
-    eta: np.ndarray
-    tau0: np.ndarray
+    tau: FloatArray
+    eta: FloatArray
+    tau0: FloatArray
 
 
 @dataclass(frozen=True)
@@ -258,19 +307,20 @@ class PIConsensus:
         return {"tau": True, "eta": True}
 
     def initial(self, count: int, slots: int, channels: int,
-                agents: np.ndarray | None = None) -> PIState:
+                agents: IntArray | None = None) -> PIState:
         zeros = np.zeros((count, channels))
         return PIState(zeros, zeros.copy(), zeros.copy())
 
-    def begin(self, state: PIState, target: np.ndarray, fresh: np.ndarray) -> PIState:
+    def begin(self, state: PIState, target: FloatArray, fresh: BoolArray) -> PIState:
         fresh = fresh[:, None]
         return PIState(tau=np.where(fresh, target, state.tau),
                        eta=np.where(fresh, 0.0, state.eta), tau0=target)
 
-    def send(self, state: PIState, rnd: int, out_degree: np.ndarray) -> tuple[PIState, dict]:
+    def send(self, state: PIState, rnd: int,
+             out_degree: FloatArray) -> tuple[PIState, dict[str, FloatArray]]:
         return state, {"tau": state.tau, "eta": state.eta}
 
-    def stand_in(self, state: PIState, rnd: int) -> dict[str, np.ndarray]:
+    def stand_in(self, state: PIState, rnd: int) -> dict[str, FloatArray]:
         # a neighbour never heard from adds no disagreement: count it at our own value
         return {"tau": state.tau[:, None, :], "eta": state.eta[:, None, :]}
 
@@ -281,7 +331,7 @@ class PIConsensus:
         )
         return evolve(state, tau=tau, eta=eta)
 
-    def average(self, state: PIState) -> np.ndarray:
+    def average(self, state: PIState) -> FloatArray:
         return state.tau
 
     def memory_key(self, rnd: int) -> int:
@@ -310,15 +360,15 @@ class RatioState:
     the last input ``last_input`` (A, c), the estimate ``tau = y / z`` (A, c), and
     ``new_life`` (A,): a restarted process, whose neighbours' sums so far are a baseline."""
 
-    y: np.ndarray
-    z: np.ndarray
-    sent: np.ndarray
-    sent_weight: np.ndarray
-    received: np.ndarray
-    received_weight: np.ndarray
-    last_input: np.ndarray
-    tau: np.ndarray
-    new_life: np.ndarray
+    y: FloatArray
+    z: FloatArray
+    sent: FloatArray
+    sent_weight: FloatArray
+    received: FloatArray
+    received_weight: FloatArray
+    last_input: FloatArray
+    tau: FloatArray
+    new_life: BoolArray
 
 
 @dataclass(frozen=True)
@@ -351,7 +401,7 @@ class RatioConsensus:
         return {"sigma": True, "omega": False}
 
     def initial(self, count: int, slots: int, channels: int,
-                agents: np.ndarray | None = None) -> RatioState:
+                agents: IntArray | None = None) -> RatioState:
         vectors, slotted = np.zeros((count, channels)), np.zeros((count, slots, channels))
         return RatioState(
             y=vectors, z=np.zeros(count), sent=vectors.copy(), sent_weight=np.zeros(count),
@@ -359,19 +409,20 @@ class RatioConsensus:
             last_input=vectors.copy(), tau=vectors.copy(), new_life=np.zeros(count, bool),
         )
 
-    def begin(self, state: RatioState, target: np.ndarray, fresh: np.ndarray) -> RatioState:
+    def begin(self, state: RatioState, target: FloatArray, fresh: BoolArray) -> RatioState:
         column = fresh[:, None]
         y = np.where(column, target, state.y + (target - state.last_input))
         z = np.where(fresh, 1.0, state.z)
         return evolve(state, y=y, z=z, last_input=target, tau=_ratio(y, z, state.tau))
 
-    def send(self, state: RatioState, rnd: int, out_degree: np.ndarray) -> tuple[RatioState, dict]:
+    def send(self, state: RatioState, rnd: int,
+             out_degree: FloatArray) -> tuple[RatioState, dict[str, FloatArray]]:
         sent, sent_weight = ratio_give(state.y, state.z, state.sent, state.sent_weight,
                                        out_degree)
         return evolve(state, sent=sent, sent_weight=sent_weight), {
             "sigma": sent, "omega": sent_weight}
 
-    def stand_in(self, state: RatioState, rnd: int) -> dict[str, np.ndarray]:
+    def stand_in(self, state: RatioState, rnd: int) -> dict[str, FloatArray]:
         # a slot never heard from: what was already taken, i.e. no mass
         return {"sigma": state.received, "omega": state.received_weight}
 
@@ -389,7 +440,7 @@ class RatioConsensus:
         return evolve(state, y=y, z=z, tau=_ratio(y, z, state.tau), received=incoming.copy(),
                        received_weight=incoming_weight.copy())
 
-    def average(self, state: RatioState) -> np.ndarray:
+    def average(self, state: RatioState) -> FloatArray:
         return state.tau
 
     def memory_key(self, rnd: int) -> int:
@@ -402,7 +453,7 @@ class RatioConsensus:
         return StepOperator.for_ratio(graph, self.rounds)
 
 
-def _ratio(y: np.ndarray, z: np.ndarray, previous: np.ndarray) -> np.ndarray:
+def _ratio(y: FloatArray, z: FloatArray, previous: FloatArray) -> FloatArray:
     """``y / z``, keeping the previous estimate of an agent whose weight has vanished."""
     usable = z > MIN_WEIGHT
     return np.where(usable[:, None], y / np.where(usable, z, 1.0)[:, None], previous)
@@ -415,8 +466,8 @@ def _ratio(y: np.ndarray, z: np.ndarray, previous: np.ndarray) -> np.ndarray:
 class FiniteTimeState:
     """The vector being averaged ``x`` and, inside a conjugate pair of factors, ``w = L x``."""
 
-    x: np.ndarray
-    w: np.ndarray
+    x: FloatArray
+    w: FloatArray
 
 
 @dataclass(frozen=True)
@@ -430,7 +481,7 @@ class FiniteTimeConsensus:
     the same round stands in), and the next step starts clean.
     """
 
-    schedule: Any  # topologies.finite_time.FiniteTimeSchedule
+    schedule: FiniteTimeSchedule
     name: str = "finite_time"
     cumulative: bool = True
     needs_every_round: bool = True
@@ -454,18 +505,18 @@ class FiniteTimeConsensus:
         return {"x": True}
 
     def initial(self, count: int, slots: int, channels: int,
-                agents: np.ndarray | None = None) -> FiniteTimeState:
+                agents: IntArray | None = None) -> FiniteTimeState:
         return FiniteTimeState(np.zeros((count, channels)), np.zeros((count, channels)))
 
-    def begin(self, state: FiniteTimeState, target: np.ndarray,
-              fresh: np.ndarray) -> FiniteTimeState:
+    def begin(self, state: FiniteTimeState, target: FloatArray,
+              fresh: BoolArray) -> FiniteTimeState:
         return FiniteTimeState(x=target.copy(), w=np.zeros_like(target))
 
     def send(self, state: FiniteTimeState, rnd: int,
-             out_degree: np.ndarray) -> tuple[FiniteTimeState, dict]:
+             out_degree: FloatArray) -> tuple[FiniteTimeState, dict[str, FloatArray]]:
         return state, {"x": outgoing(self.schedule.stages[rnd], state.x, state.w)}
 
-    def stand_in(self, state: FiniteTimeState, rnd: int) -> dict[str, np.ndarray]:
+    def stand_in(self, state: FiniteTimeState, rnd: int) -> dict[str, FloatArray]:
         return {"x": outgoing(self.schedule.stages[rnd], state.x, state.w)[:, None, :]}
 
     def take(self, state: FiniteTimeState, rnd: int, received: Received) -> FiniteTimeState:
@@ -473,7 +524,7 @@ class FiniteTimeConsensus:
                            sum_in_slot_order(received.values["x"]), received.in_degree)
         return FiniteTimeState(x, w)
 
-    def average(self, state: FiniteTimeState) -> np.ndarray:
+    def average(self, state: FiniteTimeState) -> FloatArray:
         return state.x
 
     def memory_key(self, rnd: int) -> int:
@@ -513,24 +564,25 @@ class CentralizedConsensus:
         return {"x": True}
 
     def initial(self, count: int, slots: int, channels: int,
-                agents: np.ndarray | None = None) -> FiniteTimeState:
+                agents: IntArray | None = None) -> FiniteTimeState:
         return FiniteTimeState(np.zeros((count, channels)), np.zeros((count, 0)))
 
-    def begin(self, state: FiniteTimeState, target: np.ndarray,
-              fresh: np.ndarray) -> FiniteTimeState:
+    def begin(self, state: FiniteTimeState, target: FloatArray,
+              fresh: BoolArray) -> FiniteTimeState:
         return evolve(state, x=target.copy())
 
-    def send(self, state, rnd: int, out_degree: np.ndarray) -> tuple[Any, dict]:
+    def send(self, state: FiniteTimeState, rnd: int,
+             out_degree: FloatArray) -> tuple[FiniteTimeState, dict[str, FloatArray]]:
         return state, {"x": state.x}
 
-    def stand_in(self, state, rnd: int) -> dict[str, np.ndarray]:
+    def stand_in(self, state: FiniteTimeState, rnd: int) -> dict[str, FloatArray]:
         return {"x": state.x[:, None, :]}
 
     def take(self, state: FiniteTimeState, rnd: int, received: Received) -> FiniteTimeState:
         # the centre's exchange delivers the network mean in the single slot of "mean"
         return evolve(state, x=received.values["mean"][:, 0, :].copy())
 
-    def average(self, state: FiniteTimeState) -> np.ndarray:
+    def average(self, state: FiniteTimeState) -> FloatArray:
         return state.x
 
     def memory_key(self, rnd: int) -> int:
@@ -560,8 +612,8 @@ class StepOperator:
     """
 
     kind: str
-    phi: np.ndarray
-    gamma: np.ndarray | None = None
+    phi: FloatArray
+    gamma: FloatArray | None = None
 
     @classmethod
     def for_pi(cls, graph: Digraph, gains: PIGains, rounds: int) -> StepOperator:
@@ -604,9 +656,9 @@ class FloodingInputs:
     """What the flooding method needs of a run besides its graph (:func:`build_method`):
     every agent forms each item's information itself, from the basis and the noise."""
 
-    basis: Any
-    sigma: np.ndarray
-    flow_sigma: np.ndarray
+    basis: CosineBasis
+    sigma: FloatArray
+    flow_sigma: FloatArray
     steps: int
     with_centre: bool
     direct: bool

@@ -20,7 +20,8 @@ class ShapeError(ValueError):
     The message names the expected and the actual shape.
     """
 
-    def __init__(self, what: str, expected: tuple | str, actual: tuple) -> None:
+    def __init__(self, what: str, expected: tuple[int, ...] | str,
+                 actual: tuple[int, ...]) -> None:
         super().__init__(f"{what}: expected shape {expected}, got {tuple(actual)}")
         self.expected = expected
         self.actual = tuple(actual)

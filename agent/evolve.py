@@ -7,12 +7,12 @@ step makes several changed copies of them; ``dataclasses.replace`` re-runs
 
 from __future__ import annotations
 
-from typing import TypeVar
+from typing import Any, TypeVar
 
 T = TypeVar("T")
 
 
-def evolve(instance: T, **changes) -> T:
+def evolve(instance: T, **changes: Any) -> T:
     """A copy of the frozen dataclass ``instance`` with ``changes`` (no ``__init__`` run).
 
     Only for dataclasses without ``__post_init__`` checks (the step's states):

@@ -21,11 +21,14 @@ to a sum in slot order.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol, TypeVar, cast
 
 import numpy as np
+from numpy.typing import NDArray
 
+from agent.arrays import AnyArray, BoolArray, ComplexArray, FloatArray, IntArray
 from agent.faults import EDGE, FaultPlan, LinkSet
 from agent.slot_order import sum_in_slot_order
 from agent.wire import EdgeWire
@@ -33,6 +36,8 @@ from topologies.graph import Digraph
 
 #: Memory key of the circle centres, which ride on every round's message.
 CENTRE = -1
+
+_Scalar = TypeVar("_Scalar", bound=np.generic)
 
 
 def stamp_of(step: int, rnd: int) -> int:
@@ -49,9 +54,9 @@ class Outgoing:
     sent with every round; ``key`` is the method's memory key of this round.
     """
 
-    values: dict[str, np.ndarray]
-    stand_in: dict[str, np.ndarray]
-    centre: np.ndarray
+    values: dict[str, AnyArray]
+    stand_in: dict[str, AnyArray]
+    centre: ComplexArray
     key: int
 
 
@@ -78,12 +83,12 @@ class Received:
         Valid slots whose message of this round did not arrive.
     """
 
-    values: dict[str, np.ndarray]
-    arrived: np.ndarray
-    first: np.ndarray
-    restarted: np.ndarray
-    in_degree: np.ndarray
-    out_degree: np.ndarray
+    values: dict[str, AnyArray]
+    arrived: BoolArray
+    first: BoolArray
+    restarted: BoolArray
+    in_degree: FloatArray
+    out_degree: FloatArray
     missing: int = 0
 
 
@@ -95,14 +100,14 @@ class Exchange(Protocol):
     stops the step's rounds there.
     """
 
-    in_degree: np.ndarray
-    out_degree: np.ndarray
+    in_degree: FloatArray
+    out_degree: FloatArray
     #: rounds after the last step's (a draining method's; 0 for the others)
     drain_rounds: int
 
     def round_allowed(self, step: int, rnd: int) -> bool: ...
     def exchange(self, step: int, rnd: int, outgoing: Outgoing) -> Received: ...
-    def newest_centre_sum(self, own: np.ndarray) -> np.ndarray: ...
+    def newest_centre_sum(self, own: ComplexArray) -> ComplexArray: ...
 
 
 @dataclass
@@ -115,12 +120,12 @@ class NeighbourMemory:
         Real slots (``False`` for the engine's padding).
     """
 
-    valid: np.ndarray
-    _known: dict[tuple[int, str], np.ndarray] = field(default_factory=dict)
-    _stamp: dict[int, np.ndarray] = field(default_factory=dict)
-    _heard: np.ndarray = field(init=False)
-    _reported: np.ndarray = field(init=False)
-    _restarted: np.ndarray = field(init=False)
+    valid: BoolArray
+    _known: dict[tuple[int, str], AnyArray] = field(default_factory=dict)
+    _stamp: dict[int, IntArray] = field(default_factory=dict)
+    _heard: BoolArray = field(init=False)
+    _reported: BoolArray = field(init=False)
+    _restarted: BoolArray = field(init=False)
 
     def __post_init__(self) -> None:
         self._all_valid = bool(self.valid.all())
@@ -128,8 +133,8 @@ class NeighbourMemory:
         self._reported = np.zeros(self.valid.shape, dtype=bool)
         self._restarted = np.zeros(self.valid.shape, dtype=bool)
 
-    def offer(self, key: int, values: dict[str, np.ndarray], mask: np.ndarray,
-              stamp: int | np.ndarray) -> None:
+    def offer(self, key: int, values: Mapping[str, AnyArray], mask: BoolArray,
+              stamp: int | IntArray) -> None:
         """Keep ``values`` (``(A, slots, ...)``) where ``mask`` and newer than what is known."""
         known_stamp = self._stamp.get(key)
         if known_stamp is None:
@@ -145,7 +150,8 @@ class NeighbourMemory:
         known_stamp[newer] = np.broadcast_to(stamp, known_stamp.shape)[newer]
         self._heard |= newer
 
-    def offer_slot(self, key: int, agent: int, slot: int, values: dict, stamp: int) -> None:
+    def offer_slot(self, key: int, agent: int, slot: int, values: Mapping[str, Any],
+                   stamp: int) -> None:
         """:meth:`offer` of one message (``values`` of one slot): the agent process's path,
         the same policy without building batch-shaped masks."""
         known_stamp = self._stamp.get(key)
@@ -163,15 +169,17 @@ class NeighbourMemory:
         known_stamp[agent, slot] = stamp
         self._heard[agent, slot] = True
 
-    def newest_centres(self, own: np.ndarray) -> np.ndarray:
+    def newest_centres(self, own: ComplexArray) -> ComplexArray:
         """Every slot's newest known circle centre ``(A, slots)``; ``own`` (A,) where none
         was heard yet (it adds no disagreement), zeros in padding slots."""
         known, stamp = self._known.get((CENTRE, "centre")), self._stamp.get(CENTRE)
         filler = np.broadcast_to(own[:, None], self.valid.shape)
-        chosen = filler if known is None else np.where(stamp >= 0, known, filler)
+        # (a value is known only with its stamps: ``stamp`` is there where ``known`` is)
+        chosen = filler if known is None else np.where(cast(IntArray, stamp) >= 0, known,
+                                                       filler)
         return np.where(self.valid, chosen, 0)
 
-    def forget(self, slots: np.ndarray) -> None:
+    def forget(self, slots: BoolArray) -> None:
         """A neighbour restarted (bool ``(A, slots)``): its old values mean nothing now."""
         for stamp in self._stamp.values():
             stamp[slots] = -1
@@ -179,18 +187,19 @@ class NeighbourMemory:
         self._reported &= ~slots
         self._restarted |= slots
 
-    def received(self, outgoing: Outgoing, step: int, rnd: int, in_degree: np.ndarray,
-                 out_degree: np.ndarray) -> Received:
+    def received(self, outgoing: Outgoing, step: int, rnd: int, in_degree: FloatArray,
+                 out_degree: FloatArray) -> Received:
         """The values of round ``(step, rnd)``: newest known, else the stand-in; the flags."""
         now = stamp_of(step, rnd)
         stamp = self._stamp.get(outgoing.key)
-        values = {}
+        values: dict[str, AnyArray] = {}
         for name, stand_in in {**outgoing.stand_in,
                                "centre": outgoing.centre[:, None]}.items():
             key = CENTRE if name == "centre" else outgoing.key
             known = self._known.get((key, name))
             key_stamp = self._stamp.get(key)
-            if known is not None and self._all_valid and key_stamp.min() >= 0:
+            # (a value is known only with its stamps: ``key_stamp`` is there where ``known`` is)
+            if known is not None and self._all_valid and cast(IntArray, key_stamp).min() >= 0:
                 values[name] = known  # heard from every slot: nothing to fill in
                 continue
             present = np.zeros(self.valid.shape, bool) if key_stamp is None else key_stamp >= 0
@@ -207,7 +216,7 @@ class NeighbourMemory:
                         missing=int((self.valid & ~arrived).sum()))
 
 
-def _expand(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
+def _expand(mask: BoolArray, like: AnyArray) -> BoolArray:
     return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
 
 
@@ -255,11 +264,11 @@ class InMemoryExchange:
     def round_allowed(self, step: int, rnd: int) -> bool:
         return True  # the engine holds every round
 
-    def newest_centre_sum(self, own: np.ndarray) -> np.ndarray:
+    def newest_centre_sum(self, own: ComplexArray) -> ComplexArray:
         centres = self.memory.newest_centres(own) if self.lossy else self.gather(own)
         return sum_in_slot_order(centres[..., None])[..., 0]
 
-    def gather(self, values: np.ndarray) -> np.ndarray:
+    def gather(self, values: NDArray[_Scalar]) -> NDArray[_Scalar]:
         """Each agent's in-neighbour values in slot order (zeros in padding slots)."""
         padded = np.concatenate([values, np.zeros_like(values[:1])], axis=0)
         return padded[self.index]
@@ -288,7 +297,7 @@ class InMemoryExchange:
         self.memory.offer(CENTRE, {"centre": centres}, mask, stamp)
         return self.memory.received(outgoing, step, rnd, self.in_degree, self.out_degree)
 
-    def _all_arrived(self, values: dict, centres: np.ndarray) -> Received:
+    def _all_arrived(self, values: dict[str, AnyArray], centres: ComplexArray) -> Received:
         values["centre"] = centres
         none = np.zeros(self.valid.shape, dtype=bool)
         return Received(values=values, arrived=self.valid, first=none, restarted=none,

@@ -38,11 +38,14 @@ Meaning under each clock:
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from agent.arrays import BoolArray, FloatArray, IntArray
 from agent.errors import ConfigError
 
 
@@ -160,13 +163,13 @@ _LINK_KEYS = {item.name for item in fields(LinkFaults)}
 _SECTION_KEYS = _LINK_KEYS | {"seed", "fixes", "commands", "edges", "partitions", "crashes"}
 
 
-def _link(values: dict, where: str, base: LinkFaults | None = None) -> LinkFaults:
+def _link(values: Mapping[str, Any], where: str, base: LinkFaults | None = None) -> LinkFaults:
     unknown = set(values) - _LINK_KEYS
     if unknown:
         raise ConfigError(
             f"{where}: unknown keys {sorted(unknown)}; accepted: {sorted(_LINK_KEYS)}"
         )
-    merged = {} if base is None else {k: getattr(base, k) for k in _LINK_KEYS}
+    merged: dict[str, Any] = {} if base is None else {k: getattr(base, k) for k in _LINK_KEYS}
     merged.update(values)
     return LinkFaults(**{k: float(v) if isinstance(v, int) and not isinstance(v, bool) else v
                          for k, v in merged.items()})
@@ -177,7 +180,7 @@ def _link(values: dict, where: str, base: LinkFaults | None = None) -> LinkFault
 _LOSS_KEYS = ("loss", "p_good_to_bad", "p_bad_to_good", "loss_good", "loss_bad")
 
 
-def _loss_only(values: dict, where: str) -> LinkFaults:
+def _loss_only(values: dict[str, Any], where: str) -> LinkFaults:
     if not isinstance(values, dict):
         raise ConfigError(f"{where} must be a table like {{ loss = 0.05 }}, got {values!r}")
     other = sorted(set(values) - set(_LOSS_KEYS))
@@ -203,7 +206,7 @@ def fault_seed(run_seed: int) -> int:
 
 
 def plan_from_section(
-    section: dict, agents: int, edges: list[tuple[int, int]], run_seed: int = 0
+    section: Mapping[str, Any], agents: int, edges: list[tuple[int, int]], run_seed: int = 0
 ) -> FaultPlan:
     """Build and check a :class:`FaultPlan` from the run file's ``[faults]`` section.
 
@@ -281,7 +284,7 @@ _MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
 DRAWS = 5
 
 
-def _mix(z: np.ndarray) -> np.ndarray:
+def _mix(z: NDArray[np.uint64]) -> NDArray[np.uint64]:
     """The splitmix64 finalizer (Steele, Lea and Flood 2014), on uint64 arrays."""
     z = z + _GOLDEN
     z = (z ^ (z >> np.uint64(30))) * _MIX1
@@ -289,8 +292,8 @@ def _mix(z: np.ndarray) -> np.ndarray:
     return z ^ (z >> np.uint64(31))
 
 
-def uniforms(seed: int, stream: int, source: np.ndarray, destination: np.ndarray,
-             step: int, rnd: int) -> np.ndarray:
+def uniforms(seed: int, stream: int, source: IntArray, destination: IntArray,
+             step: int, rnd: int) -> FloatArray:
     """``DRAWS`` uniforms in [0, 1) for each link's message ``(step, rnd)``: shape (links, DRAWS).
 
     ``u = hash(seed, stream, src, dst, step, round, j) / 2^64`` with a chain of
@@ -315,12 +318,12 @@ class Decisions:
     (sent and not reordered).
     """
 
-    sent: np.ndarray
-    delay: np.ndarray
-    reordered: np.ndarray
+    sent: IntArray
+    delay: FloatArray
+    reordered: BoolArray
 
     @property
-    def on_time(self) -> np.ndarray:
+    def on_time(self) -> BoolArray:
         return (self.sent > 0) & ~self.reordered
 
     def copies(self, index: int, reorder_delay: float, clock: str) -> list[float]:
@@ -386,7 +389,7 @@ class LinkSet:
     def __len__(self) -> int:
         return len(self.source)
 
-    def decide(self, step: int, rnd: int = 0, which: np.ndarray | None = None,
+    def decide(self, step: int, rnd: int = 0, which: IntArray | None = None,
                count: bool = True) -> Decisions:
         """The decisions for message ``(step, rnd)`` on the links ``which`` (default all).
 
@@ -420,11 +423,11 @@ class LinkSet:
             self.counts["injected_reorder"] += int(reordered.sum())
         return decisions
 
-    def _cut(self, index: np.ndarray, sim_time: float) -> np.ndarray:
+    def _cut(self, index: IntArray, sim_time: float) -> BoolArray:
         return np.array([self.plan.cut(int(self.source[i]), int(self.destination[i]), sim_time)
                          for i in index], dtype=bool)
 
-    def _bursty_loss(self, index: np.ndarray, step: int, rnd: int) -> np.ndarray:
+    def _bursty_loss(self, index: IntArray, step: int, rnd: int) -> FloatArray:
         """Gilbert-Elliott: advance each link's chain to message ``(step, rnd)``, then its loss.
 
         The chain moves once per message number ``step * rounds + rnd``; a link

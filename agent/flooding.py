@@ -41,13 +41,27 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from agent import information
+from agent.arrays import (
+    BoolArray,
+    ComplexArray,
+    FloatArray,
+    IntArray,
+    ObjectArray,
+    RecordArray,
+)
+from agent.basis import CosineBasis
 from agent.evolve import evolve
 from agent.measurement import measurement_variance
 from topologies.graph import Digraph
+
+if TYPE_CHECKING:  # annotations only: the exchange module imports this one (by the codec)
+    from agent.exchange import Received
+    from agent.signing import ItemSigner
 
 #: ``gap`` of an item that holds no measurement (an agent's first step, a restart, a
 #: measurement over too long a gap): it still says that its origin ran that step.
@@ -65,6 +79,8 @@ ITEM_FIELDS = [("origin", "<u2"), ("step", "<u4"), ("back", "<u2"), ("gap", "u1"
                ("point", "<c16"), ("ftilde", "<c16")]
 ITEM = np.dtype(ITEM_FIELDS)
 ITEM_WITH_CENTRE = np.dtype(ITEM_FIELDS + [("centre", "<c16")])
+#: With roles on, an item ends with its origin's Ed25519 signature (:mod:`agent.signing`).
+SIGNATURE_FIELD = ("signature", "u1", (64,))
 #: Largest |point| and |centre| an item may carry (the basis is periodic; anything this
 #: far out is garbage).
 MAX_POSITION = 1e6
@@ -72,9 +88,14 @@ _LIMB = 32
 _LOW_MASK = (1 << _LIMB) - 1
 
 
-def item_dtype(with_centre: bool) -> np.dtype:
-    """The wire layout of an item (the centre rides along with the consensus formation law)."""
-    return ITEM_WITH_CENTRE if with_centre else ITEM
+def item_dtype(with_centre: bool, signed: bool = False) -> np.dtype[np.void]:
+    """The wire layout of an item (the centre rides along with the consensus formation law;
+    with roles on, the origin's signature ends it: 105 bytes, 121 with the centre)."""
+    unsigned = ITEM_WITH_CENTRE if with_centre else ITEM
+    if not signed:
+        return unsigned
+    return np.dtype([*ITEM_FIELDS, *([("centre", "<c16")] if with_centre else []),
+                     SIGNATURE_FIELD])
 
 
 @dataclass(frozen=True)
@@ -83,8 +104,8 @@ class Packet:
     sender's account -- its watermark per origin ``(N,)`` and the items it holds beyond
     (``(origin, step)`` pairs). ``watermark`` is ``None`` in a stand-in (nothing heard)."""
 
-    items: np.ndarray
-    watermark: np.ndarray | None
+    items: RecordArray
+    watermark: IntArray | None
     beyond: frozenset[tuple[int, int]] = frozenset()
     #: the sender's round when it composed the account: ``step * rounds + round``
     stamp: int = 0
@@ -111,14 +132,15 @@ class ItemTable:
     in order and know when it holds all of them up to a step.
     """
 
-    def __init__(self, origins: int, steps: int, with_centre: bool) -> None:
+    def __init__(self, origins: int, steps: int, with_centre: bool,
+                 signed: bool = False) -> None:
         shape = (origins, steps + 1)
         self.exists = np.zeros(shape, dtype=bool)
-        self.records = np.zeros(shape, dtype=item_dtype(with_centre))
+        self.records = np.zeros(shape, dtype=item_dtype(with_centre, signed))
         self.successor = np.full((origins, steps + 2), -1, dtype=np.int64)
         self.steps = steps
 
-    def admit(self, items: np.ndarray) -> tuple[np.ndarray, int]:
+    def admit(self, items: RecordArray) -> tuple[BoolArray, int]:
         """Write the new items; which of ``items`` are now known facts, and how many
         contradicted what is known (another value for a known item, or a second item
         claiming the same predecessor): those are dropped. ``items`` name each
@@ -179,39 +201,39 @@ class FloodingState:
         The facts (shared; write-once).
     """
 
-    agents: np.ndarray
-    step: np.ndarray
-    watermark: np.ndarray
-    beyond: np.ndarray
-    outbox: np.ndarray
-    last_sent: np.ndarray
-    heard: np.ndarray
-    heard_beyond: np.ndarray
-    heard_known: np.ndarray
-    heard_stamp: np.ndarray
-    high: np.ndarray
-    low: np.ndarray
-    centre: np.ndarray
-    centre_step: np.ndarray
-    rejected: np.ndarray
+    agents: IntArray
+    step: IntArray
+    watermark: IntArray
+    beyond: ObjectArray
+    outbox: ObjectArray
+    last_sent: ObjectArray
+    heard: IntArray
+    heard_beyond: ObjectArray
+    heard_known: BoolArray
+    heard_stamp: IntArray
+    high: IntArray
+    low: IntArray
+    centre: ComplexArray
+    centre_step: IntArray
+    rejected: IntArray
     table: ItemTable = field(compare=False)
 
 
-def _sets(count: int, shape: tuple[int, ...] | None = None) -> np.ndarray:
+def _sets(count: int, shape: tuple[int, ...] | None = None) -> ObjectArray:
     array = np.empty(shape or (count,), dtype=object)
     for index in np.ndindex(array.shape):
         array[index] = frozenset()
     return array
 
 
-def _dicts(count: int) -> np.ndarray:
+def _dicts(count: int) -> ObjectArray:
     array = np.empty(count, dtype=object)
     for index in range(count):
         array[index] = {}
     return array
 
 
-def _distances(graph: Digraph) -> np.ndarray:
+def _distances(graph: Digraph) -> IntArray:
     """Hops from every agent (row) to every other (column) along the directed edges."""
     n, outs = graph.n, graph.out_neighbours
     distance = np.full((n, n), n + 1, dtype=np.int64)
@@ -265,9 +287,9 @@ class FloodingConsensus:
 
     graph: Digraph
     rounds: int
-    basis: object
-    weight_difference: np.ndarray = field(compare=False)
-    weight_direct: np.ndarray = field(compare=False)
+    basis: CosineBasis
+    weight_difference: FloatArray = field(compare=False)
+    weight_direct: FloatArray = field(compare=False)
     max_ftilde: float
     steps: int
     with_centre: bool
@@ -287,6 +309,8 @@ class FloodingConsensus:
     fallback: str | None = None
     in_processes: bool = True
     central: bool = False
+    #: roles on (a process): signs the agent's own items (:class:`agent.signing.ItemSigner`)
+    signer: ItemSigner | None = field(default=None, compare=False)
 
     def restarted(self, state: FloodingState) -> FloodingState:
         return state  # a restarted agent rebuilds what it held from its neighbours' replay
@@ -311,11 +335,11 @@ class FloodingConsensus:
         return float(2.0 ** (int(np.ceil(np.log2(largest))) - 61))
 
     @cached_property
-    def distance(self) -> np.ndarray:
+    def distance(self) -> IntArray:
         return _distances(self.graph)
 
     @cached_property
-    def _forwards(self) -> np.ndarray:
+    def _forwards(self) -> BoolArray:
         """``[a, o]``: agent ``a`` forwards a new item of origin ``o`` (an out-neighbour is
         farther from ``o``, or cannot tell ``a`` what it holds: no edge back)."""
         graph, distance = self.graph, self.distance
@@ -347,7 +371,7 @@ class FloodingConsensus:
 
     # -- the method interface -----------------------------------------------------------
     def initial(self, count: int, slots: int, channels: int,
-                agents: np.ndarray | None = None) -> FloodingState:
+                agents: IntArray | None = None) -> FloodingState:
         agents = np.arange(count) if agents is None else agents
         n = self.graph.n
         size = information.ChannelLayout(self.basis.size).channels
@@ -365,13 +389,14 @@ class FloodingConsensus:
             centre=np.zeros((count, n), dtype=complex),
             centre_step=np.full((count, n), -1, dtype=np.int64),
             rejected=np.zeros(count, dtype=np.int64),
-            table=ItemTable(n, self.steps, self.with_centre),
+            table=ItemTable(n, self.steps, self.with_centre, self.signer is not None),
         )
 
-    def begin(self, state: FloodingState, target: np.ndarray, fresh: np.ndarray):
+    def begin(self, state: FloodingState, target: FloatArray,
+              fresh: BoolArray) -> FloodingState:
         return state  # the step's input is its items (:meth:`measure`)
 
-    def item_channels(self, items: np.ndarray) -> np.ndarray:
+    def item_channels(self, items: RecordArray) -> FloatArray:
         """The filter channels ``[triu(C), Re y, Im y]`` of items (count, d):
         ``w psi psi^T`` and ``w psi ftilde`` with the weight the run gives the origin."""
         gap = items["gap"].astype(np.int64)
@@ -383,8 +408,8 @@ class FloodingConsensus:
         psi = self.basis.evaluate(np.ascontiguousarray(items["point"]))
         return information.weighted_channels(psi, np.ascontiguousarray(items["ftilde"]), weight)
 
-    def make_items(self, state: FloodingState, step: int, gap: np.ndarray, point: np.ndarray,
-                   ftilde: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def make_items(self, state: FloodingState, step: int, gap: IntArray, point: ComplexArray,
+                   ftilde: ComplexArray, centre: ComplexArray) -> tuple[RecordArray, BoolArray]:
         """The items of the state's agents for ``step`` (one each), and which are made.
 
         ``gap`` is 0 where an agent measured nothing. Each item links to its origin's
@@ -405,7 +430,8 @@ class FloodingConsensus:
                 made[a] = False  # nothing heard yet: where its chain stopped is not known
                 continue
             previous[a] = self._last_known_own(state, a)
-        items = np.zeros(state.agents.shape[0], dtype=item_dtype(self.with_centre))
+        items = np.zeros(state.agents.shape[0],
+                         dtype=item_dtype(self.with_centre, self.signer is not None))
         items["origin"] = state.agents
         items["step"] = step
         back = np.where(previous >= 0, step - previous, 0)
@@ -415,10 +441,12 @@ class FloodingConsensus:
         items["ftilde"] = np.where(gap == EMPTY, 0, ftilde)
         if self.with_centre:
             items["centre"] = centre
+        if self.signer is not None:
+            items = self.signer.sign(items)
         return items, made
 
     @staticmethod
-    def _last_known_own(state: FloodingState, a: int) -> int:
+    def _last_known_own(state: FloodingState, a: int | np.integer[Any]) -> int:
         """The newest item of agent ``a``'s own origin its neighbours' accounts name."""
         own = int(state.agents[a])
         known = state.heard_known[a]
@@ -428,12 +456,12 @@ class FloodingConsensus:
             newest = max([newest, *steps])
         return newest
 
-    def newest_own_item(self, state: FloodingState) -> np.ndarray:
+    def newest_own_item(self, state: FloodingState) -> IntArray:
         """The step of each agent's newest own item (-1: none)."""
         return state.step
 
-    def measure(self, state: FloodingState, items: np.ndarray,
-                present: np.ndarray | None = None) -> FloodingState:
+    def measure(self, state: FloodingState, items: RecordArray,
+                present: BoolArray | None = None) -> FloodingState:
         """Each agent takes its own item of this step (row ``a``: ``items[a]``); an agent
         not ``present`` (it sits the step out) makes none."""
         taking = np.ones(len(items), bool) if present is None else np.asarray(present, bool)
@@ -442,7 +470,8 @@ class FloodingConsensus:
         return self.hold(state, [items[a:a + 1] if taking[a] else None
                                   for a in range(len(items))])
 
-    def send(self, state: FloodingState, rnd: int, out_degree: np.ndarray):
+    def send(self, state: FloodingState, rnd: int,
+             out_degree: FloatArray) -> tuple[FloodingState, dict[str, ObjectArray]]:
         packets = np.empty(len(state.agents), dtype=object)
         last_sent = state.last_sent.copy()
         outbox = state.outbox.copy()
@@ -464,16 +493,16 @@ class FloodingConsensus:
             outbox[a], last_sent[a] = outbox[a] - keys, recent
         return evolve(state, outbox=outbox, last_sent=last_sent), {"flood": packets}
 
-    def stand_in(self, state: FloodingState, rnd: int) -> dict[str, np.ndarray]:
+    def stand_in(self, state: FloodingState, rnd: int) -> dict[str, ObjectArray]:
         empty = np.empty((len(state.agents), 1), dtype=object)
         empty[:, 0] = [Packet(state.table.records[:0, 0], None)] * len(state.agents)
         return {"flood": empty}
 
-    def take(self, state: FloodingState, rnd: int, received) -> FloodingState:
+    def take(self, state: FloodingState, rnd: int, received: Received) -> FloodingState:
         packets = received.values["flood"]
         heard, heard_beyond = state.heard.copy(), state.heard_beyond.copy()
         heard_known, heard_stamp = state.heard_known.copy(), state.heard_stamp.copy()
-        batches: list[list[np.ndarray]] = [[] for _ in range(len(state.agents))]
+        batches: list[list[RecordArray]] = [[] for _ in range(len(state.agents))]
         for a in range(packets.shape[0]):
             for slot in range(packets.shape[1]):
                 packet = packets[a, slot]
@@ -490,12 +519,12 @@ class FloodingConsensus:
                        heard_stamp=heard_stamp)
         return self.hold(state, [np.concatenate(b) if b else None for b in batches])
 
-    def average(self, state: FloodingState) -> np.ndarray:
+    def average(self, state: FloodingState) -> FloatArray:
         """The network mean of the filter channels (the exact sum of the items held over
         ``N``), and with the consensus law the mean of the newest centres held."""
         n = float(self.graph.n)
         total = (state.high.astype(float) * float(1 << _LIMB) + state.low.astype(float))
-        mean = total * (self.quantum / n)
+        mean: FloatArray = total * (self.quantum / n)
         if not self.with_centre:
             return mean
         known = state.centre_step >= 0
@@ -550,29 +579,30 @@ class FloodingConsensus:
             owed -= their_beyond
             if len(owed) > MAX_ITEMS_PER_MESSAGE:
                 break
-        return owed - state.last_sent[a].keys()
+        unsent: set[tuple[int, int]] = owed - state.last_sent[a].keys()
+        return unsent
 
-    def _valid(self, items: np.ndarray) -> np.ndarray:
+    def _valid(self, items: RecordArray) -> BoolArray:
         """Items within the run: origin, step, link, gap and magnitudes in range."""
         gap = items["gap"]
         allowed_gap = (gap == DIRECT) if self.direct else ((gap >= 1) & (gap <= MAX_GAP))
-        ok = ((items["origin"] < self.graph.n) & (items["step"] <= self.steps)
-              & (items["back"].astype(np.int64) <= items["step"].astype(np.int64))
-              & ((gap == EMPTY) | allowed_gap)
-              & (np.abs(items["ftilde"]) <= self.max_ftilde)
-              & (np.abs(items["point"]) <= MAX_POSITION))
+        ok: BoolArray = ((items["origin"] < self.graph.n) & (items["step"] <= self.steps)
+                         & (items["back"].astype(np.int64) <= items["step"].astype(np.int64))
+                         & ((gap == EMPTY) | allowed_gap)
+                         & (np.abs(items["ftilde"]) <= self.max_ftilde)
+                         & (np.abs(items["point"]) <= MAX_POSITION))
         if self.with_centre:
             ok &= np.abs(items["centre"]) <= MAX_POSITION
         return ok
 
-    def hold(self, state: FloodingState, batches: list[np.ndarray | None]) -> FloodingState:
+    def hold(self, state: FloodingState, batches: list[RecordArray | None]) -> FloodingState:
         """Agent ``a`` takes in the items of ``batches[a]``: the new ones are added to its
         sums, its account and its outbox."""
         table = state.table
         watermark, beyond, outbox = state.watermark.copy(), state.beyond.copy(), \
             state.outbox.copy()
         rejected, centre, centre_step = state.rejected.copy(), state.centre, state.centre_step
-        additions: list[tuple[int, np.ndarray]] = []
+        additions: list[tuple[int, RecordArray]] = []
         for a, items in enumerate(batches):
             if items is None or not len(items):
                 continue
@@ -634,13 +664,13 @@ class FloodingConsensus:
         return evolve(state, watermark=watermark, beyond=beyond, outbox=outbox, high=high,
                       low=low, rejected=rejected, centre=centre, centre_step=centre_step)
 
-    def _units(self, items: np.ndarray) -> np.ndarray:
+    def _units(self, items: RecordArray) -> IntArray:
         """Items' channels in whole units of :attr:`quantum` (int64, below 2^61)."""
         return np.rint(self.item_channels(items) / self.quantum).astype(np.int64)
 
 
-def build_flooding(graph: Digraph, rounds: int | None, basis, sigma: np.ndarray,
-                   flow_sigma: np.ndarray, dt: float, steps: int, with_centre: bool,
+def build_flooding(graph: Digraph, rounds: int | None, basis: CosineBasis, sigma: FloatArray,
+                   flow_sigma: FloatArray, dt: float, steps: int, with_centre: bool,
                    direct: bool, resend_steps: int = 0) -> FloodingConsensus:
     """The flooding method of a run: rounds default to the graph's diameter.
 

@@ -22,6 +22,7 @@ from typing import ClassVar, Protocol
 
 import numpy as np
 
+from agent.arrays import ComplexArray, FloatArray
 from agent.errors import ConfigError
 from topologies.graph import Digraph
 
@@ -41,8 +42,8 @@ class FormationLaw(Protocol):
         """Whether the mean centre rides in the consensus (two more channels, ``x, y``)."""
         ...
 
-    def offset(self, centre: np.ndarray, neighbour_centre_sum: np.ndarray,
-               in_degree: np.ndarray, mean_centre: np.ndarray | None) -> np.ndarray:
+    def offset(self, centre: ComplexArray, neighbour_centre_sum: ComplexArray,
+               in_degree: FloatArray, mean_centre: ComplexArray | None) -> ComplexArray:
         """``P c`` of every agent (A,), complex."""
         ...
 
@@ -51,10 +52,10 @@ class FormationLaw(Protocol):
         ...
 
 
-def laplacian_offset(centre: np.ndarray, neighbour_centre_sum: np.ndarray,
-                     in_degree: np.ndarray) -> np.ndarray:
+def laplacian_offset(centre: ComplexArray, neighbour_centre_sum: ComplexArray,
+                     in_degree: FloatArray) -> ComplexArray:
     """``(L c)_k = deg_k c_k - sum_{j in N_k} c_j``."""
-    offset: np.ndarray = np.asarray(in_degree, dtype=float) * centre - neighbour_centre_sum
+    offset: ComplexArray = np.asarray(in_degree, dtype=float) * centre - neighbour_centre_sum
     return offset
 
 
@@ -63,8 +64,8 @@ class LaplacianLaw:
     name: ClassVar[str] = "laplacian"
     carries_centre: ClassVar[bool] = False
 
-    def offset(self, centre: np.ndarray, neighbour_centre_sum: np.ndarray,
-               in_degree: np.ndarray, mean_centre: np.ndarray | None) -> np.ndarray:
+    def offset(self, centre: ComplexArray, neighbour_centre_sum: ComplexArray,
+               in_degree: FloatArray, mean_centre: ComplexArray | None) -> ComplexArray:
         return laplacian_offset(centre, neighbour_centre_sum, in_degree)
 
     def check(self, graph: Digraph) -> None:
@@ -80,11 +81,12 @@ class AllToAllLaw:
     name: ClassVar[str] = "all_to_all"
     carries_centre: ClassVar[bool] = False
 
-    def offset(self, centre: np.ndarray, neighbour_centre_sum: np.ndarray,
-               in_degree: np.ndarray, mean_centre: np.ndarray | None) -> np.ndarray:
+    def offset(self, centre: ComplexArray, neighbour_centre_sum: ComplexArray,
+               in_degree: FloatArray, mean_centre: ComplexArray | None) -> ComplexArray:
         # on the complete graph (L c)_k = N (c_k - mean c)
         degree = np.asarray(in_degree, dtype=float)
-        scaled: np.ndarray = laplacian_offset(centre, neighbour_centre_sum, degree) / (degree + 1.0)
+        scaled: ComplexArray = laplacian_offset(centre, neighbour_centre_sum,
+                                                degree) / (degree + 1.0)
         return scaled
 
     def check(self, graph: Digraph) -> None:
@@ -99,11 +101,11 @@ class ConsensusLaw:
     name: ClassVar[str] = "consensus"
     carries_centre: ClassVar[bool] = True
 
-    def offset(self, centre: np.ndarray, neighbour_centre_sum: np.ndarray,
-               in_degree: np.ndarray, mean_centre: np.ndarray | None) -> np.ndarray:
+    def offset(self, centre: ComplexArray, neighbour_centre_sum: ComplexArray,
+               in_degree: FloatArray, mean_centre: ComplexArray | None) -> ComplexArray:
         if mean_centre is None:
             raise ValueError("the consensus law steers on the consensus' mean centre")
-        offset: np.ndarray = centre - mean_centre
+        offset: ComplexArray = centre - mean_centre
         return offset
 
     def check(self, graph: Digraph) -> None:

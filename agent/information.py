@@ -24,6 +24,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 from scipy.linalg import lapack
 
+from agent.arrays import BoolArray, ComplexArray, FloatArray, IntArray
 from agent.errors import EstimateError, ShapeError
 
 
@@ -47,7 +48,7 @@ class ChannelLayout:
 
 
 @lru_cache(maxsize=16)
-def _upper_indices(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _upper_indices(size: int) -> tuple[IntArray, IntArray, IntArray]:
     rows, cols = np.triu_indices(size)
     # position of every (a, b) of the full matrix in the packed upper triangle
     position = np.empty((size, size), dtype=np.intp)
@@ -56,7 +57,7 @@ def _upper_indices(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return rows, cols, position.reshape(-1)
 
 
-def pack_upper(matrix: np.ndarray) -> np.ndarray:
+def pack_upper(matrix: FloatArray) -> FloatArray:
     """Upper triangle (row-major) of symmetric matrices ``(..., l, l) -> (..., l(l+1)/2)``."""
     size = matrix.shape[-1]
     if matrix.shape[-2] != size:
@@ -65,7 +66,7 @@ def pack_upper(matrix: np.ndarray) -> np.ndarray:
     return matrix[..., rows, cols]
 
 
-def unpack_upper(packed: np.ndarray, size: int) -> np.ndarray:
+def unpack_upper(packed: FloatArray, size: int) -> FloatArray:
     """Symmetric matrices from their packed upper triangle ``(..., l(l+1)/2) -> (..., l, l)``."""
     expected = size * (size + 1) // 2
     if packed.shape[-1] != expected:
@@ -75,8 +76,8 @@ def unpack_upper(packed: np.ndarray, size: int) -> np.ndarray:
 
 
 def measurement_channels(
-    psi: np.ndarray, ftilde: np.ndarray, variance: float | np.ndarray
-) -> np.ndarray:
+    psi: FloatArray, ftilde: ComplexArray, variance: float | FloatArray
+) -> FloatArray:
     """Consensus input ``tau0 = [triu(C), Re y, Im y]`` of one measurement per agent.
 
     ``C = psi psi^T / R`` and ``y = psi ftilde / R`` (``docs/method.md``,
@@ -95,7 +96,7 @@ def measurement_channels(
     return weighted_channels(psi, ftilde, 1.0 / np.asarray(variance, dtype=float))
 
 
-def weighted_channels(psi: np.ndarray, ftilde: np.ndarray, weight: np.ndarray) -> np.ndarray:
+def weighted_channels(psi: FloatArray, ftilde: ComplexArray, weight: FloatArray) -> FloatArray:
     """``[triu(w psi psi^T), Re(w psi ftilde), Im(w psi ftilde)]`` with the weight ``w = 1 / R``
     given directly (``(...)``), as a flooding agent derives it for an item it holds."""
     size = psi.shape[-1]
@@ -106,7 +107,7 @@ def weighted_channels(psi: np.ndarray, ftilde: np.ndarray, weight: np.ndarray) -
     return np.concatenate([upper, y.real, y.imag], axis=-1)
 
 
-def split_channels(tau: np.ndarray, layout: ChannelLayout) -> tuple[np.ndarray, np.ndarray]:
+def split_channels(tau: FloatArray, layout: ChannelLayout) -> tuple[FloatArray, ComplexArray]:
     """``(C, y)`` from a consensus vector: symmetric ``(..., l, l)`` and complex ``(..., l)``."""
     if tau.shape[-1] != layout.channels:
         raise ShapeError("consensus vector", f"(..., {layout.channels})", tau.shape)
@@ -118,7 +119,7 @@ def split_channels(tau: np.ndarray, layout: ChannelLayout) -> tuple[np.ndarray, 
 
 def prior(
     size: int, information_value: float, leading: tuple[int, ...] = ()
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[FloatArray, ComplexArray]:
     """Prior ``I_0 = Id / sigma_a^2``, ``i_0 = 0``: every coefficient zero-mean with sd ``sigma_a``.
 
     ``information_value`` is ``1 / sigma_a^2``. A prior sized to the flow the
@@ -132,16 +133,17 @@ def prior(
 
 
 def accumulate(
-    information: np.ndarray,
-    vector: np.ndarray,
-    matrix_increment: np.ndarray,
-    vector_increment: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
+    information: FloatArray,
+    vector: ComplexArray,
+    matrix_increment: FloatArray,
+    vector_increment: ComplexArray,
+) -> tuple[FloatArray, ComplexArray]:
     """``I <- I + C``, ``i <- i + y`` (a pure function: new arrays out)."""
     return information + matrix_increment, vector + vector_increment
 
 
-def solve_each(information: np.ndarray, vector: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def solve_each(information: FloatArray, vector: ComplexArray
+               ) -> tuple[ComplexArray, BoolArray]:
     """``ahat = I^{-1} i`` of every system by Cholesky, ``I = G G^T``, and which succeeded.
 
     ``G z = i``, ``G^T ahat = z`` with LAPACK's ``potrf``/``potrs`` (real and
@@ -179,7 +181,7 @@ def solve_each(information: np.ndarray, vector: np.ndarray) -> tuple[np.ndarray,
     return estimate, ok.reshape(lead)
 
 
-def floor_eigenvalues(information: np.ndarray, floor: float) -> np.ndarray:
+def floor_eigenvalues(information: FloatArray, floor: float) -> FloatArray:
     """The nearest symmetric matrix to ``I`` with ``I >= floor Id``: ``V max(Lambda, floor) V^T``.
 
     ``I = V Lambda V^T`` (its symmetric part's eigendecomposition). The set
@@ -198,10 +200,11 @@ def floor_eigenvalues(information: np.ndarray, floor: float) -> np.ndarray:
     symmetric = 0.5 * (information + np.swapaxes(information, -1, -2))
     values, vectors = np.linalg.eigh(symmetric)
     raised = np.maximum(values, floor)
-    return (vectors * raised[..., None, :]) @ np.swapaxes(vectors, -1, -2)
+    floored: FloatArray = (vectors * raised[..., None, :]) @ np.swapaxes(vectors, -1, -2)
+    return floored
 
 
-def solve(information: np.ndarray, vector: np.ndarray) -> np.ndarray:
+def solve(information: FloatArray, vector: ComplexArray) -> ComplexArray:
     """``ahat = I^{-1} i`` by Cholesky (:func:`solve_each`).
 
     Raises
@@ -227,8 +230,8 @@ class CentralizedFilter:
     """
 
     layout: ChannelLayout
-    information: np.ndarray
-    vector: np.ndarray
+    information: FloatArray
+    vector: ComplexArray
 
     @classmethod
     def start(cls, layout: ChannelLayout, prior_information: float) -> CentralizedFilter:
@@ -236,7 +239,7 @@ class CentralizedFilter:
         return cls(layout, information, vector)
 
     @cached_property
-    def estimate(self) -> np.ndarray:
+    def estimate(self) -> ComplexArray:
         """``ahat = I^{-1} i`` (complex, shape ``(l,)``)."""
         return solve(self.information, self.vector)
 
@@ -251,7 +254,7 @@ class CentralizedFilter:
                                  prior_matrix + discount * (self.information - prior_matrix),
                                  discount * self.vector)
 
-    def update(self, inputs: np.ndarray) -> CentralizedFilter:
+    def update(self, inputs: FloatArray) -> CentralizedFilter:
         """Add the filter channels of every agent's input (``(A, d)`` or more channels)."""
         matrix, vector = split_channels(inputs[:, : self.layout.channels].sum(axis=0),
                                         self.layout)

@@ -25,6 +25,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, cast
 
 from agent import codec
 from agent.codec import RunMessage
@@ -34,6 +35,9 @@ from agent.peer import Peer
 from agent.snapshot import SnapshotServer
 from agent.spec import RunSpec, differences
 from agent.transport import Endpoints, open_session, publisher_options, undeclare_all
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    import zenoh
 
 log = logging.getLogger("flowswarm.agent")
 
@@ -66,8 +70,8 @@ def started_before(life: int, other: int) -> bool:
     return life != other and (other - life) % LIFE_MODULUS < LIFE_MODULUS // 2
 
 
-def fetch_run(session, keys: Keys, deadline: float, interrupted: threading.Event
-              ) -> RunMessage | None:
+def fetch_run(session: zenoh.Session, keys: Keys, deadline: float,
+              interrupted: threading.Event) -> RunMessage | None:
     """The world's run description, asking until ``deadline``; ``None`` if no world answered.
 
     Raises
@@ -80,7 +84,8 @@ def fetch_run(session, keys: Keys, deadline: float, interrupted: threading.Event
             if reply.ok is None:
                 continue
             try:
-                message = codec.decode(reply.ok.payload.to_bytes(), "run", "world", None)
+                message = cast(RunMessage, codec.decode(reply.ok.payload.to_bytes(), "run",
+                                                        "world", None))
             except codec.WireError as error:
                 if error.reason == "version":
                     raise RunMismatchError(f"the world {error}; run both from the same "
@@ -109,18 +114,18 @@ def check_agreement(spec: RunSpec, world: RunMessage, who: str) -> None:
 class JoinedSession:
     """An agent's open session with everything declared, closed on exit."""
 
-    session: object
+    session: zenoh.Session
     peer: Peer
     life: int
-    edge_publishers: dict
-    command_publisher: object
-    state_publisher: object
-    subscribers: list
+    edge_publishers: dict[int, zenoh.Publisher]
+    command_publisher: zenoh.Publisher
+    state_publisher: zenoh.Publisher
+    subscribers: list[zenoh.Subscriber[None] | zenoh.Queryable[None]]
     world_timeout: float
     #: the final state's publisher: it never drops (the state publisher does in realtime)
-    final_state_publisher: object = None
-    token: object = None
-    claim: object = None
+    final_state_publisher: zenoh.Publisher | None = None
+    token: zenoh.LivelinessToken | None = None
+    claim: zenoh.LivelinessToken | None = None
     #: this agent's filter snapshot, answered on its snapshot key (``agent.snapshot``)
     snapshots: SnapshotServer | None = None
     world_gone_since: float | None = field(default=None)
@@ -138,21 +143,22 @@ class JoinedSession:
 
     def close(self) -> None:
         undeclare_all([*self.subscribers, self.claim, self.token])
-        self.session.close()
+        self.session.close()  # type: ignore[no-untyped-call]  # (zenoh's stub: no annotation)
 
     def __enter__(self) -> JoinedSession:
         return self
 
-    def __exit__(self, *_exc) -> None:
+    def __exit__(self, *_exc: object) -> None:
         time.sleep(0.2)  # let the final state leave before the session closes
         self.close()
 
 
-def _declare(session, spec: RunSpec, agent_id: int, life: int) -> JoinedSession:
+def _declare(session: zenoh.Session, spec: RunSpec, agent_id: int,
+             life: int) -> JoinedSession:
     keys = Keys(default_prefix(spec.runtime.run_id))
-    peer = Peer(keys, codec.Shapes.of(spec), f"agent {agent_id}", log)
+    peer = Peer(keys, codec.Shapes.of(spec, signed=spec.roles), f"agent {agent_id}", log)
     inbox = peer.inbox
-    subscribers = [
+    subscribers: list[zenoh.Subscriber[None] | zenoh.Queryable[None]] = [
         # fixes are stamped on arrival: a realtime step's deadline counts from then
         session.declare_subscriber(keys.fix(agent_id), inbox.stamping_callback),
         session.declare_subscriber(keys.control, inbox.callback),
@@ -182,7 +188,8 @@ def _declare(session, spec: RunSpec, agent_id: int, life: int) -> JoinedSession:
                          float(spec.runtime.world_timeout), final_state, snapshots=snapshots)
 
 
-def _claimed_by_others(session, keys: Keys, agent_id: int, life: int) -> set[int]:
+def _claimed_by_others(session: zenoh.Session, keys: Keys, agent_id: int,
+                       life: int) -> set[int]:
     """Lives of other processes holding a claim on ``agent_id``."""
     found = [str(reply.ok.key_expr) for reply in
              session.liveliness().get(keys.claims_of(agent_id), timeout=2.0)
@@ -190,7 +197,8 @@ def _claimed_by_others(session, keys: Keys, agent_id: int, life: int) -> set[int
     return keys.claim_lives(found).get(agent_id, set()) - {life}
 
 
-def _routes_up(joined: JoinedSession, deadline: float, interrupted: threading.Event) -> list:
+def _routes_up(joined: JoinedSession, deadline: float,
+              interrupted: threading.Event) -> list[zenoh.Publisher]:
     """Publishers still without a subscriber at ``deadline`` (empty when all are matched).
 
     Gives up early when the world's token goes away: the run it agreed to is over.
@@ -204,7 +212,9 @@ def _routes_up(joined: JoinedSession, deadline: float, interrupted: threading.Ev
             raise WorldGoneError("the world's liveliness token went away while this agent "
                                  "waited for routes to its neighbours")
         seen = seen or present
-        waiting = [p for p in waiting if not p.matching_status.matching]
+        # (zenoh's stub types matching_status as a bool; it is a MatchingStatus)
+        waiting = [p for p in waiting
+                   if not p.matching_status.matching]  # type: ignore[attr-defined]
         time.sleep(0.01)
     return waiting
 

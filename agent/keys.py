@@ -26,7 +26,9 @@ other module builds or parses key strings.
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import cast
 
 from agent.errors import ConfigError
 
@@ -115,7 +117,7 @@ class Keys:
     def claims_of(self, index: int) -> str:
         return f"{self.prefix}/claim/agent/{index}/*"
 
-    def claim_lives(self, keys) -> dict[int, set[int]]:
+    def claim_lives(self, keys: Iterable[str]) -> dict[int, set[int]]:
         """``index -> lives`` of the claim tokens among ``keys``."""
         lives: dict[int, set[int]] = {}
         head = f"{self.prefix}/claim/agent/"
@@ -182,18 +184,53 @@ class Keys:
         parsed = self.parse(key)
         return parsed[1][0] if parsed is not None and parsed[0] == "alive" else None
 
-    def alive_indices(self, keys, role: str = "agent") -> set[int]:
+    def alive_indices(self, keys: Iterable[str], role: str = "agent") -> set[int]:
         """Indices of the liveliness tokens of ``role`` among ``keys``."""
         return {i for i in (self.alive_index(key, role) for key in keys) if i is not None}
 
-    def alive_lives(self, keys, role: str = "agent") -> dict[int, set[int]]:
+    def alive_lives(self, keys: Iterable[str], role: str = "agent") -> dict[int, set[int]]:
         """``index -> lives`` of the liveliness tokens of ``role`` among ``keys``."""
         lives: dict[int, set[int]] = {}
         for key in keys:
-            if self.alive_index(key, role) is not None:
-                index, life = self.parse(key)[1]
+            if self.alive_index(key, role) is not None:  # (then its key parses)
+                index, life = cast("tuple[str, tuple[int, ...]]", self.parse(key))[1]
                 lives.setdefault(index, set()).add(life)
         return lives
+
+
+def access_grants(prefix: str, role: str, index: int = 0) -> dict[str, list[str]]:
+    """What a role may send into a peer under the access control of :mod:`agent.roles`:
+    Zenoh message kind -> key expressions.
+
+    ``role`` is ``world``, ``agent`` (agent ``index``) or ``watcher`` (a viewer or the
+    demo's launcher: subscriptions only). ``prefix`` may hold a ``*`` chunk
+    (``flowswarm/*``: any run id).
+    """
+    p = prefix
+    watching = {"declare_liveliness_subscriber": [f"{p}/alive/**"],
+                "liveliness_query": [f"{p}/alive/**"]}
+    if role == "world":
+        return {"put": [f"{p}/world/**"],
+                "declare_subscriber": [f"{p}/agent/*/cmd", f"{p}/agent/*/state"],
+                "declare_queryable": [f"{p}/world/run"], "reply": [f"{p}/world/run"],
+                "liveliness_token": [f"{p}/alive/world/**"], **watching}
+    if role == "watcher":
+        return {"declare_subscriber": [f"{p}/world/truth", f"{p}/world/control",
+                                       f"{p}/agent/*/state"],
+                "query": [f"{p}/world/run"],
+                "liveliness_token": [f"{p}/alive/viz/**"], **watching}
+    if role != "agent":
+        raise ValueError(f"role {role!r}: expected world, agent or watcher")
+    k = index
+    return {"put": [f"{p}/agent/{k}/**", f"{p}/edge/{k}/*"],
+            "declare_subscriber": [f"{p}/world/fix/{k}", f"{p}/world/control",
+                                   f"{p}/edge/*/{k}"],
+            "query": [f"{p}/world/run", f"{p}/agent/*/snapshot"],
+            "declare_queryable": [f"{p}/agent/{k}/snapshot"],
+            "reply": [f"{p}/agent/{k}/snapshot"],
+            "liveliness_token": [f"{p}/alive/agent/{k}/*", f"{p}/claim/agent/{k}/*"],
+            "declare_liveliness_subscriber": [f"{p}/alive/**", f"{p}/claim/agent/{k}/*"],
+            "liveliness_query": [f"{p}/alive/**", f"{p}/claim/agent/{k}/*"]}
 
 
 def _index(text: str) -> int:

@@ -32,19 +32,22 @@ Noise: ``rtilde = r + g`` with ``g ~ CN(0, 2 sigma^2)``, so ``ftilde`` carries
 
 from __future__ import annotations
 
+from typing import overload
+
 import numpy as np
 
+from agent.arrays import ComplexArray, FloatArray
 from agent.errors import ConfigError
 
 METHODS = ("exact", "paper")
 
 
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
+def wrap_angle(angle: FloatArray) -> FloatArray:
     """Angle wrapped to ``[-pi, pi)``."""
     return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def heading_integral_factor(x: np.ndarray) -> np.ndarray:
+def heading_integral_factor(x: FloatArray) -> ComplexArray:
     """``phi(x) = (e^{i x} - 1) / (i x) = e^{i x / 2} sin(x / 2) / (x / 2)``  (``phi(0) = 1``).
 
     The second form has no cancellation near ``x = 0``: numpy's
@@ -52,17 +55,18 @@ def heading_integral_factor(x: np.ndarray) -> np.ndarray:
     for small ``y`` (``sin`` of a small argument loses nothing).
     """
     x = np.asarray(x, dtype=float)
-    return np.exp(0.5j * x) * np.sinc(x * (0.5 / np.pi))
+    factor: ComplexArray = np.exp(0.5j * x) * np.sinc(x * (0.5 / np.pi))
+    return factor
 
 
 def flow_measurement(
-    r_prev: np.ndarray,
-    r_now: np.ndarray,
-    theta_prev: np.ndarray,
-    theta_now: np.ndarray,
-    dt: float,
+    r_prev: ComplexArray,
+    r_now: ComplexArray,
+    theta_prev: FloatArray,
+    theta_now: FloatArray,
+    dt: float | FloatArray,
     method: str = "exact",
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[ComplexArray, ComplexArray]:
     """Flow measurement ``ftilde`` and where it applies.
 
     Parameters
@@ -71,8 +75,8 @@ def flow_measurement(
         Measured positions ``rtilde(t - dt)`` and ``rtilde(t)``.
     theta_prev, theta_now : float arrays
         Headings (relative to the flow) at the two fixes.
-    dt : float
-        Time between the fixes.
+    dt : float or float array
+        Time between the fixes (of each agent's, after a gap).
     method : {"exact", "paper"}
         See the module docstring.
 
@@ -92,6 +96,11 @@ def flow_measurement(
     raise ConfigError(f"unknown measurement method {method!r}; expected one of {METHODS}")
 
 
-def measurement_variance(sigma: float, dt: float) -> float:
-    """Per-axis variance of ``ftilde``: ``R = 2 sigma^2 / dt^2``."""
+@overload
+def measurement_variance(sigma: float, dt: float) -> float: ...
+@overload
+def measurement_variance(sigma: FloatArray, dt: float) -> FloatArray: ...
+def measurement_variance(sigma: float | FloatArray, dt: float) -> float | FloatArray:
+    """Per-axis variance of ``ftilde``: ``R = 2 sigma^2 / dt^2`` (of every agent, for an
+    array of ``sigma``)."""
     return 2.0 * sigma * sigma / (dt * dt)

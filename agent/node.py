@@ -21,10 +21,13 @@ import signal
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import cast
 
 import numpy as np
 
+from agent.arrays import AnyArray, FloatArray
 from agent.codec import (
     MAX_EARLIER,
     MEASURED_BITS,
@@ -36,8 +39,11 @@ from agent.codec import (
 )
 from agent.errors import ConfigError
 from agent.faults import COMMAND, LinkSet
+from agent.flooding import FloodingConsensus
 from agent.join import JoinedSession, join, rival_lives, started_before
+from agent.keys import default_prefix
 from agent.prediction import in_flight_turn_rates
+from agent.signing import load_signer, load_verifier
 from agent.snapshot import ask_neighbours
 from agent.spec import RunSpec
 from agent.step import (
@@ -76,12 +82,13 @@ class FixIntake:
 
     agent_id: int
     last_step: int
-    counters: Counter
+    counters: Counter[str]
     pending: dict[int, FixMessage] = field(default_factory=dict)
     current: int = -1
     stop_reason: str | None = None
 
-    def on_fix(self, message: FixMessage, ids: tuple[int, ...], reject) -> None:
+    def on_fix(self, message: FixMessage, ids: tuple[int, ...],
+               reject: Callable[[str, str], None]) -> None:
         if ids[0] != self.agent_id:
             reject("not_for_me", f"fix for agent {ids[0]}")
         elif message.step > self.last_step:
@@ -118,7 +125,7 @@ class FixIntake:
 
 
 def folded_information(spec: RunSpec, state: AgentState,
-                       skipped: list[FixMessage]) -> np.ndarray | None:
+                       skipped: list[FixMessage]) -> FloatArray | None:
     """The measurements of skipped fixes' intervals, to fold into this step (``(1, d)``)."""
     usable = [fix for fix in skipped if fix.previous_position is not None]
     # flooding shares items, not channels: a skipped interval is not folded in (its origin
@@ -136,7 +143,7 @@ def folded_information(spec: RunSpec, state: AgentState,
 def as_fix(message: FixMessage, agents: int, rebase: bool = False) -> Fix:
     """The step driver's view of one fix message of a run of ``agents``: its membership
     (the agents not gone), and whether the consensus re-bases at it."""
-    def one(value):
+    def one(value: complex | float | None) -> AnyArray | None:
         return None if value is None else np.array([value])
 
     return Fix(np.array([message.position]), np.array([message.heading]),
@@ -256,8 +263,9 @@ class AgentLoop:
         if not method.cumulative and self.joined.snapshots is not None:
             self.joined.snapshots.hold(fix.step, self.state.information[0],
                                        self.state.vector[0], self.state.consensus.tau[0])
-        if not method.shares_measurements or \
-                method.newest_own_item(self.state.consensus)[0] == fix.step:
+        # (the method that shares measurements is flooding)
+        if not method.shares_measurements or cast(
+                FloodingConsensus, method).newest_own_item(self.state.consensus)[0] == fix.step:
             self.unconfirmed.add(fix.step)  # its measurement of this step exists
         if result.missing and self.spec.method.needs_every_round:
             # a finite-time average with a value missing is not exact: counted, and said
@@ -327,7 +335,7 @@ class AgentLoop:
                  snapshot.sender, snapshot.step, fix.step)
         return True
 
-    def send_command(self, step: int, command: np.ndarray) -> None:
+    def send_command(self, step: int, command: FloatArray) -> None:
         peer = self.joined.peer
         copies = self.commands.decide(step).copies(0, 0.0, self.spec.runtime.clock)
         # a running mean of how long a command takes from the step's start to leaving
@@ -398,7 +406,7 @@ class AgentLoop:
         peer.counters["sent"] += 1  # before the counters go out: the state counts itself
         peer.counters["dropped"] = peer.inbox.overflow
         peer.counters["estimate_held"] = int(state.held[0])
-        injected = Counter()
+        injected: Counter[str] = Counter()
         for links in (self.exchange.send_links, self.commands):
             injected.update(links.counts)
         average = self.spec.method.average(state.consensus)[0, : self.spec.layout.channels]
@@ -425,11 +433,19 @@ def run_agent(spec: RunSpec, agent_id: int, endpoints: Endpoints) -> int:
     interrupted = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: interrupted.set())
+    verifier = None
+    if spec.roles:  # for_run checked that the configuration is this agent's role file
+        if endpoints.config_file is None:
+            raise ConfigError("roles on: this agent has no role file (--zenoh-config)")
+        folder, prefix = endpoints.config_file.parent, default_prefix(spec.runtime.run_id)
+        spec = spec.signed_by(load_signer(folder, agent_id, prefix))
+        verifier = load_verifier(folder, spec.agents, prefix)
     joined = join(spec, agent_id, endpoints, interrupted)
     if joined is None:
         return EXIT_INTERRUPTED if interrupted.is_set() else EXIT_JOIN
     with joined:
         loop = AgentLoop(spec, agent_id, joined)
+        loop.exchange.verifier = verifier
         loop.interrupted = interrupted
         log.info("agent %d ready: in %s, out %s", agent_id, loop.exchange.in_neighbours,
                  loop.exchange.out_neighbours)

@@ -16,13 +16,16 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from agent import codec
 from agent.keys import Keys
 from agent.transport import Inbox, Outbox, Rejections
 
-#: ``handler(message, ids)`` for a decoded message; ``ids`` are the key's indices.
-Handler = Callable[[object, tuple[int, ...]], None]
+#: ``handler(message, ids)`` for a decoded message; ``ids`` are the key's indices. The
+#: message is of its kind's class (:data:`agent.codec.MESSAGES`), which only the kind it is
+#: registered for says: hence ``Any``.
+Handler = Callable[[Any, tuple[int, ...]], None]
 
 
 @dataclass
@@ -44,14 +47,15 @@ class Peer:
     logger: logging.Logger
     inbox: Inbox = field(default_factory=Inbox)
     outbox: Outbox = field(default_factory=Outbox)
-    counters: Counter = field(default_factory=Counter)
+    counters: Counter[str] = field(default_factory=Counter)
     handlers: dict[str, Handler] = field(default_factory=dict)
     #: per kind: the senders allowed (edge messages: the in-neighbours)
     allowed: dict[str, frozenset[int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.reject = Rejections(self.counters, self.logger, self.who)
-        self._parsed: dict[str, tuple] = {}  # a process hears the same few keys again
+        # a process hears the same few keys again
+        self._parsed: dict[str, tuple[str, tuple[int, ...]]] = {}
 
     def on(self, kind: str, handler: Handler, allowed: frozenset[int] | None = None) -> None:
         """Call ``handler`` for every valid message of ``kind``."""

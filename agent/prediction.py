@@ -36,17 +36,18 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from agent.arrays import ComplexArray, FloatArray
 from agent.measurement import heading_integral_factor
 
 
 def predict_motion(
-    position: np.ndarray,
-    heading: np.ndarray,
-    turn_rate: np.ndarray,
-    flow: Callable[[np.ndarray], np.ndarray],
+    position: ComplexArray,
+    heading: FloatArray,
+    turn_rate: FloatArray,
+    flow: Callable[[ComplexArray], ComplexArray],
     dt: float,
     steps: int,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[ComplexArray, FloatArray]:
     """``steps`` steps of the vehicle model in the estimated flow.
 
     Parameters
@@ -76,7 +77,7 @@ def predict_motion(
 
 
 def in_flight_turn_rates(sent: Sequence[tuple[float, float]], since: float, tick: float,
-                         steps: int, before: float = 0.0) -> np.ndarray:
+                         steps: int, before: float = 0.0) -> FloatArray:
     """The turn rates the world applies over the ``steps`` steps after a fix.
 
     The world advances step ``s + j`` to ``s + j + 1`` at about

@@ -8,20 +8,26 @@ for bit.
 
 from __future__ import annotations
 
+from typing import Any, TypeVar, cast
+
 import numpy as np
+from numpy.typing import NDArray
 
 __all__ = ["sum_in_slot_order"]
 
+_Scalar = TypeVar("_Scalar", bound=np.generic)
 
-def sum_in_slot_order(values: np.ndarray) -> np.ndarray:
+
+def sum_in_slot_order(values: NDArray[_Scalar]) -> NDArray[_Scalar]:
     """Sum over the in-neighbour axis ``-2`` of ``(..., D, c)``, strictly in slot order.
 
     ``((v_0 + v_1) + v_2) + ...``: the order an agent adds messages as they
     are stored, whatever the batch shape. Zero slots give zeros.
     """
     if values.shape[-2] == 0:
-        return np.zeros(values.shape[:-2] + values.shape[-1:])
-    total = values[..., 0, :].copy()
+        # float zeros whatever the values' dtype: they add nothing to a float or complex sum
+        return cast("NDArray[_Scalar]", np.zeros(values.shape[:-2] + values.shape[-1:]))
+    total: NDArray[Any] = values[..., 0, :].copy()  # (numpy types ``+=`` per dtype)
     for slot in range(1, values.shape[-2]):
         total += values[..., slot, :]
     return total

@@ -17,12 +17,16 @@ from __future__ import annotations
 
 import logging
 import threading
-
-import numpy as np
+from collections.abc import Callable
+from typing import TYPE_CHECKING, cast
 
 from agent import codec
+from agent.arrays import ComplexArray, FloatArray
 from agent.codec import Shapes, SnapshotMessage
 from agent.keys import Keys
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    import zenoh
 
 log = logging.getLogger("flowswarm.agent")
 
@@ -39,16 +43,16 @@ class SnapshotServer:
 
     def __init__(self, agent_id: int, key: str) -> None:
         self.agent_id, self.key = agent_id, key
-        self._held: tuple[int, np.ndarray, np.ndarray, np.ndarray | None] | None = None
+        self._held: tuple[int, FloatArray, ComplexArray, FloatArray | None] | None = None
         self._lock = threading.Lock()
         self.served = 0
 
-    def hold(self, step: int, information: np.ndarray, vector: np.ndarray,
-             tau: np.ndarray | None = None) -> None:
+    def hold(self, step: int, information: FloatArray, vector: ComplexArray,
+             tau: FloatArray | None = None) -> None:
         with self._lock:
             self._held = (int(step), information, vector, tau)
 
-    def reply(self, query) -> None:
+    def reply(self, query: zenoh.Query) -> None:
         with self._lock:
             held = self._held
         if held is None:
@@ -59,14 +63,15 @@ class SnapshotServer:
         self.served += 1
 
 
-def ask_neighbours(session, keys: Keys, shapes: Shapes, neighbours: list[int],
-                   reject, timeout: float = ASK_TIMEOUT) -> SnapshotMessage | None:
+def ask_neighbours(session: zenoh.Session, keys: Keys, shapes: Shapes, neighbours: list[int],
+                   reject: Callable[[str, str], None],
+                   timeout: float = ASK_TIMEOUT) -> SnapshotMessage | None:
     """The newest valid snapshot among ``neighbours``' answers, or ``None``.
 
     ``reject(reason, detail)`` counts a malformed answer (a :class:`codec.WireError`).
     """
     newest: SnapshotMessage | None = None
-    asked = []
+    asked: list[tuple[int, zenoh.Handler[zenoh.Reply]]] = []
     for neighbour in neighbours:  # all asked at once: the wait is one timeout, not one each
         try:
             asked.append((neighbour, session.get(keys.snapshot(neighbour), timeout=timeout)))
@@ -77,8 +82,8 @@ def ask_neighbours(session, keys: Keys, shapes: Shapes, neighbours: list[int],
             if reply.ok is None:
                 continue
             try:
-                message = codec.decode(reply.ok.payload.to_bytes(), "snapshot", neighbour,
-                                       shapes)
+                message = cast(SnapshotMessage, codec.decode(
+                    reply.ok.payload.to_bytes(), "snapshot", neighbour, shapes))
             except codec.WireError as error:
                 reject(error.reason, f"snapshot of agent {neighbour}: {error}")
                 continue

@@ -22,6 +22,7 @@ world's business: :func:`simworld.truth.build_flow` builds it from the
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import tomllib
@@ -29,15 +30,23 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
-from agent.auth import credentials_from_section
+from agent.arrays import FloatArray
+from agent.auth import Credentials, credentials_from_section, roles_on
 from agent.basis import CosineBasis
-from agent.consensus import METHODS, FloodingInputs, build_method, resend_steps
+from agent.consensus import (
+    METHODS,
+    ConsensusMethod,
+    FloodingInputs,
+    build_method,
+    resend_steps,
+)
 from agent.errors import ConfigError
-from agent.faults import plan_from_section
+from agent.faults import FaultPlan, plan_from_section
+from agent.flooding import FloodingConsensus
 from agent.formation import LAWS as FORMATION_LAWS
 from agent.formation import FormationLaw, build_law
 from agent.information import ChannelLayout
@@ -55,6 +64,7 @@ from agent.spec_sections import (
     WorldSection,
     ZenohSection,
 )
+from topologies.graph import Digraph
 from topologies.graph import build as build_graph
 
 # -- the schema ----------------------------------------------------------------------
@@ -296,7 +306,8 @@ def _key(section: str, name: str) -> Key | None:
 # -- building a run description --------------------------------------------------------
 
 
-def _merge(base: dict, override: Mapping, where: str) -> dict:
+def _merge(base: dict[str, dict[str, Any]], override: Mapping[str, Any],
+           where: str) -> dict[str, dict[str, Any]]:
     """``override`` on top of ``base``, section by section; unknown sections refused."""
     merged = copy.deepcopy(base)
     for section, values in override.items():
@@ -338,7 +349,7 @@ def parse_override(text: str) -> tuple[str, str, Any]:
 MAX_RUN_FILE_BYTES = 2**20
 
 
-def _read_run_file(path: Path) -> dict:
+def _read_run_file(path: Path) -> dict[str, Any]:
     try:
         if not path.is_file():
             if not path.exists():
@@ -358,7 +369,7 @@ def _read_run_file(path: Path) -> dict:
         raise ConfigError(f"run file {path} is not valid TOML: {error}") from None
 
 
-def _preset_of(data: Mapping, where: str) -> str:
+def _preset_of(data: Mapping[str, Any], where: str) -> str:
     run = data.get("run", {})
     scenario = run.get("scenario", "custom") if isinstance(run, Mapping) else "custom"
     if scenario not in SCENARIOS:
@@ -369,7 +380,7 @@ def _preset_of(data: Mapping, where: str) -> str:
     return scenario
 
 
-def _layered(scenario: str | Path) -> tuple[dict, str, Path | None]:
+def _layered(scenario: str | Path) -> tuple[dict[str, dict[str, Any]], str, Path | None]:
     """Defaults, preset and run file merged: ``(values, where, run file's directory)``."""
     name = str(scenario)
     if name in PRESETS:
@@ -422,14 +433,14 @@ def load_spec(
     return RunSpec.from_dict(values, where=where, base_dir=base_dir)
 
 
-def spec_from_dict(values: Mapping, where: str = "run description") -> RunSpec:
+def spec_from_dict(values: Mapping[str, Any], where: str = "run description") -> RunSpec:
     """A run description from a nested dict (for example a peer's, or ``summary.json``'s)."""
     preset = _preset_of(values, where)
     base = _merge(defaults(), PRESETS[preset], where) if preset in PRESETS else defaults()
     return RunSpec.from_dict(_merge(base, values, where), where=where)
 
 
-def _check_section(section: str, values: Mapping, where: str) -> dict[str, Any]:
+def _check_section(section: str, values: Mapping[str, Any], where: str) -> dict[str, Any]:
     keys = {key.name: key for key in SECTIONS[section]}
     if section in KIND_SECTIONS:
         kind = values.get("kind")
@@ -461,7 +472,7 @@ class RunSpec:
     base_dir: Path | None = field(default=None, compare=False)
 
     @classmethod
-    def from_dict(cls, values: Mapping, where: str = "run description",
+    def from_dict(cls, values: Mapping[str, Any], where: str = "run description",
                   base_dir: Path | None = None) -> RunSpec:
         """Check a complete nested dict (every section present) and the parts together."""
         checked = {}
@@ -475,7 +486,8 @@ class RunSpec:
         spec._check_together(where)
         return spec
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[type[RunSpec],
+                                  tuple[Mapping[str, Mapping[str, Any]], Path | None]]:
         # the description alone: the cached derived objects are rebuilt where it lands
         return (type(self), (self.values, self.base_dir))
 
@@ -605,14 +617,14 @@ class RunSpec:
         return complex(domain["width"] / 2.0, domain["height"] / 2.0)
 
     @cached_property
-    def basis(self):
+    def basis(self) -> CosineBasis:
         """The estimation basis (:class:`agent.basis.CosineBasis`)."""
         basis, domain = self.values["basis"], self.values["domain"]
         return CosineBasis(mbar=basis["mbar"], nbar=basis["nbar"], width=domain["width"],
                            height=domain["height"], first_index=basis["first_index"])
 
     @cached_property
-    def layout(self):
+    def layout(self) -> ChannelLayout:
         """How ``C`` and ``y`` are packed into one consensus vector."""
         return ChannelLayout(self.basis.size)
 
@@ -628,12 +640,12 @@ class RunSpec:
         return build_law(self.values["formation"]["law"])
 
     @cached_property
-    def graph(self):
+    def graph(self) -> Digraph:
         """The communication graph (:class:`topologies.graph.Digraph`), validated."""
         return build_graph(self.values["topology"], self.agents, base_dir=self.base_dir)
 
     @cached_property
-    def method(self):
+    def method(self) -> ConsensusMethod:
         """The consensus method (:mod:`agent.consensus`), built and checked for this graph."""
         # what a method that forms each measurement's information itself needs (flooding);
         # the others take no notice of it
@@ -647,7 +659,7 @@ class RunSpec:
     def kernel(self) -> str:
         """The engine kernel this run uses: ``auto`` resolved (``operator`` unless a
         consensus message can be lost, then ``messages``)."""
-        kernel = self.values["engine"]["kernel"]
+        kernel: str = self.values["engine"]["kernel"]
         if not self.method.linear:
             return "messages"
         if kernel != "auto":
@@ -656,28 +668,35 @@ class RunSpec:
         return "messages" if lossy else "operator"
 
     @cached_property
-    def faults(self):
+    def faults(self) -> FaultPlan:
         """The injected faults (:class:`agent.faults.FaultPlan`), seeded from the run seed."""
         return plan_from_section(self.values["faults"], self.agents, self.graph.edges,
                                  run_seed=self.seed)
 
     @cached_property
-    def credentials(self):
+    def credentials(self) -> Credentials | None:
         """Zenoh user/password authentication (:mod:`agent.auth`), or ``None``."""
         return credentials_from_section(self.values["auth"], self.base_dir)
 
+    @property
+    def roles(self) -> bool:
+        """``[auth] roles = true``: a certificate per process, Zenoh access control, and
+        signed flooding items (:mod:`agent.roles`)."""
+        return roles_on(self.values["auth"])
+
     @cached_property
-    def sigma(self) -> np.ndarray:
+    def sigma(self) -> FloatArray:
         """GPS noise per axis of every agent, shape ``(N,)``."""
         value = self.values["world"]["sigma"]
         return np.broadcast_to(np.asarray(value, dtype=float), (self.agents,)).copy()
 
     @cached_property
-    def flow_sigma(self) -> np.ndarray:
+    def flow_sigma(self) -> FloatArray:
         """Noise per axis of the direct flow sensor of every agent, shape ``(N,)``."""
         value = self.values["world"]["flow_sigma"]
         if value is None:
-            return np.sqrt(2.0) * self.sigma / self.dt
+            derived: FloatArray = np.sqrt(2.0) * self.sigma / self.dt
+            return derived
         return np.full(self.agents, float(value))
 
     @property
@@ -769,6 +788,16 @@ class RunSpec:
         """What every process of one run must agree on: all but how it reaches the others."""
         return {k: v for k, v in self.to_dict().items() if k not in LOCAL_SECTIONS}
 
+    def signed_by(self, signer: Any) -> RunSpec:
+        """This run as an agent process with roles on runs it: the flooding method signs
+        the agent's own items with ``signer`` (:class:`agent.signing.ItemSigner`); the
+        other methods share no items, and are unchanged."""
+        signed = copy.copy(self)
+        if self.method.shares_measurements:
+            signed.__dict__["method"] = dataclasses.replace(
+                cast(FloodingConsensus, self.method), signer=signer)
+        return signed
+
     def replace(self, overrides: Sequence[str] = (), **options: Any) -> RunSpec:
         """A new description with ``section.key=value`` overrides and ``run`` shortcuts."""
         values = self.to_dict()
@@ -781,7 +810,8 @@ class RunSpec:
         return RunSpec.from_dict(values, base_dir=self.base_dir)
 
 
-def differences(ours: Mapping, theirs: Mapping, limit: int = 3) -> list[str]:
+def differences(ours: Mapping[str, Any], theirs: Mapping[str, Any],
+                limit: int = 3) -> list[str]:
     """The first differing keys of two nested descriptions, ``"consensus.k_p: 5.0 here, 30.0
     there"``-style fragments (``here``/``there`` filled in by the caller's words)."""
     found: list[str] = []
@@ -875,7 +905,8 @@ def schema_markdown() -> str:
 _TABLE_HELP = {
     "faults": "injected loss, duplication, reordering, delay, partitions, crashes "
     "(docs/configuration.md)",
-    "auth": "Zenoh user/password authentication: user, password, dictionary_file",
+    "auth": "Zenoh authentication: user, password, dictionary_file (keeps strangers out); "
+            "roles = true (a certificate per process and access control: who may say what)",
 }
 
 __all__ = [

@@ -31,15 +31,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from agent.arrays import ComplexArray, FloatArray
 
-def inner(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+
+def inner(a: ComplexArray, b: ComplexArray) -> FloatArray:
     """``<a, b> = Re(conj(a) b)``: the real inner product of complex numbers as vectors."""
     return a.real * b.real + a.imag * b.imag
 
 
 def clip_flow(
-    flow: np.ndarray, flow_x: np.ndarray, flow_y: np.ndarray, limit: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    flow: ComplexArray, flow_x: ComplexArray, flow_y: ComplexArray, limit: float
+) -> tuple[ComplexArray, ComplexArray, ComplexArray]:
     """Scale an estimated flow (and its gradient) down to ``|fhat| <= limit``.
 
     Early estimates can be wild; ``|fhat| >= 1`` makes the turn-rate law
@@ -51,37 +53,37 @@ def clip_flow(
     return flow * scale, flow_x * scale, flow_y * scale
 
 
-def course(theta: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def course(theta: FloatArray, flow: ComplexArray) -> tuple[FloatArray, ComplexArray]:
     """Inertial speed ``s`` and unit course ``e^{i gamma}`` from ``e^{i theta} + f``."""
     velocity = np.exp(1j * theta) + flow
     speed = np.abs(velocity)
     return speed, velocity / speed
 
 
-def circle_centre(r: np.ndarray, course_unit: np.ndarray, omega0: float) -> np.ndarray:
+def circle_centre(r: ComplexArray, course_unit: ComplexArray, omega0: float) -> ComplexArray:
     """``c = r + (i / omega0) e^{i gamma}``."""
     return r + (1j / omega0) * course_unit
 
 
 def course_rate(
-    speed: np.ndarray,
-    course_unit: np.ndarray,
-    centre_offset: np.ndarray,
+    speed: FloatArray,
+    course_unit: ComplexArray,
+    centre_offset: ComplexArray,
     omega0: float,
     gain: float,
-) -> np.ndarray:
+) -> FloatArray:
     """``nu = omega0 (s + K <Pc, e^{i gamma}>)``, with ``Pc`` the centre offset of the law."""
     return omega0 * (speed + gain * inner(centre_offset, course_unit))
 
 
 def turn_rate(
-    speed: np.ndarray,
-    course_unit: np.ndarray,
-    desired_course_rate: np.ndarray,
-    flow: np.ndarray,
-    flow_x: np.ndarray,
-    flow_y: np.ndarray,
-) -> np.ndarray:
+    speed: FloatArray,
+    course_unit: ComplexArray,
+    desired_course_rate: FloatArray,
+    flow: ComplexArray,
+    flow_x: ComplexArray,
+    flow_y: ComplexArray,
+) -> FloatArray:
     """``u = (s nu - <i e^{i gamma}, fdot>) / (s - <e^{i gamma}, f>)``."""
     rdot = speed * course_unit
     flow_rate = flow_x * rdot.real + flow_y * rdot.imag

@@ -27,20 +27,24 @@ import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import lru_cache
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from agent import information, steering
+from agent.arrays import BoolArray, ComplexArray, FloatArray, IntArray, RecordArray
 from agent.consensus import ConsensusMethod
 from agent.errors import ShapeError
 from agent.evolve import evolve
 from agent.exchange import Exchange, Outgoing
-from agent.flooding import DIRECT, EMPTY
+from agent.flooding import DIRECT, EMPTY, FloodingConsensus
 from agent.measurement import flow_measurement, heading_integral_factor, measurement_variance
 from agent.prediction import predict_motion
 from agent.slot_order import sum_in_slot_order
 from agent.spec import RunSpec
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 
 @dataclass(frozen=True)
@@ -49,14 +53,14 @@ class Fix:
     the fix of the step before (``None`` at step 0) so that a measurement never spans a
     skipped step; ``flow`` is the direct flow sensor's reading (``measurement = direct``)."""
 
-    position: np.ndarray
-    heading: np.ndarray
-    previous_position: np.ndarray | None = None
-    previous_heading: np.ndarray | None = None
-    flow: np.ndarray | None = None
+    position: ComplexArray
+    heading: FloatArray
+    previous_position: ComplexArray | None = None
+    previous_heading: FloatArray | None = None
+    flow: ComplexArray | None = None
     #: which agents take this fix (the engine's agents whose fix was lost sit the step out,
     #: and make no measurement item of it); ``None``: all
-    present: np.ndarray | None = None
+    present: BoolArray | None = None
     #: the membership changed at this step: the consensus starts afresh over the agents
     #: that are there (``members`` of them; ``docs/method.md`` section 7d)
     rebase: bool = False
@@ -94,32 +98,33 @@ class AgentState:
         The agents the consensus averages over (``N`` but while some are gone).
     """
 
-    step: np.ndarray
-    position: np.ndarray
-    heading: np.ndarray
-    variance: np.ndarray
-    flow_variance: np.ndarray
-    information: np.ndarray
-    vector: np.ndarray
-    estimate: np.ndarray
-    tau0: np.ndarray
-    total: np.ndarray
-    centre: np.ndarray
-    started: np.ndarray
-    solve_failures: np.ndarray
-    projected: np.ndarray
-    held: np.ndarray
+    step: IntArray
+    position: ComplexArray
+    heading: FloatArray
+    variance: FloatArray
+    flow_variance: FloatArray
+    information: FloatArray
+    vector: ComplexArray
+    estimate: ComplexArray
+    tau0: FloatArray
+    total: FloatArray
+    centre: ComplexArray
+    started: BoolArray
+    solve_failures: IntArray
+    projected: IntArray
+    held: IntArray
     consensus: Any
     #: how many agents' information the consensus averages over (N, or fewer while some
     #: are gone), per agent
-    members: np.ndarray
+    members: IntArray
 
     @property
     def count(self) -> int:
-        return self.step.shape[0]
+        count: int = self.step.shape[0]
+        return count
 
 
-def initial_state(spec: RunSpec, agents: np.ndarray, slots: int) -> AgentState:
+def initial_state(spec: RunSpec, agents: IntArray, slots: int) -> AgentState:
     """A fresh state for the agents ``agents`` (indices): prior information, no fix yet.
 
     ``slots`` is the number of in-neighbour slots the exchange gives.
@@ -149,8 +154,8 @@ def initial_state(spec: RunSpec, agents: np.ndarray, slots: int) -> AgentState:
 
 
 def estimated_flow(
-    spec: RunSpec, estimate: np.ndarray, position: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    spec: RunSpec, estimate: ComplexArray, position: ComplexArray
+) -> tuple[ComplexArray, ComplexArray, ComplexArray]:
     """``fhat = psi^T ahat`` and its partial derivatives at ``position``, clipped."""
     psi, dpsi_dx, dpsi_dy = spec.basis.evaluate_with_gradient(position)
     flow = (psi * estimate).sum(axis=-1)
@@ -159,22 +164,24 @@ def estimated_flow(
     return steering.clip_flow(flow, flow_x, flow_y, float(spec.estimator.clip))
 
 
-def _flow_only(spec: RunSpec, estimate: np.ndarray, position: np.ndarray) -> np.ndarray:
+def _flow_only(spec: RunSpec, estimate: ComplexArray, position: ComplexArray) -> ComplexArray:
     """``fhat`` alone, clipped as :func:`estimated_flow` clips it (no gradient needed)."""
     flow = (spec.basis.evaluate(position) * estimate).sum(axis=-1)
     limit = float(spec.estimator.clip)
     speed = np.abs(flow)
-    return flow * np.where(speed > limit, limit / np.maximum(speed, 1e-300), 1.0)
+    clipped: ComplexArray = flow * np.where(speed > limit, limit / np.maximum(speed, 1e-300),
+                                            1.0)
+    return clipped
 
 
 def interval_information(
     spec: RunSpec,
-    previous_position: np.ndarray,
-    position: np.ndarray,
-    previous_heading: np.ndarray,
-    heading: np.ndarray,
+    previous_position: ComplexArray,
+    position: ComplexArray,
+    previous_heading: FloatArray,
+    heading: FloatArray,
     variance: float,
-) -> np.ndarray:
+) -> FloatArray:
     """The filter channels of several one-step measurement intervals, summed.
 
     For fixes ``(r_{j-1}, theta_{j-1})``, ``(r_j, theta_j)`` of intervals
@@ -202,9 +209,11 @@ def interval_information(
             raise ShapeError(f"interval {name}", count, value.shape)
     if count[0] == 0:
         return np.zeros(spec.layout.channels)
-    ftilde, where = flow_measurement(*arrays[:2], *arrays[2:], spec.dt, _difference(spec))
+    ftilde, where = flow_measurement(arrays[0], arrays[1], arrays[2], arrays[3], spec.dt,
+                                     _difference(spec))
     channels = information.measurement_channels(spec.basis.evaluate(where), ftilde, variance)
-    return channels.sum(axis=0)
+    summed: FloatArray = channels.sum(axis=0)
+    return summed
 
 
 def _difference(spec: RunSpec) -> str:
@@ -213,24 +222,27 @@ def _difference(spec: RunSpec) -> str:
     return "exact" if method == "direct" else method
 
 
-def _measure(spec: RunSpec, state: AgentState, step: int, fix: Fix) -> np.ndarray:
+def _measure(spec: RunSpec, state: AgentState, step: int, fix: Fix) -> FloatArray:
     """This step's filter input ``tau0 = [triu(C), Re y, Im y]`` of every agent (A, d)."""
     if spec.estimator.measurement == "direct":
         psi = spec.basis.evaluate(fix.position)
-        return information.measurement_channels(psi, fix.flow, state.flow_variance)
+        # (a direct run's fixes carry the flow reading)
+        return information.measurement_channels(psi, cast(ComplexArray, fix.flow),
+                                                state.flow_variance)
     ftilde, where, has_previous, elapsed, _ = _difference_measurement(spec, state, step, fix)
     tau0 = information.measurement_channels(spec.basis.evaluate(where), ftilde, state.variance)
     # across a gap of several steps the noise is spread over a longer time:
     # R = 2 sigma^2 / elapsed^2, so the weight 1/R grows as (elapsed / dt)^2
     weight_scale = (elapsed / spec.dt) ** 2
-    return tau0 * np.where(has_previous, weight_scale, 0.0)[:, None]
+    weighted: FloatArray = tau0 * np.where(has_previous, weight_scale, 0.0)[:, None]
+    return weighted
 
 
 def _items(spec: RunSpec, state: AgentState, step: int, fix: Fix,
-           centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+           centre: ComplexArray) -> tuple[RecordArray, BoolArray]:
     """This step's measurement items of every agent and which are made (flooding,
     ``docs/method.md`` 7c)."""
-    method = spec.method
+    method = cast(FloodingConsensus, spec.method)  # the method that shares measurements
     if spec.estimator.measurement == "direct":
         gap = np.full(state.count, DIRECT)
         point, ftilde = fix.position, np.asarray(fix.flow, dtype=complex)
@@ -240,7 +252,9 @@ def _items(spec: RunSpec, state: AgentState, step: int, fix: Fix,
     return method.make_items(state.consensus, step, gap, point, ftilde, centre)
 
 
-def _difference_measurement(spec: RunSpec, state: AgentState, step: int, fix: Fix):
+def _difference_measurement(
+    spec: RunSpec, state: AgentState, step: int, fix: Fix
+) -> tuple[ComplexArray, ComplexArray, BoolArray, FloatArray, IntArray]:
     """``ftilde`` and where it applies from the fix and the one before (``docs/method.md``
     section 5), whether there was one before, the time between them and the steps."""
     previous, previous_heading, last = state.position, state.heading, state.step
@@ -249,7 +263,9 @@ def _difference_measurement(spec: RunSpec, state: AgentState, step: int, fix: Fi
         # all the same, with the world's copy of that fix
         use = (last != step - 1) & np.isfinite(fix.previous_position)
         previous = np.where(use, fix.previous_position, previous)
-        previous_heading = np.where(use, fix.previous_heading, previous_heading)
+        # (a fix names the heading before wherever it names the position before)
+        previous_heading = np.where(use, cast(FloatArray, fix.previous_heading),
+                                    previous_heading)
         last = np.where(use, step - 1, last)
     has_previous = (last >= 0) & (last < step)
     gap = np.where(has_previous, step - last, 1)
@@ -260,7 +276,7 @@ def _difference_measurement(spec: RunSpec, state: AgentState, step: int, fix: Fi
 
 
 def begin_step(
-    spec: RunSpec, state: AgentState, step: int, fix: Fix, extra: np.ndarray | None = None
+    spec: RunSpec, state: AgentState, step: int, fix: Fix, extra: FloatArray | None = None
 ) -> AgentState:
     """Table 1, items 1-3: take the fix of ``step``, form ``tau0``, the centre and the
     consensus method's input.
@@ -287,8 +303,9 @@ def begin_step(
         items, made = _items(spec, state, step, fix, centre)
         if fix.present is not None:
             made = made & fix.present
-        tau0 = method.item_channels(items) * made[:, None]
-        consensus = method.measure(state.consensus, items, made)
+        flooding = cast(FloodingConsensus, method)  # the method that shares measurements
+        tau0 = flooding.item_channels(items) * made[:, None]
+        consensus = flooding.measure(state.consensus, items, made)
     else:
         tau0 = _measure(spec, state, step, fix)
     measured = tau0
@@ -301,7 +318,7 @@ def begin_step(
     total = np.where(fresh[:, None], tau0, kept + tau0)
     members = state.members
     if not method.shares_measurements:
-        def with_centre(target: np.ndarray) -> np.ndarray:
+        def with_centre(target: FloatArray) -> FloatArray:
             if not spec.law.carries_centre:
                 return target
             return np.concatenate([target, centre.real[:, None], centre.imag[:, None]], axis=1)
@@ -340,7 +357,7 @@ class StepResult:
     """The agents after a step, their commands, and how many rounds ran."""
 
     state: AgentState
-    command: np.ndarray
+    command: FloatArray
     rounds: int
     missing: int
 
@@ -351,7 +368,7 @@ def run_step(
     step: int,
     fix: Fix,
     exchange: Exchange,
-    extra: np.ndarray | None = None,
+    extra: FloatArray | None = None,
 ) -> StepResult:
     """The whole of Table 1 for the agents of ``state``: measure, ``p`` rounds, steer.
 
@@ -365,7 +382,8 @@ def run_step(
     consensus, centre_sum, done, missing = _rounds(spec, state, step, exchange, True)
     state, command = finish_step(spec, evolve(state, consensus=consensus), centre_sum,
                                  exchange.in_degree, _complete(spec, done))
-    return StepResult(state, command, done, missing)
+    # (a step that steers has a command)
+    return StepResult(state, cast(FloatArray, command), done, missing)
 
 
 def run_realtime_step(
@@ -374,10 +392,10 @@ def run_realtime_step(
     step: int,
     fix: Fix,
     exchange: Exchange,
-    steer: Callable[[np.ndarray], None],
-    extra: np.ndarray | None = None,
+    steer: Callable[[FloatArray], None],
+    extra: FloatArray | None = None,
     lead: int = 0,
-    held: np.ndarray | None = None,
+    held: FloatArray | None = None,
 ) -> StepResult:
     """A realtime agent's step: steer first, then the rounds, over the same functions.
 
@@ -404,7 +422,7 @@ def run_realtime_step(
 
 
 def _rounds(spec: RunSpec, state: AgentState, step: int, exchange: Exchange,
-            centres: bool) -> tuple[Any, np.ndarray | None, int, int]:
+            centres: bool) -> tuple[Any, ComplexArray | None, int, int]:
     """The step's rounds (and, after the last step, a draining method's drain).
 
     Returns the consensus state, the in-neighbours' centre sum of round 0 (when
@@ -440,11 +458,11 @@ def _complete(spec: RunSpec, done: int) -> bool:
 def finish_step(
     spec: RunSpec,
     state: AgentState,
-    neighbour_centre_sum: np.ndarray | None,
-    in_degree: np.ndarray,
+    neighbour_centre_sum: ComplexArray | None,
+    in_degree: FloatArray,
     complete: bool = True,
     steer: bool = True,
-) -> tuple[AgentState, np.ndarray | None]:
+) -> tuple[AgentState, FloatArray | None]:
     """Table 1, items 5-7: filter update, flow estimate and turn-rate command.
 
     A cumulative method's average is of the running totals, so
@@ -489,11 +507,13 @@ def finish_step(
         state = evolve(state, held=state.held + 1)
     if not steer:  # the command went out before the rounds (:func:`run_realtime_step`)
         return state, None
-    return state, _command(spec, state, average, neighbour_centre_sum, in_degree)
+    # (a step that steers gives its neighbours' centres)
+    return state, _command(spec, state, average, cast(ComplexArray, neighbour_centre_sum),
+                           in_degree)
 
 
 def _ahead(spec: RunSpec, state: AgentState, lead: int,
-           held: np.ndarray | None) -> AgentState:
+           held: FloatArray | None) -> AgentState:
     """The state as it will be ``lead`` steps on under the turn rates ``held`` (its centre
     too)."""
     if lead <= 0 or held is None:
@@ -505,8 +525,8 @@ def _ahead(spec: RunSpec, state: AgentState, lead: int,
                   centre=_centre(spec, state.estimate, position, heading))
 
 
-def _centre(spec: RunSpec, estimate: np.ndarray, position: np.ndarray,
-            heading: np.ndarray) -> np.ndarray:
+def _centre(spec: RunSpec, estimate: ComplexArray, position: ComplexArray,
+            heading: FloatArray) -> ComplexArray:
     """The circle centre (3.1) of the course over ground in the estimated flow."""
     _, course_unit = steering.course(heading, _flow_only(spec, estimate, position))
     return steering.circle_centre(position, course_unit, spec.omega0)
@@ -518,15 +538,15 @@ MIDPOINT_ITERATIONS = 3
 
 
 @lru_cache(maxsize=8)
-def _prior(size: int, value: float, count: int) -> tuple[np.ndarray, np.ndarray]:
+def _prior(size: int, value: float, count: int) -> tuple[FloatArray, ComplexArray]:
     """The prior of ``count`` agents, made once (read-only: every use makes new arrays)."""
     matrix, vector = information.prior(size, value, (count,))
     matrix.flags.writeable = vector.flags.writeable = False
     return matrix, vector
 
 
-def _command(spec: RunSpec, state: AgentState, average: np.ndarray,
-             neighbour_centre_sum: np.ndarray, in_degree: np.ndarray) -> np.ndarray:
+def _command(spec: RunSpec, state: AgentState, average: FloatArray,
+             neighbour_centre_sum: ComplexArray, in_degree: FloatArray) -> FloatArray:
     """The turn rate to hold over the step: the formation law taken at the step's middle.
 
     The law (:func:`_law`) gives the turn rate ``u(x)`` that keeps a centre still at
@@ -559,9 +579,9 @@ def _command(spec: RunSpec, state: AgentState, average: np.ndarray,
     return rate
 
 
-def _law(spec: RunSpec, heading: np.ndarray, centre: np.ndarray,
-         flows: tuple[np.ndarray, np.ndarray, np.ndarray], average: np.ndarray,
-         neighbour_centre_sum: np.ndarray, in_degree: np.ndarray) -> np.ndarray:
+def _law(spec: RunSpec, heading: FloatArray, centre: ComplexArray,
+         flows: tuple[ComplexArray, ComplexArray, ComplexArray], average: FloatArray,
+         neighbour_centre_sum: ComplexArray, in_degree: FloatArray) -> FloatArray:
     """The formation law's turn rate (``docs/method.md``, section 3) at the heading and
     centre given, on the estimated flow ``flows`` there (``fhat`` and its gradient)."""
     flow, flow_x, flow_y = flows
@@ -576,8 +596,8 @@ def _law(spec: RunSpec, heading: np.ndarray, centre: np.ndarray,
     return steering.turn_rate(speed, course_unit, nu, flow, flow_x, flow_y)
 
 
-def _solve(spec: RunSpec, information_matrix: np.ndarray, vector: np.ndarray,
-           previous: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _solve(spec: RunSpec, information_matrix: FloatArray, vector: ComplexArray,
+           previous: ComplexArray) -> tuple[ComplexArray, IntArray, IntArray]:
     """Solve every agent's filter, ``ahat_k = I_k^{-1} i_k``, projecting an indefinite ``I_k``.
 
     A PI agent's ``I_k`` sums ``N tau_k``, a tracked average that is not yet exact;
@@ -607,16 +627,17 @@ def _solve(spec: RunSpec, information_matrix: np.ndarray, vector: np.ndarray,
     return estimate, projected.astype(np.int64), (~ok).astype(np.int64)
 
 
-def keep_where(active: np.ndarray, new: Any, old: Any) -> Any:
+def keep_where(active: BoolArray, new: Any, old: Any) -> Any:
     """``new`` for the agents in ``active``, ``old`` for the others, field by field.
 
     For the engine's agents that sat a step out (their fix was lost): every
     array with a leading agent axis is merged, nested states too.
     """
     if dataclasses.is_dataclass(new):
-        return replace(new, **{f.name: keep_where(active, getattr(new, f.name),
-                                                  getattr(old, f.name))
-                               for f in dataclasses.fields(new)})
+        # (a state: a dataclass instance, not a class)
+        return replace(cast("DataclassInstance", new),
+                       **{f.name: keep_where(active, getattr(new, f.name), getattr(old, f.name))
+                          for f in dataclasses.fields(new)})
     if isinstance(new, np.ndarray) and new.ndim >= 1 and new.shape[0] == active.shape[0]:
         return np.where(active.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
     return new

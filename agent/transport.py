@@ -33,6 +33,7 @@ import zenoh
 
 from agent.auth import Credentials, apply_credentials
 from agent.errors import ConfigError
+from agent.roles import TLS_PATH_KEYS, certificate_role
 
 log = logging.getLogger("flowswarm.transport")
 
@@ -105,11 +106,21 @@ def endpoints_from_args(args: argparse.Namespace) -> Endpoints:
     )
 
 
-def for_run(endpoints: Endpoints, spec) -> Endpoints:
+def for_run(endpoints: Endpoints, spec: Any, role: str | None = None) -> Endpoints:
     """The endpoints with the run's ``[zenoh]`` defaults and ``[auth]`` credentials.
 
     Command-line endpoints win over the run file's; credentials always come
     from the run file, so every process of a run authenticates alike.
+
+    With ``[auth] roles = true`` the process must be given its role's Zenoh
+    configuration (``--zenoh-config DIR/<role>.json5``, :mod:`agent.roles`), whose
+    certificate names ``role``, and every endpoint must be ``tls/``: the access
+    control knows a peer only by its certificate.
+
+    Raises
+    ------
+    ConfigError
+        Roles on and no configuration file, another role's, or a non-TLS endpoint.
     """
     if not endpoints.listen and not endpoints.connect:
         endpoints = replace(
@@ -117,7 +128,43 @@ def for_run(endpoints: Endpoints, spec) -> Endpoints:
             listen=tuple(spec.zenoh.listen),
             connect=tuple(spec.zenoh.connect),
         )
+    if spec.roles:
+        _check_role(endpoints, role)
     return replace(endpoints, credentials=spec.credentials)
+
+
+def _check_role(endpoints: Endpoints, role: str | None) -> None:
+    what = f"{role}'s" if role else "its role's"
+    if endpoints.config_file is None:
+        raise ConfigError(f"the run has [auth] roles = true: give this process {what} Zenoh "
+                          f"configuration with --zenoh-config DIR/{role or '<role>'}.json5 "
+                          "(flowswarm credentials makes them)")
+    plain = [e for e in (*endpoints.listen, *endpoints.connect) if not e.startswith("tls/")]
+    if plain:
+        raise ConfigError(f"the run has [auth] roles = true, so every endpoint is tls/ (the "
+                          f"access control knows peers by their certificates); got "
+                          f"{', '.join(plain)}")
+    if role is not None:
+        certificate = role_certificate(endpoints.config_file)
+        found = certificate_role(certificate)
+        if found != role:
+            raise ConfigError(f"{endpoints.config_file} is the credential of {found!r}, not of "
+                              f"{role!r} (certificate {certificate})")
+
+
+def role_certificate(config_file: Path) -> Path:
+    """The certificate a Zenoh configuration file presents (``listen_certificate``)."""
+    try:
+        raw = zenoh.Config.from_file(str(config_file)).get_json(
+            "transport/link/tls/listen_certificate")
+        value = json.loads(raw)
+    except Exception as error:  # zenoh raises its own ZError
+        raise ConfigError(f"Zenoh config file {config_file}: {error}") from None
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"{config_file} names no TLS certificate (transport/link/tls/"
+                          "listen_certificate): not a file of flowswarm credentials")
+    path = Path(value)
+    return path if path.is_absolute() else config_file.parent / path
 
 
 def configured_mode(endpoints: Endpoints) -> str:
@@ -133,7 +180,7 @@ def configured_mode(endpoints: Endpoints) -> str:
     return mode if mode in ("peer", "client", "router") else "peer"
 
 
-def zenoh_config(endpoints: Endpoints):
+def zenoh_config(endpoints: Endpoints) -> zenoh.Config:
     """A ``zenoh.Config`` for a peer with these endpoints."""
     if endpoints.config_file is not None:
         if not endpoints.config_file.exists():
@@ -165,11 +212,26 @@ def zenoh_config(endpoints: Endpoints):
             config.insert_json5("scouting/gossip/enabled", "true")
     except Exception as error:
         raise ConfigError(f"invalid Zenoh endpoint configuration: {error}") from None
+    if endpoints.config_file is not None:
+        _resolve_tls_paths(config, endpoints.config_file)
     apply_credentials(config, endpoints.credentials)
     return config
 
 
-def publisher_options(clock: str) -> dict:
+def _resolve_tls_paths(config: zenoh.Config, config_file: Path) -> None:
+    """Relative TLS file paths are taken from the configuration file's folder, so a folder
+    of role files works wherever it is copied (Zenoh would take them from the cwd)."""
+    for key in TLS_PATH_KEYS:
+        try:
+            value = json.loads(config.get_json(f"transport/link/tls/{key}"))
+        except Exception:  # not set: nothing to resolve
+            continue
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            config.insert_json5(f"transport/link/tls/{key}",
+                                json.dumps(str((config_file.parent / value).resolve())))
+
+
+def publisher_options(clock: str) -> dict[str, Any]:
     """Options for the publishers of the step loop (fixes, edges, commands).
 
     ``lockstep`` blocks rather than drops when Zenoh's queue is full: under CPU
@@ -183,7 +245,7 @@ def publisher_options(clock: str) -> dict:
     return {"express": True, "congestion_control": congestion}
 
 
-def listening_on(session, mode: str = "peer") -> list[str]:
+def listening_on(session: zenoh.Session, mode: str = "peer") -> list[str]:
     """The endpoints this session really listens on (from Zenoh's admin space)."""
     try:
         replies = session.get(f"@/{session.zid()}/{mode}", timeout=1.0)
@@ -232,7 +294,7 @@ def undeclare_all(declared: Sequence[Any]) -> None:
             log.debug("undeclaring a %s: %s", type(item).__name__, error)
 
 
-def open_session(endpoints: Endpoints):
+def open_session(endpoints: Endpoints) -> zenoh.Session:
     """``zenoh.open`` with a clear error when an endpoint cannot be used."""
     spare_link_threads()
     zenoh.init_log_from_env_or("error")
@@ -258,10 +320,10 @@ class Inbox:
 
     capacity: int = 65536
     overflow: int = 0
-    _items: deque = field(init=False)
+    _items: deque[tuple[str, bytes]] = field(init=False)
     _ready: threading.Condition = field(init=False)
-    _alive: set = field(init=False)
-    _changes: list = field(init=False)
+    _alive: set[str] = field(init=False)
+    _changes: list[tuple[str, bool]] = field(init=False)
 
     def __post_init__(self) -> None:
         self._items = deque(maxlen=self.capacity)
@@ -271,7 +333,7 @@ class Inbox:
         self.generation = 0  # bumped at every liveliness change, for callers' caches
         self.last_arrival = 0.0
 
-    def liveliness_callback(self, sample) -> None:
+    def liveliness_callback(self, sample: zenoh.Sample) -> None:
         """A liveliness subscriber callback: track which tokens exist, wake the loop."""
         try:
             key, gone = str(sample.key_expr), sample.kind == zenoh.SampleKind.DELETE
@@ -297,7 +359,7 @@ class Inbox:
             changes, self._changes = self._changes, []
             return changes
 
-    def callback(self, sample) -> None:
+    def callback(self, sample: zenoh.Sample) -> None:
         """A Zenoh subscriber callback: copy the key and bytes, wake the loop."""
         try:
             item = (str(sample.key_expr), sample.payload.to_bytes())
@@ -309,7 +371,7 @@ class Inbox:
             self._items.append(item)
             self._ready.notify()
 
-    def stamping_callback(self, sample) -> None:
+    def stamping_callback(self, sample: zenoh.Sample) -> None:
         """:meth:`callback` that also notes the arrival time in ``last_arrival``
         (monotonic seconds): when the newest sample came, not when it was handled."""
         self.last_arrival = time.monotonic()
@@ -353,7 +415,8 @@ class Rejections:
     A flood of bad messages then costs a counter increment each, not a log line each.
     """
 
-    def __init__(self, counters, logger, who: str, interval: float = 10.0) -> None:
+    def __init__(self, counters: Counter[str], logger: logging.Logger, who: str,
+                 interval: float = 10.0) -> None:
         self.counters, self.logger, self.who, self.interval = counters, logger, who, interval
         self._reported: dict[str, float] = {}
 
@@ -377,12 +440,13 @@ class Outbox:
     """
 
     def __init__(self) -> None:
-        self._heap: list[tuple[float, int, object, bytes]] = []
+        self._heap: list[tuple[float, int, zenoh.Publisher, bytes]] = []
         self._sequence = 0
         #: payload bytes put, by kind (``bytes_sent_<kind>``), counted as they are given
-        self.bytes_sent: Counter = Counter()
+        self.bytes_sent: Counter[str] = Counter()
 
-    def send(self, publisher, payload: bytes, delays: list[float], kind: str = "other") -> int:
+    def send(self, publisher: zenoh.Publisher, payload: bytes, delays: list[float],
+             kind: str = "other") -> int:
         """Put now (delay 0) or schedule each copy; returns the number of copies."""
         now = time.monotonic()
         self.bytes_sent[f"bytes_sent_{kind}"] += len(payload) * len(delays)
@@ -394,7 +458,7 @@ class Outbox:
                 heapq.heappush(self._heap, (now + delay, self._sequence, publisher, payload))
         return len(delays)
 
-    def put(self, publisher, payload: bytes, kind: str) -> None:
+    def put(self, publisher: zenoh.Publisher, payload: bytes, kind: str) -> None:
         """Put one copy now, counted."""
         self.bytes_sent[f"bytes_sent_{kind}"] += len(payload)
         publisher.put(payload)

@@ -12,9 +12,11 @@ same ``edge_bytes``. :func:`wire_summary` is the ``"wire"`` block of
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
+from agent.arrays import AnyArray, FloatArray, IntArray
 from agent.codec import Shapes, edge_message_size
 
 
@@ -26,8 +28,8 @@ class EdgeWire:
         self.bytes = 0
         self.messages = 0
 
-    def count(self, step: int, rnd: int, values: Mapping[str, np.ndarray],
-              copies: np.ndarray) -> None:
+    def count(self, step: int, rnd: int, values: Mapping[str, AnyArray],
+              copies: IntArray) -> None:
         """Add one round: agent ``a`` sends ``copies[a]`` messages of ``values[...][a]``."""
         senders = np.flatnonzero(copies)
         if not len(senders):
@@ -50,7 +52,7 @@ class EdgeWire:
                     for name, vector in self.shapes.fields}
         return edge_message_size(sender, step, rnd, template, self.shapes)
 
-    def _wide_senders(self, senders: np.ndarray, copies: np.ndarray, size: int, step: int,
+    def _wide_senders(self, senders: IntArray, copies: IntArray, size: int, step: int,
                       rnd: int) -> int:
         """What senders of index 128 and up add (their ``from`` takes more bytes)."""
         extra = 0
@@ -58,7 +60,8 @@ class EdgeWire:
             extra += (self._fixed_size(step, rnd, int(agent)) - size) * int(copies[agent])
         return extra
 
-    def count_fault_free(self, steps: int, rounds: int, out_degree: np.ndarray) -> None:
+    def count_fault_free(self, steps: int, rounds: int,
+                         out_degree: FloatArray | IntArray) -> None:
         """Every round of steps ``0 .. steps`` with every message sent once (the operator
         kernel, which forms no messages)."""
         degree = np.asarray(out_degree, dtype=np.int64)
@@ -79,7 +82,7 @@ class EdgeWire:
 
 def wire_summary(edge_bytes: int, edge_messages: int, agent_steps: int, rate: float,
                  counters: Mapping[str, int] | None = None,
-                 agent_counters: Mapping[str, int] | None = None) -> dict:
+                 agent_counters: Mapping[str, int] | None = None) -> dict[str, Any]:
     """The ``"wire"`` block of ``summary.json``.
 
     ``edge_bytes_per_agent_step = edge_bytes / agent_steps``; in the processes
@@ -88,7 +91,7 @@ def wire_summary(edge_bytes: int, edge_messages: int, agent_steps: int, rate: fl
     ``bytes_per_agent_second``, what one agent puts per second at ``runtime.rate``.
     """
     per_step = edge_bytes / max(1, agent_steps)
-    wire = {
+    wire: dict[str, Any] = {
         "edge_bytes": int(edge_bytes),
         "edge_messages": int(edge_messages),
         "edge_bytes_per_agent_step": round(per_step, 1),
@@ -108,7 +111,7 @@ def wire_summary(edge_bytes: int, edge_messages: int, agent_steps: int, rate: fl
     return wire
 
 
-def wire_line(summary: dict) -> str:
+def wire_line(summary: Mapping[str, Any]) -> str:
     """The printed line: edge bytes per agent-step and kB/s per agent at the run's rate."""
     wire = summary.get("wire")
     if not wire:

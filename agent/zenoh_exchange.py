@@ -23,20 +23,27 @@ and no round after the first starts after the share (``rounds_cut``).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections import Counter
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from agent.arrays import ComplexArray
 from agent.codec import FLOOD, EdgeMessage
 from agent.exchange import CENTRE, NeighbourMemory, Outgoing, Received, stamp_of
 from agent.faults import EDGE, LinkSet
-from agent.flooding import merge_packets
+from agent.flooding import Packet, merge_packets
 from agent.peer import Peer
+from agent.signing import ItemVerifier
 from agent.slot_order import sum_in_slot_order
 from agent.spec import RunSpec
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    import zenoh
 
 log = logging.getLogger("flowswarm.agent")
 
@@ -68,8 +75,8 @@ class ZenohExchange:
         This process's incarnation, sent with every message.
     """
 
-    def __init__(self, spec: RunSpec, agent_id: int, peer: Peer, publishers: dict,
-                 life: int) -> None:
+    def __init__(self, spec: RunSpec, agent_id: int, peer: Peer,
+                 publishers: dict[int, zenoh.Publisher], life: int) -> None:
         graph = spec.graph
         self.spec, self.agent_id, self.peer, self.life = spec, agent_id, peer, life
         self.in_neighbours = graph.in_neighbours[agent_id]
@@ -80,11 +87,13 @@ class ZenohExchange:
         self.out_degree = np.array([float(len(self.out_neighbours))])
         self.memory = NeighbourMemory(np.ones((1, len(self.in_neighbours)), dtype=bool))
         self.memory_key = spec.method.memory_key
+        #: roles on: checks each relayed flooding item's signature (:mod:`agent.signing`)
+        self.verifier: ItemVerifier | None = None
         self.rounds = spec.rounds
         self.lockstep = spec.runtime.clock == "lockstep"
         # realtime flooding: every packet that came between two rounds is taken in
         self.merges = spec.method.shares_measurements and not self.lockstep
-        self.packets: dict[int, list] = {}
+        self.packets: dict[int, list[Packet]] = {}
         # after the last step a draining method goes on: D rounds in lockstep (as the
         # engine), in realtime as many as fit in DRAIN_SECONDS (the agents are not in step)
         self.drain_rounds = spec.method.drain_rounds * (1 if self.lockstep else DRAIN_FACTOR)
@@ -95,16 +104,17 @@ class ZenohExchange:
                                      [(s, agent_id) for s in self.in_neighbours],
                                      rounds=self.rounds, dt=spec.dt)
         self.reorder_delay = [f.reorder_delay for f in self.send_links.faults]
-        self.held: dict[int, tuple[object, bytes, list[float]]] = {}
+        self.held: dict[int, tuple[zenoh.Publisher, bytes, list[float]]] = {}
         self.buffer: dict[tuple[int, int], dict[int, EdgeMessage]] = {}
         self.lives: dict[int, int] = {}
         self.heard_step: dict[int, int] = {}
-        self.counters: Counter = peer.counters
+        self.counters: Counter[str] = peer.counters
         self.step = self.previous = -1
         self.fixless: frozenset[int] = frozenset()
         #: in-neighbours that missed a round's deadline and have not been heard from since
         self.silent: set[int] = set()
         #: the membership's epoch (the consensus re-based there) and gone in-neighbours
+        self.gone: frozenset[int]
         self.epoch, self.gone = 0, frozenset()
         self.started = 0.0
         self.share = ROUND_SHARE * spec.tick if not self.lockstep else float("inf")
@@ -189,7 +199,7 @@ class ZenohExchange:
             self.silent |= awaited - self.buffer.get((step, rnd), {}).keys()
         return self._received(step, rnd, outgoing)
 
-    def newest_centre_sum(self, own: np.ndarray) -> np.ndarray:
+    def newest_centre_sum(self, own: ComplexArray) -> ComplexArray:
         """The sum of the in-neighbours' newest known centres (for steering first)."""
         self._take_in_what_came()
         centres = self.memory.newest_centres(own)
@@ -243,7 +253,7 @@ class ZenohExchange:
             if held is not None:
                 self._put(*held)
 
-    def _put(self, publisher, payload: bytes, copies: list[float]) -> None:
+    def _put(self, publisher: zenoh.Publisher, payload: bytes, copies: list[float]) -> None:
         sent = self.peer.outbox.send(publisher, payload, copies, "edge")
         self.counters["sent"] += sent
         self.counters["edge_messages_sent"] += sent
@@ -271,6 +281,8 @@ class ZenohExchange:
             # a dead process's, or a forgery (authentication keeps forgers out entirely)
             self.peer.reject("life", f"edge from agent {src} of a life without a token")
             return
+        if self.verifier is not None and FLOOD in message.values:
+            message = self._verified(message)
         known = self.lives.setdefault(src, message.life)
         if known != message.life:
             self._restarted(src, message.life)
@@ -280,6 +292,18 @@ class ZenohExchange:
         if src in bucket:
             self.counters["duplicate"] += 1
         bucket[src] = message
+
+    def _verified(self, message: EdgeMessage) -> EdgeMessage:
+        """The message without the flooding items whose signature is not their origin's
+        (roles on: any agent may relay an item, so only the signature says who made it)."""
+        packet = message.values[FLOOD]
+        valid = self.verifier.valid(packet.items) if self.verifier is not None else None
+        if valid is None or valid.all():
+            return message
+        self.peer.reject("signature", f"{int((~valid).sum())} flooding items from agent "
+                         f"{message.sender} not signed by their origin")
+        values = {**message.values, FLOOD: dataclasses.replace(packet, items=packet.items[valid])}
+        return dataclasses.replace(message, values=values)
 
     def _restarted(self, src: int, life: int) -> None:
         log.warning("agent %d: neighbour %d restarted", self.agent_id, src)

@@ -11,6 +11,7 @@
 ``flowswarm report``   PNG figures of a run directory (or of a sweep)
 ``flowswarm sweep``    Monte-Carlo sweeps over seeds and grids, locally or on Dask
 ``flowswarm keys``     every run-file key with its default and meaning
+``flowswarm credentials``  a certificate and Zenoh configuration per role, for roles on
 ``flowswarm bench``    speed and memory figures
 =====================  ================================================================
 
@@ -36,6 +37,8 @@ from agent.cli import (
     setup_logging,
     spec_from_args,
 )
+from agent.keys import default_prefix
+from agent.roles import VIEWER, WORLD, make_credentials
 from agent.router import run_router
 from agent.spec import RunSpec, dump, schema_markdown, schema_table
 from agent.transport import add_endpoint_options, endpoints_from_args, for_run
@@ -87,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"flowswarm {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_sim, _add_demo, _add_world, _add_agent, _add_agents, _add_viz, _add_router,
-                _add_report, _add_keys, add_sweep_parser, _add_bench):
+                _add_report, _add_keys, _add_credentials, add_sweep_parser, _add_bench):
         add(commands)
     return parser
 
@@ -149,6 +152,9 @@ def _add_agents(commands) -> None:
     agents.add_argument("--run-id", help="runtime.run_id")
     agents.add_argument("--run-from-world", action="store_true",
                         help="every agent takes the run description from the world")
+    agents.add_argument("--credentials", type=Path, metavar="DIR",
+                        help="roles on: agent k takes DIR/agent-<k>.json5 as its Zenoh "
+                        "configuration (made by flowswarm credentials)")
     agents.add_argument("--log-dir", type=Path, default=Path("agent-logs"),
                         help="one log per agent here (default: agent-logs)")
     add_log_options(agents, file=False)
@@ -200,6 +206,21 @@ def _add_keys(commands) -> None:
     keys.add_argument("--markdown", action="store_true",
                       help="as the table of docs/configuration.md")
     keys.set_defaults(handler=_cmd_keys)
+
+
+def _add_credentials(commands) -> None:
+    credentials = commands.add_parser(
+        "credentials", help="a CA, and a certificate and Zenoh configuration per role",
+        description="Make the files of a run with [auth] roles = true: a fresh CA, per role "
+        "(world, agent-<k>, viewer, launcher) a private key, a certificate whose common name "
+        "is the role and a Zenoh configuration with mutual TLS and the run's access control, "
+        "and per agent an Ed25519 key that signs its flooding items. OUT/README.txt says "
+        "which files go to which host.")
+    credentials.add_argument("--agents", type=int, required=True, help="how many agents")
+    credentials.add_argument("--out", type=Path, required=True, help="folder to write")
+    credentials.add_argument("--run-id", help="scope the access control to flowswarm/<run-id> "
+                             "(default: any run id)")
+    credentials.set_defaults(handler=_cmd_credentials)
 
 
 def _add_bench(commands) -> None:
@@ -278,7 +299,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_world(args: argparse.Namespace) -> int:
     setup_logging(args.log, args.log_level, args.log_format)
     spec = _runtime_spec(args)
-    return run_world(spec, for_run(endpoints_from_args(args), spec), args.out,
+    return run_world(spec, for_run(endpoints_from_args(args), spec, WORLD), args.out,
                      progress=not args.quiet, wait_viewer=args.wait_for_viewer)
 
 
@@ -301,7 +322,10 @@ def _cmd_agents(args: argparse.Namespace) -> int:
             *(["--multicast-scouting"] if args.multicast_scouting else []),
             *log_arguments(args)]
     scenario = [] if args.run_from_world else ["--scenario", args.scenario]
-    return run_agents(ids, [*scenario, *tail], args.log_dir)
+    if args.credentials is not None and args.zenoh_config is not None:
+        raise ValueError("flowswarm agents: --credentials gives every agent its own Zenoh "
+                         "configuration; drop --zenoh-config")
+    return run_agents(ids, [*scenario, *tail], args.log_dir, args.credentials)
 
 
 def _cmd_viz(args: argparse.Namespace) -> int:
@@ -317,7 +341,7 @@ def _cmd_viz(args: argparse.Namespace) -> int:
         raise ValueError(f"--focus-agent must be in [0, {spec.agents - 1}], got {focus}")
     if not args.max_fps > 0:
         raise ValueError("--max-fps must be > 0")
-    return run_viz(spec, for_run(endpoints_from_args(args), spec), mode, target, focus,
+    return run_viz(spec, for_run(endpoints_from_args(args), spec, VIEWER), mode, target, focus,
                    max_fps=args.max_fps)
 
 
@@ -360,6 +384,16 @@ def _cmd_keys(args: argparse.Namespace) -> int:
         print(f"  flow.{name:<9} {form:<36} {meaning}")
     print(f"  {'(double_gyre) flow.epsilon, flow.period':<51} the periodic gyre, "
           "e(t) = epsilon sin(2 pi t / period)")
+    return 0
+
+
+def _cmd_credentials(args: argparse.Namespace) -> int:
+    prefix = "flowswarm/*" if args.run_id is None else default_prefix(args.run_id)
+    made = make_credentials(args.out, args.agents, prefix)
+    print(f"flowswarm credentials: {len(made.roles)} roles ({', '.join(made.roles[:3])}, ...) "
+          f"in {made.directory}; keys under {prefix}/**. Which file goes to which host: "
+          f"{made.directory / 'README.txt'}. The CA's key {made.ca_key} is needed by no "
+          "process: keep it off the run's hosts.")
     return 0
 
 

@@ -28,6 +28,7 @@ from agent import codec
 from agent.codec import TruthMessage
 from agent.incidents import incidents_text
 from agent.keys import Keys, default_prefix
+from agent.roles import LAUNCHER, VIEWER, WORLD, agent_role, make_credentials
 from agent.spec import RunSpec, dump
 from agent.transport import Endpoints, Inbox, for_run, open_session
 from simworld.processes import (
@@ -89,6 +90,9 @@ def run_demo(spec: RunSpec, out: Path, listen: str | None = None, progress: bool
     ``log_options`` (``--log-level``, ``--log-format``) go to every process.
     """
     build_flow(spec)  # refuse a flow the vehicles cannot fly in before anything starts
+    if listen is not None and listen.startswith("tls/") != spec.roles:
+        raise ValueError(f"--listen {listen}: with [auth] roles = true the demo's endpoints are "
+                         "tls/, otherwise tcp/")
     if not spec.method.in_processes:
         raise ValueError("consensus.method = centralized is a baseline of flowswarm sim; "
                          "the processes run pi, ratio, finite_time or flooding")
@@ -134,22 +138,27 @@ def _launch_and_follow(spec: RunSpec, out: Path, run_file: Path, listen: str | N
                        interrupted, log_options: list[str]) -> tuple[int, str]:
     """Start the world, then the agents and the viewer once it listens; follow the run."""
     wait = ["--wait-for-viewer", str(VIEWER_GRACE)] if viewer is not None else []
+    roles = _RoleFiles.made_for(spec, out)
     children.append(spawn("world", flowswarm_argv(
         "world", "--scenario", str(run_file), "--out", str(out),
-        "--listen", listen or f"tcp/{host}:0", "--quiet", *wait, *log_options),
-        out / "world.log"))
+        "--listen", listen or f"{roles.scheme}/{host}:0", "--quiet", *wait,
+        *roles.option(WORLD), *log_options), out / "world.log"))
     try:
-        listen = listen or _world_endpoint(children[0], out, host, interrupted)
+        listen = listen or _world_endpoint(children[0], out, f"{roles.scheme}/{host}:",
+                                           interrupted)
     except RuntimeError as error:
         return (130, "interrupted") if interrupted() else (1, str(error))
     for k in range(spec.agents):
         children.append(spawn(f"agent {k}", flowswarm_argv(
             "agent", "--id", str(k), "--scenario", str(run_file),
-            "--listen", f"tcp/{host}:0", "--connect", listen, *log_options),
+            "--listen", f"{roles.scheme}/{host}:0", "--connect", listen,
+            *roles.option(agent_role(k)), *log_options),
             out / f"agent-{k}.log", role="agent"))
     if viewer is not None:
-        children.append(_start_viewer(viewer, run_file, out, host, listen, log_options))
-    status, reason = _follow(spec, children, listen, progress, interrupted)
+        children.append(_start_viewer(viewer, run_file, out, f"{roles.scheme}/{host}", listen,
+                                      [*roles.option(VIEWER), *log_options]))
+    status, reason = _follow(spec, children, listen, progress, interrupted,
+                             roles.config(LAUNCHER))
     if status == 130:
         _let_world_finish(children[0])
     elif viewer is not None and status == 0:  # after a failure, stop everything now
@@ -164,15 +173,45 @@ def _signal_name(number: int) -> str:
         return "unknown"
 
 
-def _world_endpoint(world: Child, out: Path, host: str, interrupted) -> str:
-    """The endpoint the world listens on, once it has written it (``world.endpoints``)."""
+@dataclass(frozen=True)
+class _RoleFiles:
+    """With ``[auth] roles = true``: the run's credentials in ``OUT/credentials``, made
+    before the world starts, and ``tls/`` endpoints; otherwise nothing and ``tcp/``."""
+
+    directory: Path | None
+
+    @classmethod
+    def made_for(cls, spec: RunSpec, out: Path) -> _RoleFiles:
+        if not spec.roles:
+            return cls(None)
+        prefix = default_prefix(spec.runtime.run_id)
+        made = make_credentials(out / "credentials", spec.agents, prefix)
+        print(f"flowswarm demo: roles on: one certificate per process in {made.directory} "
+              "(tls/ endpoints, Zenoh access control)", file=sys.stderr)
+        return cls(made.directory)
+
+    @property
+    def scheme(self) -> str:
+        return "tcp" if self.directory is None else "tls"
+
+    def config(self, role: str) -> Path | None:
+        return None if self.directory is None else self.directory / f"{role}.json5"
+
+    def option(self, role: str) -> list[str]:
+        config = self.config(role)
+        return [] if config is None else ["--zenoh-config", str(config)]
+
+
+def _world_endpoint(world: Child, out: Path, start: str, interrupted) -> str:
+    """The endpoint the world listens on (the first that begins with ``start``), once it
+    has written it (``world.endpoints``)."""
     path = out / ENDPOINTS_FILE
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline:
         if interrupted():
             raise RuntimeError("interrupted")
         if path.exists():
-            found = [e for e in json.loads(path.read_text()) if e.startswith(f"tcp/{host}:")]
+            found = [e for e in json.loads(path.read_text()) if e.startswith(start)]
             if found:
                 return found[0]
         if world.process.poll() is not None:
@@ -184,8 +223,9 @@ def _world_endpoint(world: Child, out: Path, host: str, interrupted) -> str:
 
 def _start_viewer(viewer: Viewer, run_file: Path, out: Path, host: str, listen: str,
                   log_options: list[str]) -> Child:
+    """The viewer peer; ``host`` is ``<scheme>/<address>``."""
     child = spawn("viz", flowswarm_argv(
-        "viz", "--scenario", str(run_file), "--out", str(out), "--listen", f"tcp/{host}:0",
+        "viz", "--scenario", str(run_file), "--out", str(out), "--listen", f"{host}:0",
         "--connect", listen, *viewer.arguments, *log_options), out / "viz.log", role="viewer")
     print(f"flowswarm demo: Rerun viewer peer started ({viewer.where}); its log is "
           f"{out / 'viz.log'} (it runs at the lowest CPU priority and drops frames rather "
@@ -225,7 +265,7 @@ def wait_for_viewer(child: Child, viewer: Viewer, out: Path) -> None:
 
 
 def _follow(spec: RunSpec, children: list[Child], listen: str, progress: bool,
-            interrupted) -> tuple[int, str]:
+            interrupted, config: Path | None = None) -> tuple[int, str]:
     """Watch the run until the world exits; ``(status, reason)``.
 
     Also carries out the fault plan's crashes: agent k is killed (SIGKILL) when
@@ -237,7 +277,8 @@ def _follow(spec: RunSpec, children: list[Child], listen: str, progress: bool,
     inbox = Inbox(capacity=64)
     line = ProgressLine(f"demo {spec.scenario}") if progress else None
     shapes = codec.Shapes.of(spec)
-    with open_session(for_run(Endpoints(connect=(listen,)), spec)) as session:
+    endpoints = for_run(Endpoints(connect=(listen,), config_file=config), spec, LAUNCHER)
+    with open_session(endpoints) as session:
         subscriber = session.declare_subscriber(keys.truth, inbox.callback)
         try:
             while True:
@@ -304,16 +345,25 @@ def carry_out_crashes(crashes: list, children: list[Child], sim_time: float) -> 
                   file=sys.stderr)
 
 
-def run_agents(ids: list[int], arguments: list[str], log_dir: Path) -> int:
+def run_agents(ids: list[int], arguments: list[str], log_dir: Path,
+               credentials: Path | None = None) -> int:
     """``flowswarm agents``: start agents ``ids`` here, each its own process; supervise them.
 
     The demo's rules: every child dies with the supervisor, and the first one
     that exits with an error stops the rest and is reported with the end of
     its log. Returns 0 when every agent ended because the world said stop.
+    With ``credentials`` (roles on), agent k takes ``credentials/agent-<k>.json5``.
     """
+    roles = _RoleFiles(credentials)
+    for k in ids:
+        config = roles.config(agent_role(k))
+        if config is not None and not config.is_file():
+            raise ValueError(f"flowswarm agents: {config} does not exist (flowswarm "
+                             "credentials makes one per agent)")
     log_dir.mkdir(parents=True, exist_ok=True)
     # agents of their own host: nothing to yield to, they keep the launcher's priority
-    children = [spawn(f"agent {k}", flowswarm_argv("agent", "--id", str(k), *arguments),
+    children = [spawn(f"agent {k}", flowswarm_argv("agent", "--id", str(k), *arguments,
+                                                   *roles.option(agent_role(k))),
                       log_dir / f"agent-{k}.log") for k in ids]
     print(f"flowswarm agents: started agents {ids} (logs in {log_dir})", file=sys.stderr)
     with _Signals() as signals:

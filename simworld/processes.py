@@ -143,8 +143,9 @@ def check_listen(listen: str | None) -> str | None:
     """
     if listen is None:
         return None
-    if not listen.startswith("tcp/"):
-        raise ConfigError(f"--listen for the demo must be a tcp endpoint, got {listen!r}")
+    if not listen.startswith(("tcp/", "tls/")):
+        raise ConfigError(f"--listen for the demo must be a tcp/ endpoint (tls/ with [auth] "
+                          f"roles = true), got {listen!r}")
     host, port_text = host_and_port(listen)
     if not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
         # port 0 too: the agents must be told the world's port, so it must be fixed

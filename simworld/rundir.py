@@ -20,7 +20,7 @@ from agent.errors import ConfigError
 
 #: Names a flowswarm run writes; a directory holding only these is a run directory.
 RUN_FILES = ("summary.json", "timeseries.npz", "run.toml", "recording.rrd", ".flowswarm-run",
-             "world.endpoints")
+             "world.endpoints", "credentials")  # the demo's certificates with roles on
 MARKER = ".flowswarm-run"
 
 

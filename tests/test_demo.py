@@ -110,7 +110,7 @@ def test_ctrl_c_stops_every_process(tmp_path):
         (["--set", "topology.kind=directed_ring", "--set", "formation.law=consensus"],
          "does not converge"),
         (["--scenario", "nope"], "unknown scenario"),
-        (["--listen", "udp/127.0.0.1:1"], "tcp endpoint"),
+        (["--listen", "udp/127.0.0.1:1"], "must be a tcp/ endpoint"),
         (["--clock", "realtime", "--rate", "0"], "runtime.rate must be > 0"),
         (["--listen", "tcp/127.0.0.1"], "expected tcp/ADDRESS:PORT"),
         (["--listen", "tcp/127.0.0.1:70000"], "expected tcp/ADDRESS:PORT"),

@@ -28,9 +28,8 @@ def test_ruff_is_clean():
     assert result.returncode == 0, result.stdout[-4000:]
 
 
-#: Packages and modules ``mypy --strict`` passes on (the rest are not clean yet: see
-#: docs/extending.md).
-STRICT = ("topologies", "agent/spec_sections.py", "agent/slot_order.py", "agent/formation.py")
+#: Packages ``mypy --strict`` passes on (docs/extending.md).
+STRICT = ("agent", "topologies")
 
 
 def test_mypy_strict_passes_on_the_typed_packages():

@@ -102,8 +102,10 @@ def run_sampled(spec: RunSpec, out: Path, window: tuple[float, float] = WINDOW) 
     steps and the writing of the outputs are left out.
     """
     port = free_port()
-    listen = f"tcp/127.0.0.1:{port}"
+    listen = f"{'tls' if spec.roles else 'tcp'}/127.0.0.1:{port}"
     spec = spec.replace([f"runtime.run_id=bench-{port}-{int(time.time())}"])
+    # roles on: this follower is one more launcher (the demo writes its file first)
+    config = out / "credentials" / "launcher.json5" if spec.roles else None
     marks_at = [max(1, int(fraction * spec.steps)) for fraction in window]
     marks: list[tuple[int, float, float]] = []
     stop, errors = threading.Event(), []
@@ -115,7 +117,7 @@ def run_sampled(spec: RunSpec, out: Path, window: tuple[float, float] = WINDOW) 
             # Zenoh retries a refused connection after 1, 2, 4 s: connect once the world
             # listens, so that this peer is in the mesh before the run starts
             _wait_listening(port, stop)
-            with open_session(Endpoints(connect=(listen,))) as session:
+            with open_session(Endpoints(connect=(listen,), config_file=config)) as session:
                 subscriber = session.declare_subscriber(keys.truth, inbox.callback)
                 while not stop.is_set() and len(marks) < len(marks_at):
                     message = newest_truth(inbox, shapes)
@@ -204,7 +206,7 @@ def bench_runtime(quick: bool = False, cases: tuple[tuple[int, str], ...] | None
                  "(flowswarm.bench.floor)",
         "cases": {},
     }
-    announce = CaseProgress("bench runtime", len(cases) + 1)
+    announce = CaseProgress("bench runtime", len(cases) + 2)
     with tempfile.TemporaryDirectory(prefix="flowswarm-bench-") as scratch:
         for agents, method in cases:
             announce(f"{case_name(agents, method)} in lockstep, {duration:g} s, then the "
@@ -215,6 +217,8 @@ def bench_runtime(quick: bool = False, cases: tuple[tuple[int, str], ...] | None
     edge = message_sizes(load_spec("fig2"))["edge"]
     report["zenoh_ping_pong"] = ping_pong(rounds=300 if quick else 1000, size=edge)
     report["zenoh_message_cost"] = message_cost(count=2000 if quick else 8000, size=edge)
+    announce("roles on against off")
+    report["roles"] = roles_cost(quick)
     report["targets"] = []
     for (agents, method), least in TARGETS.items():
         case = report["cases"].get(case_name(agents, method))
@@ -228,6 +232,61 @@ def bench_runtime(quick: bool = False, cases: tuple[tuple[int, str], ...] | None
             "verdict": verdict(measured, least, at_most=False),
         })
     return report
+
+
+#: ``(agents, consensus method)`` of the roles comparison (off, then on).
+ROLES_CASES = ((12, "pi"), (12, "flooding"))
+
+
+def roles_cost(quick: bool = False) -> dict:
+    """Steps per second with ``[auth] roles`` off and on (mutual TLS, access control, and
+    under flooding signed items), lockstep fig2, and what one signature costs."""
+    cases = ((6, "pi"), (6, "flooding")) if quick else ROLES_CASES
+    duration = 3.0 if quick else 10.0
+    report: dict = {"cases": {}, "signing": signing_cost(200 if quick else 2000)}
+    with tempfile.TemporaryDirectory(prefix="flowswarm-bench-roles-") as scratch:
+        for agents, method in cases:
+            rates = {}
+            for roles in (False, True):
+                spec = load_spec("fig2", [f"consensus.method={method}",
+                                          f"auth.roles={'true' if roles else 'false'}"],
+                                 agents=agents, duration=duration)
+                measured = run_sampled(spec, Path(scratch) / f"{agents}-{method}-{roles}")
+                rates["on" if roles else "off"] = measured["steps"] / measured["wall_s"]
+            report["cases"][case_name(agents, method)] = {
+                "world_steps_per_s_roles_off": rounded(rates["off"]),
+                "world_steps_per_s_roles_on": rounded(rates["on"]),
+                "on_over_off": rounded(rates["on"] / rates["off"], 3)}
+    return report
+
+
+def signing_cost(count: int) -> dict:
+    """Microseconds to sign one flooding item and to verify one (Ed25519, ``cryptography``),
+    and per step of a 12-agent flood: each agent signs 1 item and verifies the 11 others'
+    (a relayed copy already verified is not verified again)."""
+    from cryptography.hazmat.primitives.asymmetric import ed25519
+
+    from agent.flooding import item_dtype
+    from agent.signing import ItemSigner, ItemVerifier
+
+    key = ed25519.Ed25519PrivateKey.generate()
+    items = np.zeros(count, dtype=item_dtype(False, signed=True))
+    items["step"] = np.arange(count)
+    signer = ItemSigner(key, "flowswarm/bench")
+    start = time.perf_counter()
+    signed = signer.sign(items)
+    sign_us = 1e6 * (time.perf_counter() - start) / count
+    verifier = ItemVerifier([key.public_key()], "flowswarm/bench")
+    start = time.perf_counter()
+    valid = verifier.valid(signed)
+    verify_us = 1e6 * (time.perf_counter() - start) / count
+    if not valid.all():
+        raise RuntimeError("signing benchmark: a signature did not verify")
+    return {"items": count, "sign_us_per_item": rounded(sign_us),
+            "verify_us_per_item": rounded(verify_us),
+            "ms_per_agent_step_12_agents": rounded((sign_us + 11 * verify_us) / 1e3),
+            "signed_item_bytes": int(items.dtype.itemsize),
+            "unsigned_item_bytes": int(item_dtype(False).itemsize)}
 
 
 def bench(repeat: int = 3, quick: bool = False) -> str:
