@@ -8,6 +8,8 @@ An incident is ``{"kind", "step", "agent" (where one applies), "detail"}``. Kind
   longer than a step timeout); ``back`` when it answers again;
 - ``refused``: a process that could not take part (another world on the run id);
 - ``aborted``: why the run stopped early;
+- ``rejected``: messages a process rejected, by reason, at the end (a forged or a
+  broken peer's messages: :data:`agent.codec.REJECTIONS`);
 - ``injected``: a fault the run file asked for (partitions, crashes, lossy links), which
   is an incident, not a failure.
 """
@@ -20,7 +22,7 @@ from typing import Any
 #: Incidents kept in a summary (a flapping link must not grow it without bound).
 MAX_INCIDENTS = 1000
 KINDS = ("gone", "back", "stalled", "refused", "partitioned", "rebased", "aborted",
-         "injected")
+         "injected", "rejected")
 
 
 @dataclass
@@ -46,6 +48,24 @@ class Incidents:
         extra = ([{"kind": "aborted", "step": -1, "detail": f"{self.dropped} more incidents "
                    "not kept"}] if self.dropped else [])
         return [dict(item) for item in self.items] + extra
+
+
+def rejection_incidents(counters: dict[int | str, Any], step: int) -> list[dict[str, Any]]:
+    """One ``rejected`` incident per process that rejected messages: how many, by reason.
+
+    ``counters``: a process's counters by agent index (the world's under ``"world"``).
+    """
+    incidents = Incidents()
+    for who, counts in counters.items():
+        reasons = {name.removeprefix("rejected_"): int(count) for name, count in counts.items()
+                   if name.startswith("rejected_") and count}
+        if not reasons:
+            continue
+        text = ", ".join(f"{reason} {count}" for reason, count in sorted(reasons.items()))
+        where = "the world" if who == "world" else f"agent {who}"
+        incidents.add("rejected", step, f"{where} rejected {sum(reasons.values())} messages "
+                      f"({text})", agent=None if who == "world" else int(who))
+    return incidents.as_list()
 
 
 def injected_incidents(spec: Any, incidents: Incidents) -> None:

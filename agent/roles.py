@@ -50,8 +50,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from agent.errors import ConfigError
 from agent.keys import access_grants
 
-#: The roles that are not agents.
-WORLD, VIEWER, LAUNCHER = "world", "viewer", "launcher"
+#: The roles that are not agents (a router only in client mode).
+WORLD, VIEWER, LAUNCHER, ROUTER = "world", "viewer", "launcher", "router"
 #: The file of every agent's public signing key (hex), beside the role files.
 PUBLIC_KEYS_FILE = "signing-keys.json"
 #: The CA's own folder: its key signs certificates and no process needs it.
@@ -68,9 +68,10 @@ def agent_role(index: int) -> str:
     return f"agent-{index}"
 
 
-def roles(agents: int) -> list[str]:
-    """Every role of a run of ``agents`` agents, the world first."""
-    return [WORLD, *(agent_role(k) for k in range(agents)), VIEWER, LAUNCHER]
+def roles(agents: int, router: bool = False) -> list[str]:
+    """Every role of a run of ``agents`` agents, the world first (the router last)."""
+    return [WORLD, *(agent_role(k) for k in range(agents)), VIEWER, LAUNCHER,
+            *([ROUTER] if router else [])]
 
 
 def _rule(name: str, messages: Iterable[str], keys: Iterable[str],
@@ -85,10 +86,14 @@ def _grants(role: str, prefix: str) -> dict[str, list[str]]:
         return access_grants(prefix, "world")
     if role in (VIEWER, LAUNCHER):
         return access_grants(prefix, "watcher")
+    if role == ROUTER:
+        # it forwards what its own access control admitted from each client
+        return {message: [f"{prefix}/**"] for message in MESSAGES}
     return access_grants(prefix, "agent", int(role.removeprefix("agent-")))
 
 
-def access_control(agents: int, prefix: str = "flowswarm/*") -> dict[str, Any]:
+def access_control(agents: int, prefix: str = "flowswarm/*",
+                   router: bool = False) -> dict[str, Any]:
     """The access control list every peer of a run holds (Zenoh's ``access_control``).
 
     Parameters
@@ -98,6 +103,10 @@ def access_control(agents: int, prefix: str = "flowswarm/*") -> dict[str, Any]:
     prefix : str
         The run's key prefix (``flowswarm/<run-id>``); ``flowswarm/*`` admits
         any run id.
+    router : bool
+        Client mode through a router: the router holds the same list (it checks
+        each client on what the client sends it), and a client admits from the
+        router what the router forwards.
 
     Returns
     -------
@@ -106,7 +115,7 @@ def access_control(agents: int, prefix: str = "flowswarm/*") -> dict[str, Any]:
         certificate common name), one policy and its rules per role.
     """
     rules, subjects, policies = [], [], []
-    everyone = roles(agents)
+    everyone = roles(agents, router)
     for role in everyone:
         names = []
         for message, keys in _grants(role, prefix).items():
@@ -141,16 +150,18 @@ TLS_PATH_KEYS = ("root_ca_certificate", "listen_private_key", "listen_certificat
                  "connect_private_key", "connect_certificate")
 
 
-def role_config(role: str, agents: int, prefix: str) -> dict[str, Any]:
-    """The Zenoh configuration of one role: its TLS files and the run's access control."""
-    return {"mode": "peer",
+def role_config(role: str, agents: int, prefix: str, router: bool = False) -> dict[str, Any]:
+    """The Zenoh configuration of one role: its TLS files and the run's access control
+    (with ``router``: the router's in router mode, everyone else's in client mode)."""
+    mode = "router" if role == ROUTER else "client" if router else "peer"
+    return {"mode": mode,
             # nowhere unless --listen says where: Zenoh's default is plain tcp/[::]:0 on
             # every interface, where a peer has no certificate and the access control
             # denies it everything
             "listen": {"endpoints": []},
             "scouting": {"multicast": {"enabled": False}},
             "transport": {"link": {"tls": tls_section(role)}},
-            "access_control": access_control(agents, prefix)}
+            "access_control": access_control(agents, prefix, router)}
 
 
 @dataclass(frozen=True)
@@ -222,8 +233,8 @@ def _pem(certificate: x509.Certificate) -> bytes:
     return certificate.public_bytes(serialization.Encoding.PEM)
 
 
-def make_credentials(directory: Path | str, agents: int,
-                     prefix: str = "flowswarm/*") -> Made:
+def make_credentials(directory: Path | str, agents: int, prefix: str = "flowswarm/*",
+                     router: bool = False) -> Made:
     """Make a fresh CA, one certificate and Zenoh configuration per role, and signing keys.
 
     Writes, in ``directory``:
@@ -244,6 +255,9 @@ def make_credentials(directory: Path | str, agents: int,
     prefix : str
         The key prefix the access control covers: ``flowswarm/<run-id>`` for one
         run, ``flowswarm/*`` (the default) for any run id.
+    router : bool
+        Client mode: one more role, ``router`` (``flowswarm router --zenoh-config
+        router.json5``), and every other role's configuration in client mode.
 
     Raises
     ------
@@ -255,24 +269,24 @@ def make_credentials(directory: Path | str, agents: int,
     directory = Path(directory)
     try:
         (directory / CA_FOLDER).mkdir(parents=True, exist_ok=True)
-        return _write_all(directory, agents, prefix)
+        return _write_all(directory, agents, prefix, router)
     except OSError as error:
         raise ConfigError(f"cannot write credentials to {directory}: {error}") from None
 
 
-def _write_all(directory: Path, agents: int, prefix: str) -> Made:
+def _write_all(directory: Path, agents: int, prefix: str, router: bool) -> Made:
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_certificate = _certificate("flowswarm run CA", ca_key.public_key(),
                                   _name("flowswarm run CA"), ca_key, authority=True)
     _write_private(directory / CA_FOLDER / "ca.key", _private_pem(ca_key))
     (directory / "ca.pem").write_bytes(_pem(ca_certificate))
-    everyone = roles(agents)
+    everyone = roles(agents, router)
     for role in everyone:
         key = ec.generate_private_key(ec.SECP256R1())
         _write_private(directory / f"{role}.key", _private_pem(key))
         (directory / f"{role}.pem").write_bytes(_pem(_certificate(
             role, key.public_key(), ca_certificate.subject, ca_key, authority=False)))
-        text = json.dumps(role_config(role, agents, prefix), indent=1)
+        text = json.dumps(role_config(role, agents, prefix, router), indent=1)
         (directory / f"{role}.json5").write_text(
             f"// flowswarm role {role}: give it to this process with --zenoh-config\n{text}\n")
     public = {}
@@ -282,12 +296,16 @@ def _write_all(directory: Path, agents: int, prefix: str) -> Made:
         public[agent_role(k)] = signing.public_key().public_bytes(
             serialization.Encoding.Raw, serialization.PublicFormat.Raw).hex()
     (directory / PUBLIC_KEYS_FILE).write_text(json.dumps(public, indent=1) + "\n")
-    (directory / "README.txt").write_text(_readme(agents, prefix))
+    (directory / "README.txt").write_text(_readme(agents, prefix, router))
     return Made(directory, tuple(everyone), directory / CA_FOLDER / "ca.key")
 
 
-def _readme(agents: int, prefix: str) -> str:
+def _readme(agents: int, prefix: str, router: bool) -> str:
     last = agent_role(agents - 1)
+    routed = ("\n  router host:       router.json5 router.key router.pem\n"
+              "                     (flowswarm router --zenoh-config router.json5 --listen "
+              "tls/0.0.0.0:7447;\n                     every other process connects to it: "
+              "client mode)" if router else "")
     return f"""flowswarm credentials: {agents} agents, keys under {prefix}
 
 Every host gets ca.pem and {PUBLIC_KEYS_FILE}, and, for each process it runs,
@@ -297,7 +315,7 @@ that role's three files, kept together in one folder:
   agent k's host:    agent-<k>.json5 agent-<k>.key agent-<k>.pem agent-<k>.signing.key
                      (agent-0 ... {last})
   viewer host:       viewer.json5 viewer.key viewer.pem
-  demo launcher:     launcher.json5 launcher.key launcher.pem
+  demo launcher:     launcher.json5 launcher.key launcher.pem{routed}
 
 Start each process with --zenoh-config <folder>/<role>.json5 and tls/ endpoints,
 e.g. flowswarm world --zenoh-config world.json5 --listen tls/0.0.0.0:7447 ...
@@ -327,6 +345,6 @@ def certificate_role(path: Path) -> str:
     return str(names[0].value)
 
 
-__all__ = ["LAUNCHER", "VIEWER", "WORLD", "Made", "access_control", "agent_role",
+__all__ = ["LAUNCHER", "ROUTER", "VIEWER", "WORLD", "Made", "access_control", "agent_role",
            "certificate_role", "make_credentials", "role_config",
            "roles"]

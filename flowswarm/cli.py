@@ -220,6 +220,9 @@ def _add_credentials(commands) -> None:
     credentials.add_argument("--out", type=Path, required=True, help="folder to write")
     credentials.add_argument("--run-id", help="scope the access control to flowswarm/<run-id> "
                              "(default: any run id)")
+    credentials.add_argument("--router", action="store_true",
+                             help="client mode: a router role too (flowswarm router "
+                             "--zenoh-config OUT/router.json5), every other role a client")
     credentials.set_defaults(handler=_cmd_credentials)
 
 
@@ -389,7 +392,7 @@ def _cmd_keys(args: argparse.Namespace) -> int:
 
 def _cmd_credentials(args: argparse.Namespace) -> int:
     prefix = "flowswarm/*" if args.run_id is None else default_prefix(args.run_id)
-    made = make_credentials(args.out, args.agents, prefix)
+    made = make_credentials(args.out, args.agents, prefix, router=args.router)
     print(f"flowswarm credentials: {len(made.roles)} roles ({', '.join(made.roles[:3])}, ...) "
           f"in {made.directory}; keys under {prefix}/**. Which file goes to which host: "
           f"{made.directory / 'README.txt'}. The CA's key {made.ca_key} is needed by no "

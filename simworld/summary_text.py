@@ -60,6 +60,13 @@ def sim_text(summary: dict, out: Path) -> str:
     )
 
 
+def _by_reason(network: dict) -> str:
+    reasons = {k: v for k, v in network.get("rejected_by_reason", {}).items() if v}
+    if not reasons:
+        return ""
+    return " (" + ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())) + ")"
+
+
 def distributed_text(summary: dict, out: Path) -> str:
     """What ``flowswarm demo`` prints at the end."""
     network = summary.get("network", {})
@@ -69,7 +76,8 @@ def distributed_text(summary: dict, out: Path) -> str:
         f"{figures_text(summary)}\n"
         f"  network: sent {network.get('sent')}, received {network.get('received')}, "
         f"late {network.get('late')}, missing {network.get('missing')}, "
-        f"rejected {network.get('rejected')}, dropped {network.get('dropped')}\n"
+        f"rejected {network.get('rejected')}{_by_reason(network)}, "
+        f"dropped {network.get('dropped')}\n"
         f"{wire_line(summary)}"
         f"{incidents_text(summary.get('incidents', []))}"
         f"{behind_line(summary)}"

@@ -17,10 +17,12 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from agent import __version__
+from agent.incidents import rejection_incidents
 from agent.information import CentralizedFilter
 from agent.spec import RunSpec
 from agent.wire import wire_summary
@@ -155,12 +157,16 @@ class Outputs:
 
     def _summary(self, state: WorldState, elapsed: float, complete: bool,
                  reason: str = "run complete") -> dict:
+        counters: dict[int | str, Any] = dict(state.agent_counters)
+        if state.peer is not None:
+            counters["world"] = state.peer.counters
         summary = build_summary(
             self.spec, self.recorder, elapsed, mode="distributed", complete=complete,
             clock=self.spec.runtime.clock, solve_failures=None, information_projected=None,
             network=network_summary(self.spec, state, self.incomplete),
             wire=process_wire(self.spec, state, self.recorded),
-            incidents=state.incidents.as_list(),
+            incidents=[*state.incidents.as_list(),
+                       *rejection_incidents(counters, max(self.recorded, 0))],
         )
         if not complete:
             summary["reached_step"] = self.recorded

@@ -8,6 +8,7 @@ certificates live in the test's temporary folder, which pytest removes.
 from __future__ import annotations
 
 import json
+import shutil
 import stat
 import time
 from pathlib import Path
@@ -28,7 +29,16 @@ PREFIX = "flowswarm/roles-test"
 
 @pytest.fixture(scope="module")
 def made(tmp_path_factory):
-    return make_credentials(tmp_path_factory.mktemp("credentials"), 4, PREFIX)
+    folder = tmp_path_factory.mktemp("credentials")
+    yield make_credentials(folder, 4, PREFIX)
+    shutil.rmtree(folder)  # private keys do not outlive the test
+
+
+@pytest.fixture(autouse=True)
+def _remove_certificates(tmp_path):
+    """Every test's certificates (and its runs' ``credentials/``) go with it."""
+    yield
+    shutil.rmtree(tmp_path, ignore_errors=True)
 
 
 def test_credentials_are_one_key_and_certificate_per_role(made):
@@ -182,10 +192,12 @@ def _demo(out: Path, port: int, run_id: str, *settings: str, attackers=()) -> di
         for thread in threads:
             thread.join(10)
 
-    _, stderr = finish_alongside(process, run_attackers, stop, 240, "the roles-on demo")
+    stdout, stderr = finish_alongside(process, run_attackers, stop, 240, "the roles-on demo")
     assert process.returncode == 0, stderr[-3000:]
-    return {"summary": json.loads((out / "summary.json").read_text()),
-            "series": np.load(out / "timeseries.npz"), "stderr": stderr}
+    with np.load(out / "timeseries.npz") as series:
+        arrays = {name: series[name] for name in COMPARED}
+    return {"summary": json.loads((out / "summary.json").read_text()), "series": arrays,
+            "stdout": stdout, "stderr": stderr}
 
 
 def _connect_when_listening(port: int, stop) -> bool:
@@ -327,6 +339,8 @@ def test_an_insider_with_one_agents_credential_cannot_fly_the_swarm(tmp_path):
     for name in COMPARED:
         assert np.array_equal(clean["series"][name], attacked["series"][name]), name
     assert clean["series"]["positions"].shape[0] == 81  # every step: nobody stopped early
+    # what Zenoh dropped never reached a process: nothing was rejected
+    assert summary["network"]["rejected"] == 0
 
 
 @pytest.mark.processes
@@ -342,5 +356,45 @@ def test_a_relayed_item_its_origin_did_not_sign_is_dropped_and_counted(tmp_path)
     assert summary["complete"] is True
     rejected = summary["network"]["rejected_by_reason"]
     assert rejected.get("signature", 0) > 0, rejected
+    # the run says it was attacked: in its incidents and in the closing print
+    assert any(incident["kind"] == "rejected" and "signature" in incident["detail"]
+               for incident in summary["incidents"]), summary["incidents"]
+    assert f"signature {rejected['signature']}" in run["stdout"]
     # flooding is exact: no forged item got into any agent's sums
     assert summary["final"]["estimate_gap"] < 1e-9, summary["final"]["estimate_gap"]
+
+
+@pytest.mark.processes
+def test_through_a_router_its_access_control_drops_what_a_client_may_not_say(tmp_path):
+    import threading
+
+    from agent.router import run_router
+
+    made = make_credentials(tmp_path / "routed", 4, PREFIX, router=True)
+    assert json.loads(made.config("world").read_text().split("\n", 1)[1])["mode"] == "client"
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    stop = threading.Event()
+    router = threading.Thread(target=run_router, args=(Endpoints(
+        listen=(endpoint,), config_file=made.config("router")), stop), daemon=True)
+    router.start()
+    inbox = Inbox()
+    heard: dict[str, int] = {}
+    try:
+        _connect_when_listening(port, stop)
+        with _session(made, "agent-0", connect=endpoint) as sink:
+            subscriber = sink.declare_subscriber(f"{PREFIX}/world/fix/0", inbox.callback)
+            for role in ("world", "agent-3", "viewer"):
+                config = _without_access_control(made, role, tmp_path / f"{role}-open.json5")
+                with _session(made, role, connect=endpoint, config=config) as sender:
+                    time.sleep(0.8)  # the sink's subscription reaches the sender
+                    for index in range(3):
+                        sender.put(f"{PREFIX}/world/fix/0", f"{role} {index}".encode())
+                    time.sleep(0.5)
+                heard[role] = len(inbox.drain())
+            subscriber.undeclare()
+    finally:
+        stop.set()
+        router.join(10)
+    # only the router's access control stands between the clients (theirs admits the router)
+    assert heard == {"world": 3, "agent-3": 0, "viewer": 0}
