@@ -143,7 +143,16 @@ def test_bench_runtime_quick_prints_every_figure_beside_its_floor():
     assert {name: t["world_steps_per_s_at_least"] for name, t in targets.items()} == {
         "12 agents, pi": 30.0, "12 agents, finite_time": 60.0, "24 agents, pi": 12.0}
     assert all(t["verdict"] in VERDICTS for t in targets.values())
-    assert "bench runtime [1/3] 6 agents, pi in lockstep" in result.stderr
+    assert "bench runtime [1/4] 6 agents, pi in lockstep" in result.stderr
+    # roles on against off (mutual TLS, access control; signed items under flooding)
+    roles = report["roles"]
+    assert set(roles["cases"]) == {"6 agents, pi", "6 agents, flooding"}
+    for case in roles["cases"].values():
+        _positive(case, "world_steps_per_s_roles_off", "world_steps_per_s_roles_on",
+                  "on_over_off")
+    _positive(roles["signing"], "sign_us_per_item", "verify_us_per_item",
+              "ms_per_agent_step_12_agents")
+    assert roles["signing"]["signed_item_bytes"] == roles["signing"]["unsigned_item_bytes"] + 64
 
 
 @pytest.mark.slow

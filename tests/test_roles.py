@@ -294,6 +294,11 @@ class Insider:
 
         from agent.codec import FLOOD
 
+        if edge.step > self.spec.steps // 2:
+            # its messages displace the real agent's (it may speak as itself): stop in
+            # time for the flood to deliver every real item again by the end, so that
+            # what is left at the end is what a forged item would have done
+            return
         packet = edge.values[FLOOD]
         items = packet.items[packet.items["origin"] != self.agent].copy()
         if not len(items):
@@ -360,7 +365,8 @@ def test_a_relayed_item_its_origin_did_not_sign_is_dropped_and_counted(tmp_path)
     assert any(incident["kind"] == "rejected" and "signature" in incident["detail"]
                for incident in summary["incidents"]), summary["incidents"]
     assert f"signature {rejected['signature']}" in run["stdout"]
-    # flooding is exact: no forged item got into any agent's sums
+    # flooding is exact: no forged item got into any agent's sums (one that had would stay
+    # there: an item is write-once; measured without the check, the gap was 1.1 and 10.4)
     assert summary["final"]["estimate_gap"] < 1e-9, summary["final"]["estimate_gap"]
 
 
