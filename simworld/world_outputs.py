@@ -157,16 +157,16 @@ class Outputs:
 
     def _summary(self, state: WorldState, elapsed: float, complete: bool,
                  reason: str = "run complete") -> dict:
-        counters: dict[int | str, Any] = dict(state.agent_counters)
+        by_process: dict[int | str, Any] = dict(state.agent_counters)
         if state.peer is not None:
-            counters["world"] = state.peer.counters
+            by_process.update(world=state.peer.counters)
         summary = build_summary(
             self.spec, self.recorder, elapsed, mode="distributed", complete=complete,
             clock=self.spec.runtime.clock, solve_failures=None, information_projected=None,
             network=network_summary(self.spec, state, self.incomplete),
             wire=process_wire(self.spec, state, self.recorded),
             incidents=[*state.incidents.as_list(),
-                       *rejection_incidents(counters, max(self.recorded, 0))],
+                       *rejection_incidents(by_process, max(self.recorded, 0))],
         )
         if not complete:
             summary["reached_step"] = self.recorded

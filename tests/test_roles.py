@@ -98,26 +98,34 @@ def _without_access_control(made, role: str, where: Path) -> Path:
     return where
 
 
-@pytest.mark.processes
-def test_zenoh_drops_a_put_on_the_world_keys_from_anyone_but_the_world(made, tmp_path):
-    port = free_port()
-    endpoint = f"tls/127.0.0.1:{port}"
+def _fixes_heard_from_each_role(made, endpoint: str, where: Path,
+                                sink_listens: bool) -> dict[str, int]:
+    """How many of three puts on ``world/fix/0`` agent 0 hears from a peer of each role
+    (each with its own access control switched off, as an attacker would)."""
     inbox = Inbox()
     heard: dict[str, int] = {}
-    with _session(made, "agent-0", listen=endpoint) as sink:
+    place = {"listen": endpoint} if sink_listens else {"connect": endpoint}
+    with _session(made, "agent-0", **place) as sink:
         subscriber = sink.declare_subscriber(f"{PREFIX}/world/fix/0", inbox.callback)
         for role in ("world", "agent-3", "viewer"):
-            config = _without_access_control(made, role, tmp_path / f"{role}-open.json5")
+            config = _without_access_control(made, role, where / f"{role}-open.json5")
             with _session(made, role, connect=endpoint, config=config) as sender:
                 deadline = time.monotonic() + 10
                 while not list(sender.info.peers_zid()) and time.monotonic() < deadline:
                     time.sleep(0.05)
-                time.sleep(0.3)  # the sink's subscription reaches the sender
+                time.sleep(0.8)  # the sink's subscription reaches the sender
                 for index in range(3):
                     sender.put(f"{PREFIX}/world/fix/0", f"{role} {index}".encode())
                 time.sleep(0.5)
             heard[role] = len(inbox.drain())
         subscriber.undeclare()
+    return heard
+
+
+@pytest.mark.processes
+def test_zenoh_drops_a_put_on_the_world_keys_from_anyone_but_the_world(made, tmp_path):
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    heard = _fixes_heard_from_each_role(made, endpoint, tmp_path, sink_listens=True)
     assert heard == {"world": 3, "agent-3": 0, "viewer": 0}
 
 
@@ -384,21 +392,9 @@ def test_through_a_router_its_access_control_drops_what_a_client_may_not_say(tmp
     router = threading.Thread(target=run_router, args=(Endpoints(
         listen=(endpoint,), config_file=made.config("router")), stop), daemon=True)
     router.start()
-    inbox = Inbox()
-    heard: dict[str, int] = {}
     try:
         _connect_when_listening(port, stop)
-        with _session(made, "agent-0", connect=endpoint) as sink:
-            subscriber = sink.declare_subscriber(f"{PREFIX}/world/fix/0", inbox.callback)
-            for role in ("world", "agent-3", "viewer"):
-                config = _without_access_control(made, role, tmp_path / f"{role}-open.json5")
-                with _session(made, role, connect=endpoint, config=config) as sender:
-                    time.sleep(0.8)  # the sink's subscription reaches the sender
-                    for index in range(3):
-                        sender.put(f"{PREFIX}/world/fix/0", f"{role} {index}".encode())
-                    time.sleep(0.5)
-                heard[role] = len(inbox.drain())
-            subscriber.undeclare()
+        heard = _fixes_heard_from_each_role(made, endpoint, tmp_path, sink_listens=False)
     finally:
         stop.set()
         router.join(10)
