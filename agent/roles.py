@@ -317,6 +317,7 @@ that role's three files, kept together in one folder:
   viewer host:       viewer.json5 viewer.key viewer.pem
   demo launcher:     launcher.json5 launcher.key launcher.pem{routed}
 
+Every process's run description says [auth] roles = true (or --set auth.roles=true).
 Start each process with --zenoh-config <folder>/<role>.json5 and tls/ endpoints,
 e.g. flowswarm world --zenoh-config world.json5 --listen tls/0.0.0.0:7447 ...
      flowswarm agent --id 3 --zenoh-config agent-3.json5 --connect tls/<world>:7447 ...
