@@ -302,25 +302,42 @@ def _write_all(directory: Path, agents: int, prefix: str, router: bool) -> Made:
 
 def _readme(agents: int, prefix: str, router: bool) -> str:
     last = agent_role(agents - 1)
-    routed = ("\n  router host:       router.json5 router.key router.pem\n"
-              "                     (flowswarm router --zenoh-config router.json5 --listen "
-              "tls/0.0.0.0:7447;\n                     every other process connects to it: "
-              "client mode)" if router else "")
+    if router:
+        where = """Client mode: the router listens, every other process connects to it.
+
+  flowswarm router --zenoh-config router.json5 --listen tls/0.0.0.0:7447
+  flowswarm world --zenoh-config world.json5 --connect tls/<router>:7447 ...
+  flowswarm agent --id 3 --zenoh-config agent-3.json5 --connect tls/<router>:7447 ..."""
+        router_line = "\n  router host:       router.json5 router.key router.pem"
+    else:
+        where = """Every process listens on its own host (tls/<this host's address>:0 for a free
+port) and connects to the world:
+
+  flowswarm world --zenoh-config world.json5 --listen tls/0.0.0.0:7447 ...
+  flowswarm agent --id 3 --zenoh-config agent-3.json5 --listen tls/<host>:0 \\
+      --connect tls/<world>:7447 ...
+  flowswarm agents --ids 0-5 --credentials <folder> --listen tls/<host>:0 \\
+      --connect tls/<world>:7447 ...
+
+Without --listen a process listens on tls/127.0.0.1:0, which only this machine
+reaches."""
+        router_line = ""
     return f"""flowswarm credentials: {agents} agents, keys under {prefix}
 
 Every host gets ca.pem and {PUBLIC_KEYS_FILE}, and, for each process it runs,
-that role's three files, kept together in one folder:
+that role's files, kept together in one folder:
 
   world host:        world.json5 world.key world.pem
   agent k's host:    agent-<k>.json5 agent-<k>.key agent-<k>.pem agent-<k>.signing.key
                      (agent-0 ... {last})
   viewer host:       viewer.json5 viewer.key viewer.pem
-  demo launcher:     launcher.json5 launcher.key launcher.pem{routed}
+  demo launcher:     launcher.json5 launcher.key launcher.pem{router_line}
 
-Every process's run description says [auth] roles = true (or --set auth.roles=true).
-Start each process with --zenoh-config <folder>/<role>.json5 and tls/ endpoints,
-e.g. flowswarm world --zenoh-config world.json5 --listen tls/0.0.0.0:7447 ...
-     flowswarm agent --id 3 --zenoh-config agent-3.json5 --connect tls/<world>:7447 ...
+Every process's run description says [auth] roles = true (or --set auth.roles=true),
+and its run id is covered by these keys ({prefix}). Start each process with
+--zenoh-config <folder>/<role>.json5 and tls/ endpoints.
+
+{where}
 
 The .key files are private (mode 0600): copy them only to the host of their role.
 ca/ca.key signs certificates; no process needs it. Keep it off the run's hosts

@@ -785,8 +785,13 @@ class RunSpec:
         return copy.deepcopy({k: dict(v) for k, v in self.values.items()})
 
     def shared_dict(self) -> dict[str, dict[str, Any]]:
-        """What every process of one run must agree on: all but how it reaches the others."""
-        return {k: v for k, v in self.to_dict().items() if k not in LOCAL_SECTIONS}
+        """What every process of one run must agree on: all but how it reaches the others,
+        and whether roles are on (their items are signed: a process without roles cannot
+        read them)."""
+        shared = {k: v for k, v in self.to_dict().items() if k not in LOCAL_SECTIONS}
+        if self.roles:
+            shared["auth"] = {"roles": True}
+        return shared
 
     def signed_by(self, signer: Any) -> RunSpec:
         """This run as an agent process with roles on runs it: the flooding method signs

@@ -33,6 +33,7 @@ import zenoh
 
 from agent.auth import Credentials, apply_credentials
 from agent.errors import ConfigError
+from agent.keys import Keys, default_prefix
 from agent.roles import TLS_PATH_KEYS, certificate_role
 
 log = logging.getLogger("flowswarm.transport")
@@ -117,10 +118,14 @@ def for_run(endpoints: Endpoints, spec: Any, role: str | None = None) -> Endpoin
     certificate names ``role``, and every endpoint must be ``tls/``: the access
     control knows a peer only by its certificate.
 
+    A peer given no ``--listen`` listens on ``tls/127.0.0.1:0`` then, as it would
+    on ``tcp/127.0.0.1:0`` without roles (a role file itself listens nowhere).
+
     Raises
     ------
     ConfigError
-        Roles on and no configuration file, another role's, or a non-TLS endpoint.
+        Roles on and no configuration file, another role's, one made for another
+        run id, a TLS file missing, or a non-TLS endpoint.
     """
     if not endpoints.listen and not endpoints.connect:
         endpoints = replace(
@@ -129,11 +134,13 @@ def for_run(endpoints: Endpoints, spec: Any, role: str | None = None) -> Endpoin
             connect=tuple(spec.zenoh.connect),
         )
     if spec.roles:
-        _check_role(endpoints, role)
+        _check_role(endpoints, role, default_prefix(spec.runtime.run_id))
+        if not endpoints.listen and configured_mode(endpoints) == "peer":
+            endpoints = replace(endpoints, listen=("tls/127.0.0.1:0",))
     return replace(endpoints, credentials=spec.credentials)
 
 
-def _check_role(endpoints: Endpoints, role: str | None) -> None:
+def _check_role(endpoints: Endpoints, role: str | None, prefix: str) -> None:
     what = f"{role}'s" if role else "its role's"
     if endpoints.config_file is None:
         raise ConfigError(f"the run has [auth] roles = true: give this process {what} Zenoh "
@@ -144,12 +151,53 @@ def _check_role(endpoints: Endpoints, role: str | None) -> None:
         raise ConfigError(f"the run has [auth] roles = true, so every endpoint is tls/ (the "
                           f"access control knows peers by their certificates); got "
                           f"{', '.join(plain)}")
+    _check_tls_files(endpoints.config_file)
+    _check_covers(endpoints.config_file, prefix)
     if role is not None:
         certificate = role_certificate(endpoints.config_file)
         found = certificate_role(certificate)
         if found != role:
             raise ConfigError(f"{endpoints.config_file} is the credential of {found!r}, not of "
                               f"{role!r} (certificate {certificate})")
+
+
+def _config_value(config_file: Path, key: str) -> Any:
+    try:
+        return json.loads(zenoh.Config.from_file(str(config_file)).get_json(key))
+    except Exception as error:  # zenoh raises its own ZError; a key not set is one too
+        if not config_file.is_file():
+            raise ConfigError(f"Zenoh config file {config_file} does not exist") from None
+        if "not found" in str(error).lower() or "no such" in str(error).lower():
+            return None
+        raise ConfigError(f"Zenoh config file {config_file}: {error}") from None
+
+
+def _check_tls_files(config_file: Path) -> None:
+    """Every TLS file the configuration names exists (Zenoh's own error names none)."""
+    tls = _config_value(config_file, "transport/link/tls")
+    for key in TLS_PATH_KEYS:
+        value = tls.get(key) if isinstance(tls, dict) else None
+        if not isinstance(value, str) or not value:
+            continue
+        path = Path(value) if Path(value).is_absolute() else config_file.parent / value
+        if not path.is_file():
+            raise ConfigError(f"{config_file} names {key} {path}, which does not exist (keep "
+                              "a role's files together in one folder, as flowswarm "
+                              "credentials wrote them)")
+
+
+def _check_covers(config_file: Path, prefix: str) -> None:
+    """The access control of the file admits this run's keys (made for its run id)."""
+    acl = _config_value(config_file, "access_control")
+    if not isinstance(acl, dict) or not acl.get("enabled"):
+        return  # the process's own file: its access control guards only what it hears
+    keys = [key for rule in acl.get("rules") or [] if isinstance(rule, dict)
+            for key in rule.get("key_exprs") or [] if isinstance(key, str)]
+    probe = zenoh.KeyExpr(Keys(prefix).run)
+    if keys and not any(zenoh.KeyExpr(key).intersects(probe) for key in keys):
+        raise ConfigError(f"{config_file} was made for the keys {keys[0]}, not for this run's "
+                          f"{prefix}/**: make the credentials with --run-id of this run (or "
+                          "without --run-id, for any)")
 
 
 def role_certificate(config_file: Path) -> Path:

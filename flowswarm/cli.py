@@ -153,8 +153,9 @@ def _add_agents(commands) -> None:
     agents.add_argument("--run-from-world", action="store_true",
                         help="every agent takes the run description from the world")
     agents.add_argument("--credentials", type=Path, metavar="DIR",
-                        help="roles on: agent k takes DIR/agent-<k>.json5 as its Zenoh "
-                        "configuration (made by flowswarm credentials)")
+                        help="for a run with [auth] roles = true: agent k takes "
+                        "DIR/agent-<k>.json5 as its Zenoh configuration (made by flowswarm "
+                        "credentials); the run itself must say roles = true")
     agents.add_argument("--log-dir", type=Path, default=Path("agent-logs"),
                         help="one log per agent here (default: agent-logs)")
     add_log_options(agents, file=False)
@@ -310,7 +311,7 @@ def _cmd_agents(args: argparse.Namespace) -> int:
     spec = _runtime_spec(args) if not args.run_from_world else None
     agents = spec.agents if spec is not None else 10_000
     ids = parse_ids(args.ids, agents)
-    listen = args.listen or ["tcp/127.0.0.1:0"]
+    listen = args.listen or [f"{'tcp' if args.credentials is None else 'tls'}/127.0.0.1:0"]
     if any(not endpoint.endswith(":0") for endpoint in listen):
         raise ValueError("flowswarm agents: every agent listens on its own port, so --listen "
                          "takes port 0 (a free port each), e.g. tcp/192.168.1.11:0")
@@ -392,6 +393,10 @@ def _cmd_keys(args: argparse.Namespace) -> int:
 
 def _cmd_credentials(args: argparse.Namespace) -> int:
     prefix = "flowswarm/*" if args.run_id is None else default_prefix(args.run_id)
+    if (args.out / "ca.pem").exists():
+        raise ValueError(f"{args.out} holds credentials already (ca.pem): a new CA would "
+                         "orphan every key handed out from it; choose another folder, or "
+                         "remove this one first")
     made = make_credentials(args.out, args.agents, prefix, router=args.router)
     print(f"flowswarm credentials: {len(made.roles)} roles ({', '.join(made.roles[:3])}, ...) "
           f"in {made.directory}; keys under {prefix}/**. Which file goes to which host: "

@@ -186,8 +186,11 @@ class _RoleFiles:
             return cls(None)
         prefix = default_prefix(spec.runtime.run_id)
         made = make_credentials(out / "credentials", spec.agents, prefix)
+        # every role is made and no process needs the CA's key: it does not stay behind
+        made.ca_key.unlink()
+        made.ca_key.parent.rmdir()
         print(f"flowswarm demo: roles on: one certificate per process in {made.directory} "
-              "(tls/ endpoints, Zenoh access control)", file=sys.stderr)
+              "(tls/ endpoints, Zenoh access control; the CA's key deleted)", file=sys.stderr)
         return cls(made.directory)
 
     @property
@@ -357,9 +360,12 @@ def run_agents(ids: list[int], arguments: list[str], log_dir: Path,
     roles = _RoleFiles(credentials)
     for k in ids:
         config = roles.config(agent_role(k))
-        if config is not None and not config.is_file():
-            raise ValueError(f"flowswarm agents: {config} does not exist (flowswarm "
-                             "credentials makes one per agent)")
+        if config is None:
+            continue
+        for path in (config, config.with_name(f"{agent_role(k)}.signing.key")):
+            if not path.is_file():
+                raise ValueError(f"{path} does not exist (flowswarm credentials makes one per "
+                                 "agent)")
     log_dir.mkdir(parents=True, exist_ok=True)
     # agents of their own host: nothing to yield to, they keep the launcher's priority
     children = [spawn(f"agent {k}", flowswarm_argv("agent", "--id", str(k), *arguments,

@@ -341,6 +341,8 @@ def test_an_insider_with_one_agents_credential_cannot_fly_the_swarm(tmp_path):
     insider = Insider(credentials, "agent-3", port, run_id, tmp_path)
     viewer = Insider(credentials, "viewer", port, run_id, tmp_path)
     attacked = _demo(tmp_path / "attacked", port, run_id, attackers=(insider, viewer))
+    # the demo made every role and kept no CA key: no process needs it
+    assert (credentials / "ca.pem").is_file() and not (credentials / "ca").exists()
     # the attack ran: it heard agent 3's fixes and in-edges, and forged from them
     assert insider.heard["fix"] > 10 and insider.heard["edge"] > 10, insider.heard
     assert min(insider.forged[kind] for kind in ("fix", "edge", "stop")) > 10, insider.forged
@@ -400,3 +402,62 @@ def test_through_a_router_its_access_control_drops_what_a_client_may_not_say(tmp
         router.join(10)
     # only the router's access control stands between the clients (theirs admits the router)
     assert heard == {"world": 3, "agent-3": 0, "viewer": 0}
+
+
+def test_an_agent_whose_roles_differ_from_the_worlds_is_refused_at_join():
+    from agent.codec import RunMessage
+    from agent.join import RunMismatchError, check_agreement
+    from agent.spec import load_spec
+
+    with_roles = load_spec("fig2", ["auth.roles=true"])
+    without = load_spec("fig2")
+    assert without.shared_dict() == load_spec("fig2").shared_dict()  # roles off: no [auth]
+    with pytest.raises(RunMismatchError, match="auth.roles"):
+        check_agreement(without, RunMessage("0", with_roles.shared_dict()), "agent 3")
+    with pytest.raises(RunMismatchError, match="auth.roles"):
+        check_agreement(with_roles, RunMessage("0", without.shared_dict()), "agent 3")
+    check_agreement(with_roles, RunMessage("0", with_roles.shared_dict()), "agent 3")
+
+
+def test_a_process_refuses_role_files_it_cannot_use(tmp_path):
+    from agent.spec import load_spec
+    from agent.transport import for_run
+
+    spec = load_spec("fig2", ["auth.roles=true", "runtime.run_id=run-a"])
+    made = make_credentials(tmp_path / "a", 2, "flowswarm/run-a")
+    endpoints = for_run(Endpoints(config_file=made.config("agent-1")), spec, "agent-1")
+    assert endpoints.listen == ("tls/127.0.0.1:0",)  # as tcp/127.0.0.1:0 without roles
+    other_run = make_credentials(tmp_path / "b", 2, "flowswarm/run-b")
+    with pytest.raises(ConfigError, match="not for this run's flowswarm/run-a"):
+        for_run(Endpoints(config_file=other_run.config("agent-1")), spec, "agent-1")
+    (made.directory / "agent-1.key").unlink()
+    with pytest.raises(ConfigError, match="agent-1.key, which does not exist"):
+        for_run(Endpoints(config_file=made.config("agent-1")), spec, "agent-1")
+    with pytest.raises(ConfigError, match="credential of 'agent-0', not of 'agent-1'"):
+        for_run(Endpoints(config_file=made.config("agent-0")), spec, "agent-1")
+    with pytest.raises(ConfigError, match="every endpoint is tls/"):
+        for_run(Endpoints(listen=("tcp/127.0.0.1:0",), config_file=made.config("agent-0")),
+                spec, "agent-0")
+    with pytest.raises(ConfigError, match="--zenoh-config DIR/agent-0.json5"):
+        for_run(Endpoints(), spec, "agent-0")
+
+
+def test_the_command_line_refuses_to_replace_credentials_or_start_without_a_key(tmp_path):
+    import subprocess
+
+    from tests.helpers import environment, flowswarm
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(flowswarm(*args), env=environment(), capture_output=True,
+                              text=True, timeout=60)
+
+    first = run("credentials", "--agents", "2", "--out", str(tmp_path / "c"))
+    assert first.returncode == 0, first.stderr
+    again = run("credentials", "--agents", "2", "--out", str(tmp_path / "c"))
+    assert again.returncode == 2 and "holds credentials already" in again.stderr
+    (tmp_path / "c" / "agent-1.signing.key").unlink()
+    agents = run("agents", "--ids", "0-1", "--credentials", str(tmp_path / "c"),
+                 "--set", "auth.roles=true", "--agents", "2", "--log-dir", str(tmp_path / "l"))
+    assert agents.returncode == 2, agents.stderr
+    assert agents.stderr.count("\n") == 1 and "agent-1.signing.key does not exist" in \
+        agents.stderr

@@ -240,23 +240,29 @@ ROLES_CASES = ((12, "pi"), (12, "flooding"))
 
 def roles_cost(quick: bool = False) -> dict:
     """Steps per second with ``[auth] roles`` off and on (mutual TLS, access control, and
-    under flooding signed items), lockstep fig2, and what one signature costs."""
+    under flooding signed items), lockstep fig2, and what one signature costs: two runs
+    of each (one with ``quick``), off-on-on-off, and their means."""
     cases = ((6, "pi"), (6, "flooding")) if quick else ROLES_CASES
     duration = 3.0 if quick else 10.0
     report: dict = {"cases": {}, "signing": signing_cost(200 if quick else 2000)}
+    # off, on, on, off: a machine that drifts over the four runs favours neither
+    order = (False, True) if quick else (False, True, True, False)
     with tempfile.TemporaryDirectory(prefix="flowswarm-bench-roles-") as scratch:
         for agents, method in cases:
-            rates = {}
-            for roles in (False, True):
+            rates: dict[bool, list[float]] = {False: [], True: []}
+            for run, roles in enumerate(order):
                 spec = load_spec("fig2", [f"consensus.method={method}",
                                           f"auth.roles={'true' if roles else 'false'}"],
                                  agents=agents, duration=duration)
-                measured = run_sampled(spec, Path(scratch) / f"{agents}-{method}-{roles}")
-                rates["on" if roles else "off"] = measured["steps"] / measured["wall_s"]
+                measured = run_sampled(spec, Path(scratch) / f"{agents}-{method}-{run}")
+                rates[roles].append(measured["steps"] / measured["wall_s"])
+            off, on = float(np.mean(rates[False])), float(np.mean(rates[True]))
             report["cases"][case_name(agents, method)] = {
-                "world_steps_per_s_roles_off": rounded(rates["off"]),
-                "world_steps_per_s_roles_on": rounded(rates["on"]),
-                "on_over_off": rounded(rates["on"] / rates["off"], 3)}
+                "world_steps_per_s_roles_off": rounded(off),
+                "world_steps_per_s_roles_on": rounded(on),
+                "runs_off": [rounded(r) for r in rates[False]],
+                "runs_on": [rounded(r) for r in rates[True]],
+                "on_over_off": rounded(on / off, 3)}
     return report
 
 
