@@ -229,8 +229,10 @@ class Insider:
     step ahead with another ``ftilde``: items their origins have not signed."""
 
     def __init__(self, credentials: Path, role: str, port: int, run_id: str,
-                 where: Path, relay: bool = False) -> None:
+                 where: Path, relay: bool = False,
+                 forgeries: tuple[str, ...] = ("fix", "edge", "stop")) -> None:
         self.credentials, self.where, self.relay = credentials, where, relay
+        self.forgeries = forgeries
         self.role, self.port = role, port
         self.prefix = f"flowswarm/{run_id}"
         self.forged = {"fix": 0, "edge": 0, "stop": 0, "item": 0}
@@ -268,8 +270,9 @@ class Insider:
                         self.forge(session, keys, kind, ids, payload)
                     except codec.WireError:
                         continue  # its own forgeries, moved out of range
-                session.put(keys.control, stop_message)
-                self.forged["stop"] += 1
+                if "stop" in self.forgeries:
+                    session.put(keys.control, stop_message)
+                    self.forged["stop"] += 1
             for subscriber in subscribers:
                 subscriber.undeclare()
 
@@ -278,6 +281,8 @@ class Insider:
 
         from agent import codec
 
+        if kind not in self.forgeries and not self.relay:
+            return
         if kind == "fix":
             self.heard["fix"] += 1
             fix = codec.decode(payload, "fix", "world", self.shapes)
@@ -331,29 +336,45 @@ class Insider:
         return self.life
 
 
+@pytest.fixture(scope="module")
+def clean_run(tmp_path_factory):
+    """A roles-on run nobody attacks (lockstep: an attacked run must equal it)."""
+    folder = tmp_path_factory.mktemp("clean")
+    run = _demo(folder / "run", free_port(), "roles-clean")
+    assert run["summary"]["complete"] is True
+    assert run["series"]["positions"].shape[0] == 81
+    yield run
+    shutil.rmtree(folder)
+
+
 @pytest.mark.processes
 @pytest.mark.slow
-def test_an_insider_with_one_agents_credential_cannot_fly_the_swarm(tmp_path):
-    clean = _demo(tmp_path / "clean", free_port(), "roles-clean")
-    assert clean["summary"]["complete"] is True
-    port, run_id = free_port(), "roles-attacked"
+@pytest.mark.parametrize("forgery", ["fix", "edge", "stop"])
+def test_an_insider_with_one_agents_credential_cannot_fly_the_swarm(clean_run, tmp_path,
+                                                                    forgery):
+    """One run per forgery the issue measured: the world's fixes one step ahead and moved
+    by (50, 50), ``edge/1/0`` as agent 1 with every value + 1e3, and a stop (from
+    ``agent-3``'s and from the viewer's credential)."""
+    port, run_id = free_port(), f"roles-attacked-{forgery}"
     credentials = tmp_path / "attacked" / "credentials"
-    insider = Insider(credentials, "agent-3", port, run_id, tmp_path)
-    viewer = Insider(credentials, "viewer", port, run_id, tmp_path)
-    attacked = _demo(tmp_path / "attacked", port, run_id, attackers=(insider, viewer))
+    insiders = [Insider(credentials, "agent-3", port, run_id, tmp_path, forgeries=(forgery,))]
+    if forgery == "stop":
+        insiders.append(Insider(credentials, "viewer", port, run_id, tmp_path,
+                                forgeries=("stop",)))
+    attacked = _demo(tmp_path / "attacked", port, run_id, attackers=insiders)
     # the demo made every role and kept no CA key: no process needs it
     assert (credentials / "ca.pem").is_file() and not (credentials / "ca").exists()
-    # the attack ran: it heard agent 3's fixes and in-edges, and forged from them
-    assert insider.heard["fix"] > 10 and insider.heard["edge"] > 10, insider.heard
-    assert min(insider.forged[kind] for kind in ("fix", "edge", "stop")) > 10, insider.forged
-    assert viewer.forged["stop"] > 10
+    # the attack ran: agent 3's credential heard what it forged from, and forged it
+    for insider in insiders:
+        assert insider.forged[forgery] > 10, insider.forged
+        if forgery != "stop":
+            assert insider.heard[forgery] > 10, insider.heard
     summary = attacked["summary"]
     assert summary["complete"] is True
     logs = " ".join(path.read_text() for path in (tmp_path / "attacked").glob("*.log"))
-    assert "forged by an insider" not in logs  # no process heard the forged stop
+    assert "forged by an insider" not in logs  # no process heard a forged stop
     for name in COMPARED:
-        assert np.array_equal(clean["series"][name], attacked["series"][name]), name
-    assert clean["series"]["positions"].shape[0] == 81  # every step: nobody stopped early
+        assert np.array_equal(clean_run["series"][name], attacked["series"][name]), name
     # what Zenoh dropped never reached a process: nothing was rejected
     assert summary["network"]["rejected"] == 0
 
