@@ -80,7 +80,8 @@ ITEM_FIELDS = [("origin", "<u2"), ("step", "<u4"), ("back", "<u2"), ("gap", "u1"
 ITEM = np.dtype(ITEM_FIELDS)
 ITEM_WITH_CENTRE = np.dtype(ITEM_FIELDS + [("centre", "<c16")])
 #: With roles on, an item ends with its origin's Ed25519 signature (:mod:`agent.signing`).
-SIGNATURE_FIELD = ("signature", "u1", (64,))
+SIGNATURE_BYTES = 64
+SIGNATURE_FIELD = ("signature", "u1", (SIGNATURE_BYTES,))
 #: Largest |point| and |centre| an item may carry (the basis is periodic; anything this
 #: far out is garbage).
 MAX_POSITION = 1e6

@@ -27,23 +27,18 @@ from cryptography.hazmat.primitives.asymmetric import ed25519
 
 from agent.arrays import BoolArray, RecordArray
 from agent.errors import ConfigError
+from agent.flooding import SIGNATURE_BYTES
 from agent.roles import PUBLIC_KEYS_FILE, agent_role
-
-#: Bytes of an Ed25519 signature.
-SIGNATURE_BYTES = 64
-#: The signature field of a signed item.
-SIGNATURE_FIELD = ("signature", "u1", (SIGNATURE_BYTES,))
 
 
 def _context(prefix: str) -> bytes:
     return prefix.encode("utf-8") + b"\0"
 
 
-def _unsigned_bytes(items: RecordArray) -> list[bytes]:
-    """Each item's bytes without its signature (the last field, as packed)."""
-    width = items.dtype.itemsize - SIGNATURE_BYTES
+def _rows(items: RecordArray) -> list[bytes]:
+    """Each item's packed bytes, its signature last (:data:`SIGNATURE_BYTES`)."""
     raw = np.ascontiguousarray(items).view(np.uint8).reshape(len(items), items.dtype.itemsize)
-    return [bytes(row[:width]) for row in raw]
+    return [bytes(row) for row in raw]
 
 
 class ItemSigner:
@@ -63,7 +58,8 @@ class ItemSigner:
     def sign(self, items: RecordArray) -> RecordArray:
         """``items`` (a signed dtype) with their ``signature`` field filled in."""
         signed = items.copy()
-        for index, body in enumerate(_unsigned_bytes(items)):
+        for index, row in enumerate(_rows(items)):
+            body = row[:-SIGNATURE_BYTES]
             signed["signature"][index] = np.frombuffer(self._key.sign(self._context + body),
                                                        dtype=np.uint8)
         return signed
@@ -83,19 +79,16 @@ class ItemVerifier:
     def valid(self, items: RecordArray) -> BoolArray:
         """Which of ``items`` carry a valid signature of their origin (bool, one each)."""
         ok = np.zeros(len(items), dtype=bool)
-        raw = np.ascontiguousarray(items).view(np.uint8).reshape(len(items),
-                                                                  items.dtype.itemsize)
-        for index, body in enumerate(_unsigned_bytes(items)):
-            whole = bytes(raw[index])
-            if whole in self._verified:
+        for index, whole in enumerate(_rows(items)):
+            if whole in self._verified:  # a copy relayed again: checked once is enough
                 ok[index] = True
                 continue
             origin = int(items["origin"][index])
             if not 0 <= origin < len(self._keys):
                 continue
+            body, signature = whole[:-SIGNATURE_BYTES], whole[-SIGNATURE_BYTES:]
             try:
-                self._keys[origin].verify(bytes(items["signature"][index]),
-                                          self._context + body)
+                self._keys[origin].verify(signature, self._context + body)
             except InvalidSignature:
                 continue
             self._verified.add(whole)

@@ -142,7 +142,8 @@ def for_run(endpoints: Endpoints, spec: Any, role: str | None = None) -> Endpoin
 
 def _check_role(endpoints: Endpoints, role: str | None, prefix: str) -> None:
     what = f"{role}'s" if role else "its role's"
-    if endpoints.config_file is None:
+    config_file = endpoints.config_file
+    if config_file is None:
         raise ConfigError(f"the run has [auth] roles = true: give this process {what} Zenoh "
                           f"configuration with --zenoh-config DIR/{role or '<role>'}.json5 "
                           "(flowswarm credentials makes them)")
@@ -151,45 +152,56 @@ def _check_role(endpoints: Endpoints, role: str | None, prefix: str) -> None:
         raise ConfigError(f"the run has [auth] roles = true, so every endpoint is tls/ (the "
                           f"access control knows peers by their certificates); got "
                           f"{', '.join(plain)}")
-    _check_tls_files(endpoints.config_file)
-    _check_covers(endpoints.config_file, prefix)
+    tls, acl = _role_sections(config_file)
+    _check_tls_files(config_file, tls)
+    _check_covers(config_file, acl, prefix)
     if role is not None:
-        certificate = role_certificate(endpoints.config_file)
+        value = tls.get("listen_certificate")
+        if not isinstance(value, str) or not value:
+            raise ConfigError(f"{config_file} names no TLS certificate (transport/link/tls/"
+                              "listen_certificate): not a file of flowswarm credentials")
+        certificate = _tls_path(config_file, value)
         found = certificate_role(certificate)
         if found != role:
-            raise ConfigError(f"{endpoints.config_file} is the credential of {found!r}, not of "
+            raise ConfigError(f"{config_file} is the credential of {found!r}, not of "
                               f"{role!r} (certificate {certificate})")
 
 
-def _config_value(config_file: Path, key: str) -> Any:
+def _role_sections(config_file: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``transport/link/tls`` and ``access_control`` of a Zenoh configuration file."""
+    if not config_file.is_file():
+        raise ConfigError(f"Zenoh config file {config_file} does not exist")
     try:
-        return json.loads(zenoh.Config.from_file(str(config_file)).get_json(key))
-    except Exception as error:  # zenoh raises its own ZError; a key not set is one too
-        if not config_file.is_file():
-            raise ConfigError(f"Zenoh config file {config_file} does not exist") from None
-        if "not found" in str(error).lower() or "no such" in str(error).lower():
-            return None
+        config = zenoh.Config.from_file(str(config_file))
+        tls = json.loads(config.get_json("transport/link/tls"))
+        acl = json.loads(config.get_json("access_control"))
+    except Exception as error:  # zenoh raises its own ZError
         raise ConfigError(f"Zenoh config file {config_file}: {error}") from None
+    return (tls if isinstance(tls, dict) else {}), (acl if isinstance(acl, dict) else {})
 
 
-def _check_tls_files(config_file: Path) -> None:
+def _tls_path(config_file: Path, value: str) -> Path:
+    """A TLS file path of a configuration: a relative one is taken from its own folder."""
+    path = Path(value)
+    return path if path.is_absolute() else config_file.parent / path
+
+
+def _check_tls_files(config_file: Path, tls: dict[str, Any]) -> None:
     """Every TLS file the configuration names exists (Zenoh's own error names none)."""
-    tls = _config_value(config_file, "transport/link/tls")
     for key in TLS_PATH_KEYS:
-        value = tls.get(key) if isinstance(tls, dict) else None
+        value = tls.get(key)
         if not isinstance(value, str) or not value:
             continue
-        path = Path(value) if Path(value).is_absolute() else config_file.parent / value
+        path = _tls_path(config_file, value)
         if not path.is_file():
             raise ConfigError(f"{config_file} names {key} {path}, which does not exist (keep "
                               "a role's files together in one folder, as flowswarm "
                               "credentials wrote them)")
 
 
-def _check_covers(config_file: Path, prefix: str) -> None:
+def _check_covers(config_file: Path, acl: dict[str, Any], prefix: str) -> None:
     """The access control of the file admits this run's keys (made for its run id)."""
-    acl = _config_value(config_file, "access_control")
-    if not isinstance(acl, dict) or not acl.get("enabled"):
+    if not acl.get("enabled"):
         return  # the process's own file: its access control guards only what it hears
     keys = [key for rule in acl.get("rules") or [] if isinstance(rule, dict)
             for key in rule.get("key_exprs") or [] if isinstance(key, str)]
@@ -198,21 +210,6 @@ def _check_covers(config_file: Path, prefix: str) -> None:
         raise ConfigError(f"{config_file} was made for the keys {keys[0]}, not for this run's "
                           f"{prefix}/**: make the credentials with --run-id of this run (or "
                           "without --run-id, for any)")
-
-
-def role_certificate(config_file: Path) -> Path:
-    """The certificate a Zenoh configuration file presents (``listen_certificate``)."""
-    try:
-        raw = zenoh.Config.from_file(str(config_file)).get_json(
-            "transport/link/tls/listen_certificate")
-        value = json.loads(raw)
-    except Exception as error:  # zenoh raises its own ZError
-        raise ConfigError(f"Zenoh config file {config_file}: {error}") from None
-    if not isinstance(value, str) or not value:
-        raise ConfigError(f"{config_file} names no TLS certificate (transport/link/tls/"
-                          "listen_certificate): not a file of flowswarm credentials")
-    path = Path(value)
-    return path if path.is_absolute() else config_file.parent / path
 
 
 def configured_mode(endpoints: Endpoints) -> str:
@@ -276,7 +273,7 @@ def _resolve_tls_paths(config: zenoh.Config, config_file: Path) -> None:
             continue
         if isinstance(value, str) and value and not Path(value).is_absolute():
             config.insert_json5(f"transport/link/tls/{key}",
-                                json.dumps(str((config_file.parent / value).resolve())))
+                                json.dumps(str(_tls_path(config_file, value).resolve())))
 
 
 def publisher_options(clock: str) -> dict[str, Any]:
