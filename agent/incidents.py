@@ -8,8 +8,9 @@ An incident is ``{"kind", "step", "agent" (where one applies), "detail"}``. Kind
   longer than a step timeout); ``back`` when it answers again;
 - ``refused``: a process that could not take part (another world on the run id);
 - ``aborted``: why the run stopped early;
-- ``rejected``: messages a process rejected, by reason, at the end (a forged or a
-  broken peer's messages: :data:`agent.codec.REJECTIONS`);
+- ``rejected``: messages a process rejected, by reason, at the end
+  (:data:`agent.codec.REJECTIONS`): a forged or broken peer's, or those a stalled agent
+  found too far ahead when it ran again;
 - ``injected``: a fault the run file asked for (partitions, crashes, lossy links), which
   is an incident, not a failure.
 """
